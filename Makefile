@@ -1,0 +1,36 @@
+# Every target creates .venv on first use and installs into it, so a fresh machine needs only `make`.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+export RL_LOGGING_LEVEL ?= WARNING
+
+.PHONY: install train test test-slow lint bench-env clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev,cluster]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+train: $(STAMP)
+	$(PY) -m rwdr.train $(ARGS)
+
+test: $(STAMP)
+	$(PY) -m pytest -q $(ARGS)
+
+test-slow: $(STAMP)
+	$(PY) -m pytest -q -m slow $(ARGS)
+
+lint: $(STAMP)
+	$(PY) -m ruff check rwdr envs tests
+	$(PY) -m ruff format --check rwdr envs tests
+
+bench-env: $(STAMP)
+	$(PY) -m envs.bench
+
+clean:
+	rm -rf $(VENV) .pytest_cache
