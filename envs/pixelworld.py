@@ -1,0 +1,538 @@
+"""Pixelworld (Parisi et al., IROS 2017, Sec. IV-A, Fig. 3; dynamics of mips ``CollectWall``).
+
+## Description
+An agent in the unit square must pick up a coin and deliver it to a goal, crossing a horizontal
+wall through a hole that slides along it. The agent only sees a 21x21 single-channel image of the
+scene, flattened to 441 features.
+
+There is exactly one implementation of the rules, :class:`PixelWorldDynamics`, working on batched
+torch tensors on any device. Two thin views sit on top of it:
+
+* :class:`PixelWorldEnv`, a TorchRL ``EnvBase`` with ``batch_size=[B]`` (partial resets through
+  ``_reset``; one ``torch.Generator`` per row, so row ``i`` seeded with ``seed + i`` replays the
+  single env seeded with ``seed + i``);
+* :class:`PixelWorldGymEnv`, a Gymnasium env registered as ``rwdr/PixelWorld-v0`` on ``import envs``.
+
+## Action Space
+``Box(-max_speed, max_speed, (2,))`` (default 0.05): the displacement of the agent. Actions outside
+the box are **clipped** to it (the paper's box; mips projects onto a disk instead). A NaN or
+wrongly shaped action raises ``ValueError``.
+
+## Observation Space
+The image of :meth:`PixelWorldDynamics.render`, flattened row-major with rows = y cells and columns
+= x cells (feature ``iy * 21 + ix``). Cell of a point: ``(floor(x / 0.05), floor(y / 0.05))``
+evaluated in exact arithmetic (a 1e-9 guard absorbs float error, so the goal (0.9, 0.8) is cell
+(18, 16)). Codes: background 0; wall row (``floor(wall_y / 0.05)``) -10 except the hole cells
+``ceil((hc - hole_width) / 0.05) .. floor((hc + hole_width) / 0.05)`` (clipped to the grid), which
+are 0; goal 10; coin 20 until picked up; the agent a 5-cell plus-shaped cross of -5 (clipped at the
+border), with the wall drawn over it. Optional i.i.d. Gaussian noise of std ``pixel_noise``.
+
+## Rewards
+From the pre-move position: ``-dist(agent, coin)`` before the pickup, ``-dist(agent, goal)`` after.
+The step that picks the coin up (the new position within ``reach_radius`` of the coin) earns +1
+instead; the step that delivers it (carrying the coin, new position within ``reach_radius`` of the
+goal) earns +1 and ends the episode. ``-1`` is added when the move was blocked by the wall or left
+the square.
+
+## Dynamics of one step
+1. ``a = clip(action, -max_speed, max_speed)``, ``p' = p + a``.
+2. Out of bounds: any coordinate of ``p'`` ``<= 0`` or ``>= 1``; ``p'`` is then clipped to [0, 1].
+3. Blocked: the move crosses ``y = wall_y`` while ``x`` is outside ``(hc - hole_width/2,
+   hc + hole_width/2)``; the agent then stays where it was.
+4. The hole moves: ``hc <- (hc + hole_speed) mod 1`` (it wraps around from the right to the left).
+
+## Starting State
+Agent uniform in the square minus the band ``|y - wall_y| < start_margin``; hole centre uniform in
+[0, 1); no coin. ``reset(options={"agent": (x, y), "hole": hc, "has_coin": b})`` places any of them.
+
+## Episode End
+Terminated on delivery; truncated after ``horizon`` steps (default 1000).
+
+## Arguments
+Every constant is a field of :class:`PixelWorldParams`, mirrored in ``conf/task/pixelworld.yaml``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+# Guard for cell indices: the SPEC's floor/ceil are meant in exact arithmetic.
+_INDEX_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class PixelWorldParams:
+    """Every number of the task (SPEC §2); the defaults are the SPEC's."""
+
+    coin: tuple[float, float] = (0.2, 0.1)
+    goal: tuple[float, float] = (0.9, 0.8)
+    reach_radius: float = 0.1
+    wall_y: float = 0.5
+    hole_width: float = 0.2
+    hole_speed: float = 0.025
+    max_speed: float = 0.05
+    start_margin: float = 0.1
+    horizon: int = 1000
+    cell_size: float = 0.05
+    grid_size: int = 21
+    pickup_reward: float = 1.0
+    delivery_reward: float = 1.0
+    penalty: float = 1.0
+    background_value: float = 0.0
+    wall_value: float = -10.0
+    agent_value: float = -5.0
+    goal_value: float = 10.0
+    coin_value: float = 20.0
+    pixel_noise: float = 0.0
+
+    @classmethod
+    def from_mapping(cls, values) -> PixelWorldParams:
+        """Build from a dict-like (e.g. a Hydra node), ignoring keys that are not task constants."""
+        names = {f.name for f in fields(cls)}
+        kwargs = {k: v for k, v in dict(values).items() if k in names}
+        for key in ("coin", "goal"):
+            if key in kwargs:
+                kwargs[key] = tuple(float(v) for v in kwargs[key])
+        return cls(**kwargs)
+
+    @property
+    def n_features(self) -> int:
+        return self.grid_size * self.grid_size
+
+
+@dataclass
+class PixelWorldState:
+    """Batched state: agent position [B, 2], hole centre [B], has_coin [B] (bool), step [B] (long)."""
+
+    agent: torch.Tensor
+    hole: torch.Tensor
+    has_coin: torch.Tensor
+    step: torch.Tensor
+
+    def where(self, mask: torch.Tensor, other: PixelWorldState) -> PixelWorldState:
+        """Rows where ``mask`` is True from ``other``, the rest from ``self``."""
+        return PixelWorldState(
+            agent=torch.where(mask[:, None], other.agent, self.agent),
+            hole=torch.where(mask, other.hole, self.hole),
+            has_coin=torch.where(mask, other.has_coin, self.has_coin),
+            step=torch.where(mask, other.step, self.step),
+        )
+
+    def as_vector(self) -> torch.Tensor:
+        """[B, 4]: x, y, hole centre, has_coin (as float)."""
+        return torch.cat(
+            [self.agent, self.hole[:, None], self.has_coin[:, None].to(self.agent.dtype)], -1
+        )
+
+
+@dataclass
+class StepResult:
+    state: PixelWorldState
+    reward: torch.Tensor  # [B]
+    terminated: torch.Tensor  # [B] bool
+    truncated: torch.Tensor  # [B] bool
+    coin_collected: torch.Tensor  # [B] bool, this step
+    delivered: torch.Tensor  # [B] bool, this step
+    bumped: torch.Tensor  # [B] bool, this step (blocked by the wall or out of bounds)
+
+
+class PixelWorldDynamics:
+    """The rules of pixelworld on batched torch tensors. Stateless: states go in and come out."""
+
+    def __init__(self, params: PixelWorldParams | None = None, device: torch.device | str = "cpu"):
+        self.params = params or PixelWorldParams()
+        self.device = torch.device(device)
+        p = self.params
+        self._coin = torch.tensor(p.coin, dtype=torch.float32, device=self.device)
+        self._goal = torch.tensor(p.goal, dtype=torch.float32, device=self.device)
+        cells = torch.arange(p.grid_size, device=self.device)
+        self._cells = cells
+        self._wall_row = self._cell(p.wall_y)
+        background = torch.full((p.grid_size, p.grid_size), p.background_value, device=self.device)
+        background[self._cell(p.goal[1]), self._cell(p.goal[0])] = p.goal_value
+        self._background = background
+        self._coin_cell = (self._cell(p.coin[1]), self._cell(p.coin[0]))
+
+    def _cell(self, coordinate: float) -> int:
+        return min(int(math.floor(coordinate / self.params.cell_size + _INDEX_EPS)),
+                   self.params.grid_size - 1)
+
+    # -- states -----------------------------------------------------------------------------
+    def sample_initial(self, generators: list[torch.Generator]) -> PixelWorldState:
+        """One initial state per generator; each row draws exactly 3 uniforms from its own."""
+        p = self.params
+        u = torch.stack([torch.rand(3, generator=g, dtype=torch.float64) for g in generators])
+        u = u.to(self.device)
+        low_band = p.wall_y - p.start_margin
+        allowed = 1.0 - 2 * p.start_margin  # length of [0, low_band) U (high_band, 1]
+        y = u[:, 1] * allowed
+        y = torch.where(y >= low_band, y + 2 * p.start_margin, y)
+        agent = torch.stack([u[:, 0], y], -1).float()
+        n = len(generators)
+        return PixelWorldState(
+            agent=agent,
+            hole=u[:, 2].float(),
+            has_coin=torch.zeros(n, dtype=torch.bool, device=self.device),
+            step=torch.zeros(n, dtype=torch.long, device=self.device),
+        )
+
+    def place(self, state: PixelWorldState, agent=None, hole=None, has_coin=None) -> PixelWorldState:
+        """A copy of ``state`` with the given fields overwritten (broadcast over the batch)."""
+        out = PixelWorldState(state.agent.clone(), state.hole.clone(), state.has_coin.clone(),
+                              state.step.clone())
+        if agent is not None:
+            agent_t = torch.as_tensor(agent, dtype=torch.float32, device=self.device)
+            if agent_t.shape[-1] != 2 or not torch.isfinite(agent_t).all():
+                raise ValueError(f"option 'agent' must be a finite (x, y) pair, got {agent!r}")
+            if ((agent_t < 0) | (agent_t > 1)).any():
+                raise ValueError(f"option 'agent' must lie in [0, 1]^2, got {agent!r}")
+            out.agent[:] = agent_t
+        if hole is not None:
+            hole_f = float(hole)
+            if not 0.0 <= hole_f <= 1.0:
+                raise ValueError(f"option 'hole' must lie in [0, 1], got {hole!r}")
+            out.hole[:] = hole_f
+        if has_coin is not None:
+            out.has_coin[:] = bool(has_coin)
+        return out
+
+    # -- actions ----------------------------------------------------------------------------
+    def validate_action(self, action: torch.Tensor, batch: int) -> torch.Tensor:
+        if action.shape != (batch, 2):
+            raise ValueError(
+                f"pixelworld action must have shape ({batch}, 2) here, got {tuple(action.shape)}"
+            )
+        if torch.isnan(action).any():
+            raise ValueError("pixelworld action contains NaN")
+        return action.to(device=self.device, dtype=torch.float32)
+
+    # -- one step ---------------------------------------------------------------------------
+    def step(self, state: PixelWorldState, action: torch.Tensor) -> StepResult:
+        p = self.params
+        action = self.validate_action(action, state.agent.shape[0])
+        move = action.clamp(-p.max_speed, p.max_speed)
+        agent = state.agent
+        moved = agent + move
+        out_of_bounds = ((moved <= 0) | (moved >= 1)).any(-1)
+        y, new_y, x = agent[:, 1], moved[:, 1], agent[:, 0]
+        crossing = ((y < p.wall_y) & (new_y > p.wall_y)) | ((y > p.wall_y) & (new_y < p.wall_y))
+        half = p.hole_width / 2
+        in_hole = (x > state.hole - half) & (x < state.hole + half)
+        blocked = crossing & ~in_hole
+        moved = moved.clamp(0.0, 1.0)
+        new_agent = torch.where(blocked[:, None], agent, moved)
+        new_hole = torch.remainder(state.hole + p.hole_speed, 1.0)
+
+        distance_penalty = torch.where(
+            state.has_coin,
+            -(agent - self._goal).norm(dim=-1),
+            -(agent - self._coin).norm(dim=-1),
+        )
+        delivered = state.has_coin & ((new_agent - self._goal).norm(dim=-1) < p.reach_radius)
+        collected = ~state.has_coin & ((new_agent - self._coin).norm(dim=-1) < p.reach_radius)
+        reward = torch.where(delivered, torch.full_like(distance_penalty, p.delivery_reward),
+                             distance_penalty)
+        reward = torch.where(collected, torch.full_like(reward, p.pickup_reward), reward)
+        bumped = out_of_bounds | blocked
+        reward = reward - p.penalty * bumped.to(reward.dtype)
+
+        step = state.step + 1
+        new_state = PixelWorldState(new_agent, new_hole, state.has_coin | collected, step)
+        return StepResult(
+            state=new_state,
+            reward=reward,
+            terminated=delivered,
+            truncated=(step >= p.horizon) & ~delivered,
+            coin_collected=collected,
+            delivered=delivered,
+            bumped=bumped,
+        )
+
+    # -- observation ------------------------------------------------------------------------
+    def render(self, state: PixelWorldState, noise: torch.Generator | None = None) -> torch.Tensor:
+        """The [B, grid, grid] image of codes (rows = y cells, columns = x cells)."""
+        p = self.params
+        n, size = state.agent.shape[0], p.grid_size
+        image = self._background.expand(n, size, size).clone()
+        coin_row, coin_col = self._coin_cell
+        image[:, coin_row, coin_col] = torch.where(
+            state.has_coin, image[:, coin_row, coin_col], torch.full_like(state.hole, p.coin_value)
+        )
+
+        cells = self._cells
+        hole = state.hole.double()
+        hole_lo = torch.ceil((hole - p.hole_width) / p.cell_size - _INDEX_EPS)
+        hole_hi = torch.floor((hole + p.hole_width) / p.cell_size + _INDEX_EPS)
+        in_hole = (cells >= hole_lo[:, None]) & (cells <= hole_hi[:, None])  # [B, size]
+        wall = torch.zeros(n, size, size, dtype=torch.bool, device=self.device)
+        wall[:, self._wall_row, :] = ~in_hole
+
+        ij = torch.floor(state.agent.double() / p.cell_size + _INDEX_EPS).long().clamp(0, size - 1)
+        col, row = ij[:, 0, None], ij[:, 1, None]
+        same_row = cells == row  # [B, size]
+        same_col = cells == col
+        near_row = (cells - row).abs() <= 1
+        near_col = (cells - col).abs() <= 1
+        cross = (same_row[:, :, None] & near_col[:, None, :]) | (
+            near_row[:, :, None] & same_col[:, None, :]
+        )
+        image = torch.where(cross, torch.full_like(image, p.agent_value), image)
+        image = torch.where(wall, torch.full_like(image, p.wall_value), image)
+        if p.pixel_noise > 0:
+            image = image + p.pixel_noise * torch.randn(
+                image.shape, generator=noise, device="cpu"
+            ).to(self.device)
+        return image
+
+    def observe(self, state: PixelWorldState, noise: torch.Generator | None = None) -> torch.Tensor:
+        """The flattened [B, grid*grid] observation."""
+        return self.render(state, noise).flatten(1)
+
+    def observation_bounds(self) -> tuple[float, float]:
+        if self.params.pixel_noise > 0:
+            return -math.inf, math.inf
+        p = self.params
+        codes = (p.background_value, p.wall_value, p.agent_value, p.goal_value, p.coin_value)
+        return min(codes), max(codes)
+
+
+def _row_generators(seed: int | None, n: int) -> list[torch.Generator]:
+    if seed is None:
+        seed = int(torch.randint(0, 2**62, (1,)).item())
+    return [torch.Generator().manual_seed(int(seed) + i) for i in range(n)]
+
+
+# ---------------------------------------------------------------------------------------------
+# TorchRL view
+# ---------------------------------------------------------------------------------------------
+class PixelWorldEnv(EnvBase):
+    """Batched pixelworld as a TorchRL env (``batch_size=[B]``).
+
+    Keys: ``observation`` [B, 441], ``state`` [B, 4] (x, y, hole centre, has_coin), ``step_count``
+    [B, 1], and per step ``coin_collected``, ``delivered``, ``bumped`` [B, 1] (bool).
+
+    Example:
+        >>> env = PixelWorldEnv(batch_size=4, seed=0)
+        >>> td = env.rollout(3)
+        >>> td["next", "observation"].shape
+        torch.Size([4, 3, 441])
+    """
+
+    def __init__(
+        self,
+        batch_size: int = 25,
+        params: PixelWorldParams | None = None,
+        device: torch.device | str = "cpu",
+        seed: int | None = None,
+    ):
+        super().__init__(device=device, batch_size=torch.Size([batch_size]))
+        self.dynamics = PixelWorldDynamics(params, device=self.device)
+        p = self.dynamics.params
+        bs = self.batch_size
+        low, high = self.dynamics.observation_bounds()
+        flag = dict(shape=(*bs, 1), dtype=torch.bool, device=self.device)
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(*bs, p.n_features), device=self.device)
+            if math.isinf(high)
+            else Bounded(low, high, shape=(*bs, p.n_features), device=self.device),
+            state=Unbounded(shape=(*bs, 4), device=self.device),
+            step_count=Unbounded(shape=(*bs, 1), dtype=torch.int64, device=self.device),
+            coin_collected=Unbounded(**flag),
+            delivered=Unbounded(**flag),
+            bumped=Unbounded(**flag),
+            shape=bs,
+            device=self.device,
+        )
+        self.action_spec = Bounded(-p.max_speed, p.max_speed, shape=(*bs, 2), device=self.device)
+        self.reward_spec = Unbounded(shape=(*bs, 1), device=self.device)
+        self.done_spec = Composite(
+            done=Unbounded(**flag), terminated=Unbounded(**flag), truncated=Unbounded(**flag),
+            shape=bs, device=self.device,
+        )
+        self._set_seed(seed)
+        self._state = self.dynamics.sample_initial(self._generators)
+
+    @property
+    def params(self) -> PixelWorldParams:
+        return self.dynamics.params
+
+    def _set_seed(self, seed: int | None):
+        self._generators = _row_generators(seed, self.batch_size[0])
+        self._noise = torch.Generator().manual_seed(
+            int(torch.randint(0, 2**62, (1,), generator=self._generators[0]).item())
+        ) if self.params.pixel_noise > 0 else None
+
+    def _output(self, state, reward=None, terminated=None, truncated=None, events=None):
+        b = self.batch_size[0]
+        zeros = torch.zeros(b, 1, dtype=torch.bool, device=self.device)
+        terminated = zeros if terminated is None else terminated[:, None]
+        truncated = zeros.clone() if truncated is None else truncated[:, None]
+        events = events or {}
+        out = TensorDict(
+            observation=self.dynamics.observe(state, self._noise),
+            state=state.as_vector(),
+            step_count=state.step[:, None].clone(),
+            **{
+                name: events[name][:, None] if name in events else zeros.clone()
+                for name in ("coin_collected", "delivered", "bumped")
+            },
+            done=terminated | truncated,
+            terminated=terminated,
+            truncated=truncated,
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+        if reward is not None:
+            out["reward"] = reward[:, None]
+        return out
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        b = self.batch_size[0]
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(b).to(self.device)
+        else:
+            mask = torch.ones(b, dtype=torch.bool, device=self.device)
+        rows = mask.nonzero().flatten().tolist()
+        if rows:
+            fresh = self.dynamics.sample_initial([self._generators[i] for i in rows])
+            full = PixelWorldState(
+                self._state.agent.clone(), self._state.hole.clone(),
+                self._state.has_coin.clone(), self._state.step.clone(),
+            )
+            index = torch.tensor(rows, device=self.device)
+            full.agent[index], full.hole[index] = fresh.agent, fresh.hole
+            full.has_coin[index], full.step[index] = fresh.has_coin, fresh.step
+            self._state = full
+        return self._output(self._state)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        result = self.dynamics.step(self._state, tensordict.get("action"))
+        new_state = result.state
+        stepping = tensordict.get("_step", None)
+        if stepping is not None:  # rollout(break_when_all_done=True) freezes finished rows
+            new_state = self._state.where(stepping.reshape(-1).to(self.device), new_state)
+        self._state = new_state
+        events = dict(coin_collected=result.coin_collected, delivered=result.delivered,
+                      bumped=result.bumped)
+        return self._output(new_state, result.reward, result.terminated, result.truncated, events)
+
+
+# ---------------------------------------------------------------------------------------------
+# Gymnasium view
+# ---------------------------------------------------------------------------------------------
+_RGB = {  # Fig. 3 colours
+    "background": (255, 255, 255),
+    "wall": (0, 0, 0),
+    "agent": (0, 0, 255),
+    "goal": (0, 200, 0),
+    "coin": (255, 215, 0),
+}
+
+
+def image_to_rgb(codes: np.ndarray, params: PixelWorldParams, scale: int = 16) -> np.ndarray:
+    """Colour a [grid, grid] code image (rows = y) with y pointing up, upscaled ``scale`` times."""
+    rgb = np.empty((*codes.shape, 3), dtype=np.uint8)
+    rgb[:] = _RGB["background"]
+    for name in ("wall", "agent", "goal", "coin"):
+        rgb[np.isclose(codes, getattr(params, f"{name}_value"))] = _RGB[name]
+    rgb = rgb[::-1]  # row 0 (y = 0) at the bottom
+    return np.ascontiguousarray(rgb.repeat(scale, 0).repeat(scale, 1))
+
+
+class PixelWorldGymEnv(gym.Env):
+    """One pixelworld as a Gymnasium env; keyword arguments override :class:`PixelWorldParams`.
+
+    Example:
+        >>> import gymnasium as gym, envs
+        >>> env = gym.make("rwdr/PixelWorld-v0")
+        >>> obs, info = env.reset(seed=0, options={"agent": (0.2, 0.2), "hole": 0.5})
+        >>> obs.shape, info["state"].tolist()
+        ((441,), [0.20000000298023224, 0.20000000298023224, 0.5, 0.0])
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+
+    def __init__(self, render_mode: str | None = None, render_scale: int = 16, **params):
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.dynamics = PixelWorldDynamics(replace(PixelWorldParams(), **params))
+        p = self.dynamics.params
+        low, high = self.dynamics.observation_bounds()
+        self.observation_space = gym.spaces.Box(low, high, (p.n_features,), np.float32)
+        self.action_space = gym.spaces.Box(-p.max_speed, p.max_speed, (2,), np.float32)
+        self.render_mode = render_mode
+        self.render_scale = render_scale
+        self._generator: torch.Generator | None = None
+        self._noise: torch.Generator | None = None
+        self._state: PixelWorldState | None = None
+
+    @property
+    def params(self) -> PixelWorldParams:
+        return self.dynamics.params
+
+    def _info(self, state, events=None) -> dict:
+        events = events or {}
+        return {
+            "state": state.as_vector()[0].numpy().astype(np.float64),
+            "coin_collected": bool(events.get("coin_collected", torch.zeros(1, dtype=bool))[0]),
+            "delivered": bool(events.get("delivered", torch.zeros(1, dtype=bool))[0]),
+            "bumped": bool(events.get("bumped", torch.zeros(1, dtype=bool))[0]),
+        }
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None or self._generator is None:
+            start = seed if seed is not None else int(self.np_random.integers(2**62))
+            (self._generator,) = _row_generators(start, 1)
+            if self.params.pixel_noise > 0:
+                self._noise = torch.Generator().manual_seed(
+                    int(torch.randint(0, 2**62, (1,), generator=self._generator).item())
+                )
+        options = dict(options or {})
+        unknown = set(options) - {"agent", "hole", "has_coin"}
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; allowed: agent, hole, has_coin")
+        state = self.dynamics.sample_initial([self._generator])
+        self._state = self.dynamics.place(state, **options)
+        return self._observe(), self._info(self._state)
+
+    def _observe(self) -> np.ndarray:
+        return self.dynamics.observe(self._state, self._noise)[0].numpy()
+
+    def step(self, action):
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        array = np.asarray(action, dtype=np.float32)
+        if array.shape != (2,):
+            raise ValueError(f"pixelworld action must have shape (2,), got {array.shape}")
+        result = self.dynamics.step(self._state, torch.from_numpy(array.copy())[None])
+        self._state = result.state
+        events = dict(coin_collected=result.coin_collected, delivered=result.delivered,
+                      bumped=result.bumped)
+        return (
+            self._observe(),
+            float(result.reward[0]),
+            bool(result.terminated[0]),
+            bool(result.truncated[0]),
+            self._info(result.state, events),
+        )
+
+    def codes(self) -> np.ndarray:
+        """The current noise-free [grid, grid] code image (rows = y cells)."""
+        return self.dynamics.render(self._state)[0].numpy()
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self._state is None:
+            raise RuntimeError("call reset() before render()")
+        return image_to_rgb(self.codes(), self.params, self.render_scale)
+
