@@ -21,7 +21,7 @@ wrongly shaped action raises ``ValueError``.
 ## Observation Space
 The image of :meth:`PixelWorldDynamics.render`, flattened row-major with rows = y cells and columns
 = x cells (feature ``iy * 21 + ix``). Cell of a point: ``(floor(x / 0.05), floor(y / 0.05))``
-evaluated in exact arithmetic (a 1e-9 guard absorbs float error, so the goal (0.9, 0.8) is cell
+evaluated in exact arithmetic (a 1e-5-cell guard absorbs float32 error, so the goal (0.9, 0.8) is cell
 (18, 16)). Codes: background 0; wall row (``floor(wall_y / 0.05)``) -10 except the hole cells
 ``ceil((hc - hole_width) / 0.05) .. floor((hc + hole_width) / 0.05)`` (clipped to the grid), which
 are 0; goal 10; coin 20 until picked up; the agent a 5-cell plus-shaped cross of -5 (clipped at the
@@ -64,8 +64,9 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-# Guard for cell indices: the SPEC's floor/ceil are meant in exact arithmetic.
-_INDEX_EPS = 1e-9
+# Guard for cell indices (in cells): the SPEC's floor/ceil are meant in exact arithmetic, and
+# positions are float32.
+_INDEX_EPS = 1e-5
 
 
 @dataclass(frozen=True)
@@ -162,8 +163,10 @@ class PixelWorldDynamics:
         self._coin_cell = (self._cell(p.coin[1]), self._cell(p.coin[0]))
 
     def _cell(self, coordinate: float) -> int:
-        return min(int(math.floor(coordinate / self.params.cell_size + _INDEX_EPS)),
-                   self.params.grid_size - 1)
+        return min(
+            int(math.floor(coordinate / self.params.cell_size + _INDEX_EPS)),
+            self.params.grid_size - 1,
+        )
 
     # -- states -----------------------------------------------------------------------------
     def sample_initial(self, generators: list[torch.Generator]) -> PixelWorldState:
@@ -184,10 +187,13 @@ class PixelWorldDynamics:
             step=torch.zeros(n, dtype=torch.long, device=self.device),
         )
 
-    def place(self, state: PixelWorldState, agent=None, hole=None, has_coin=None) -> PixelWorldState:
+    def place(
+        self, state: PixelWorldState, agent=None, hole=None, has_coin=None
+    ) -> PixelWorldState:
         """A copy of ``state`` with the given fields overwritten (broadcast over the batch)."""
-        out = PixelWorldState(state.agent.clone(), state.hole.clone(), state.has_coin.clone(),
-                              state.step.clone())
+        out = PixelWorldState(
+            state.agent.clone(), state.hole.clone(), state.has_coin.clone(), state.step.clone()
+        )
         if agent is not None:
             agent_t = torch.as_tensor(agent, dtype=torch.float32, device=self.device)
             if agent_t.shape[-1] != 2 or not torch.isfinite(agent_t).all():
@@ -238,8 +244,9 @@ class PixelWorldDynamics:
         )
         delivered = state.has_coin & ((new_agent - self._goal).norm(dim=-1) < p.reach_radius)
         collected = ~state.has_coin & ((new_agent - self._coin).norm(dim=-1) < p.reach_radius)
-        reward = torch.where(delivered, torch.full_like(distance_penalty, p.delivery_reward),
-                             distance_penalty)
+        reward = torch.where(
+            delivered, torch.full_like(distance_penalty, p.delivery_reward), distance_penalty
+        )
         reward = torch.where(collected, torch.full_like(reward, p.pickup_reward), reward)
         bumped = out_of_bounds | blocked
         reward = reward - p.penalty * bumped.to(reward.dtype)
@@ -354,11 +361,24 @@ class PixelWorldEnv(EnvBase):
         self.action_spec = Bounded(-p.max_speed, p.max_speed, shape=(*bs, 2), device=self.device)
         self.reward_spec = Unbounded(shape=(*bs, 1), device=self.device)
         self.done_spec = Composite(
-            done=Unbounded(**flag), terminated=Unbounded(**flag), truncated=Unbounded(**flag),
-            shape=bs, device=self.device,
+            done=Unbounded(**flag),
+            terminated=Unbounded(**flag),
+            truncated=Unbounded(**flag),
+            shape=bs,
+            device=self.device,
         )
         self._set_seed(seed)
-        self._state = self.dynamics.sample_initial(self._generators)
+        self._state = self._placeholder_state()
+
+    def _placeholder_state(self) -> PixelWorldState:
+        """Zeros until the first reset (drawing here would shift every row's random stream)."""
+        b = self.batch_size[0]
+        return PixelWorldState(
+            agent=torch.zeros(b, 2, device=self.device),
+            hole=torch.zeros(b, device=self.device),
+            has_coin=torch.zeros(b, dtype=torch.bool, device=self.device),
+            step=torch.zeros(b, dtype=torch.long, device=self.device),
+        )
 
     @property
     def params(self) -> PixelWorldParams:
@@ -366,9 +386,13 @@ class PixelWorldEnv(EnvBase):
 
     def _set_seed(self, seed: int | None):
         self._generators = _row_generators(seed, self.batch_size[0])
-        self._noise = torch.Generator().manual_seed(
-            int(torch.randint(0, 2**62, (1,), generator=self._generators[0]).item())
-        ) if self.params.pixel_noise > 0 else None
+        self._noise = (
+            torch.Generator().manual_seed(
+                int(torch.randint(0, 2**62, (1,), generator=self._generators[0]).item())
+            )
+            if self.params.pixel_noise > 0
+            else None
+        )
 
     def _output(self, state, reward=None, terminated=None, truncated=None, events=None):
         b = self.batch_size[0]
@@ -404,8 +428,10 @@ class PixelWorldEnv(EnvBase):
         if rows:
             fresh = self.dynamics.sample_initial([self._generators[i] for i in rows])
             full = PixelWorldState(
-                self._state.agent.clone(), self._state.hole.clone(),
-                self._state.has_coin.clone(), self._state.step.clone(),
+                self._state.agent.clone(),
+                self._state.hole.clone(),
+                self._state.has_coin.clone(),
+                self._state.step.clone(),
             )
             index = torch.tensor(rows, device=self.device)
             full.agent[index], full.hole[index] = fresh.agent, fresh.hole
@@ -420,8 +446,9 @@ class PixelWorldEnv(EnvBase):
         if stepping is not None:  # rollout(break_when_all_done=True) freezes finished rows
             new_state = self._state.where(stepping.reshape(-1).to(self.device), new_state)
         self._state = new_state
-        events = dict(coin_collected=result.coin_collected, delivered=result.delivered,
-                      bumped=result.bumped)
+        events = dict(
+            coin_collected=result.coin_collected, delivered=result.delivered, bumped=result.bumped
+        )
         return self._output(new_state, result.reward, result.terminated, result.truncated, events)
 
 
@@ -499,7 +526,9 @@ class PixelWorldGymEnv(gym.Env):
         options = dict(options or {})
         unknown = set(options) - {"agent", "hole", "has_coin"}
         if unknown:
-            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; allowed: agent, hole, has_coin")
+            raise ValueError(
+                f"unknown reset option(s) {sorted(unknown)}; allowed: agent, hole, has_coin"
+            )
         state = self.dynamics.sample_initial([self._generator])
         self._state = self.dynamics.place(state, **options)
         return self._observe(), self._info(self._state)
@@ -515,8 +544,9 @@ class PixelWorldGymEnv(gym.Env):
             raise ValueError(f"pixelworld action must have shape (2,), got {array.shape}")
         result = self.dynamics.step(self._state, torch.from_numpy(array.copy())[None])
         self._state = result.state
-        events = dict(coin_collected=result.coin_collected, delivered=result.delivered,
-                      bumped=result.bumped)
+        events = dict(
+            coin_collected=result.coin_collected, delivered=result.delivered, bumped=result.bumped
+        )
         return (
             self._observe(),
             float(result.reward[0]),
@@ -535,4 +565,3 @@ class PixelWorldGymEnv(gym.Env):
         if self._state is None:
             raise RuntimeError("call reset() before render()")
         return image_to_rgb(self.codes(), self.params, self.render_scale)
-
