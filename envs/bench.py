@@ -68,7 +68,7 @@ def main(argv=None) -> str:
     lines = [
         f"torch {torch.__version__}, 1 thread, median of {args.repeats} x {args.seconds:g} s",
         "",
-        "| B | PixelWorldEnv (TorchRL, batched) steps/s | SyncVectorEnv (Gymnasium) steps/s | ratio |",
+        "| B | PixelWorldEnv (TorchRL) steps/s | SyncVectorEnv (Gymnasium) steps/s | ratio |",
         "|---:|---:|---:|---:|",
     ]
     for batch in args.batch:

@@ -11,7 +11,8 @@ torch tensors on any device. Two thin views sit on top of it:
 * :class:`PixelWorldEnv`, a TorchRL ``EnvBase`` with ``batch_size=[B]`` (partial resets through
   ``_reset``; one ``torch.Generator`` per row, so row ``i`` seeded with ``seed + i`` replays the
   single env seeded with ``seed + i``);
-* :class:`PixelWorldGymEnv`, a Gymnasium env registered as ``rwdr/PixelWorld-v0`` on ``import envs``.
+* :class:`PixelWorldGymEnv`, a Gymnasium env, registered as ``rwdr/PixelWorld-v0`` by
+  ``import envs``.
 
 ## Action Space
 ``Box(-max_speed, max_speed, (2,))`` (default 0.05): the displacement of the agent. Actions outside
@@ -21,11 +22,12 @@ wrongly shaped action raises ``ValueError``.
 ## Observation Space
 The image of :meth:`PixelWorldDynamics.render`, flattened row-major with rows = y cells and columns
 = x cells (feature ``iy * 21 + ix``). Cell of a point: ``(floor(x / 0.05), floor(y / 0.05))``
-evaluated in exact arithmetic (a 1e-5-cell guard absorbs float32 error, so the goal (0.9, 0.8) is cell
-(18, 16)). Codes: background 0; wall row (``floor(wall_y / 0.05)``) -10 except the hole cells
-``ceil((hc - hole_width) / 0.05) .. floor((hc + hole_width) / 0.05)`` (clipped to the grid), which
-are 0; goal 10; coin 20 until picked up; the agent a 5-cell plus-shaped cross of -5 (clipped at the
-border), with the wall drawn over it. Optional i.i.d. Gaussian noise of std ``pixel_noise``.
+evaluated in exact arithmetic (a 1e-5-cell guard absorbs float32 error, so the goal (0.9, 0.8)
+is cell (18, 16)). Codes: background 0; wall row (``floor(wall_y / 0.05)``) -10 except the hole
+cells ``ceil((hc - hole_width) / 0.05) .. floor((hc + hole_width) / 0.05)`` (clipped to the grid),
+which are 0; goal 10; coin 20 until picked up; the agent a 5-cell plus-shaped cross of -5
+(clipped at the border), with the wall drawn over it. Optional i.i.d. Gaussian noise of std
+``pixel_noise``.
 
 ## Rewards
 From the pre-move position: ``-dist(agent, coin)`` before the pickup, ``-dist(agent, goal)`` after.
@@ -111,7 +113,7 @@ class PixelWorldParams:
 
 @dataclass
 class PixelWorldState:
-    """Batched state: agent position [B, 2], hole centre [B], has_coin [B] (bool), step [B] (long)."""
+    """Batched state: agent [B, 2], hole centre [B], has_coin [B] (bool), step [B] (long)."""
 
     agent: torch.Tensor
     hole: torch.Tensor
