@@ -1,4 +1,8 @@
 # Pixelworld (paper Sec. IV-A; SPEC §2). Every constant of the task, with the SPEC's default.
+defaults:
+  - base_pixelworld
+  - _self_
+
 name: pixelworld
 episodes: 25            # episodes per iteration (paper)
 horizon: 1000           # steps per episode, learning and evaluation (paper)

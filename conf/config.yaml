@@ -1,0 +1,42 @@
+# rwdr: REPS / RWR with return-weighted dimensionality reduction (Parisi et al., IROS 2017).
+#   python -m rwdr.train task=pixelworld reducer=rwpca algo=reps seed=0
+# Groups: task (pixelworld gym lqr), reducer (none pca rwpca kpca pre_pca cmi), algo (reps rwr),
+# baseline (none). Every constant is here or in a group file, never in code.
+defaults:
+  - base_config
+  - _self_
+  - task: pixelworld
+  - reducer: rwpca
+  - algo: reps
+  - baseline: none
+
+seed: 0
+device: cpu            # cpu | cuda[:N]
+iterations: 50         # at most; stops earlier when the controller KL < kl_stop
+kl_stop: 0.1           # SPEC §1 step 7: KL(pi_new || pi_old) averaged over the batch's states
+stop_on_convergence: true
+
+policy:
+  covariance: diag     # pixelworld: diagonal (paper)
+  init_std: 1.0        # zero mean, identity covariance (paper)
+  ridge: 1.0e-8        # weighted least squares, relative to the trace
+  min_std: 1.0e-6
+
+eval:
+  episodes: 1000       # noise-free controller (paper)
+  every: 5             # iterations; the last one is always evaluated
+
+log:
+  tensorboard: true
+  components_every: 5  # leading components as images (image tasks)
+  components_shown: 8
+  progress: true
+
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}_${task.name}_${reducer.name}_${algo.name}_s${seed}
+  sweep:
+    dir: outputs/multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.override_dirname}

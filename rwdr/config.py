@@ -1,0 +1,200 @@
+"""Structured configs: the types Hydra checks, and the value checks it cannot express.
+
+The values live in ``conf/`` (YAML); these dataclasses only declare each key and its type, so a
+key that is misspelt or a value of the wrong type fails when Hydra composes the config. Checks
+of ranges and choices are in :func:`validate`, which names the key and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+TASKS = ("pixelworld", "gym", "lqr")
+REDUCERS = ("none", "pca", "rwpca", "kpca", "pre_pca", "cmi")
+ALGORITHMS = ("reps", "rwr")
+BASELINES = ("none",)
+
+
+class ConfigError(ValueError):
+    """A config value outside what is allowed; the message names the key."""
+
+
+@dataclass
+class TaskConf:
+    name: str = MISSING
+    episodes: int = MISSING  # episodes per iteration
+    horizon: int = MISSING  # steps per episode (learning and evaluation)
+
+
+@dataclass
+class PixelWorldTaskConf(TaskConf):
+    coin: list[float] = MISSING
+    goal: list[float] = MISSING
+    reach_radius: float = MISSING
+    wall_y: float = MISSING
+    hole_width: float = MISSING
+    hole_speed: float = MISSING
+    max_speed: float = MISSING
+    start_margin: float = MISSING
+    cell_size: float = MISSING
+    grid_size: int = MISSING
+    pickup_reward: float = MISSING
+    delivery_reward: float = MISSING
+    penalty: float = MISSING
+    background_value: float = MISSING
+    wall_value: float = MISSING
+    agent_value: float = MISSING
+    goal_value: float = MISSING
+    coin_value: float = MISSING
+    pixel_noise: float = MISSING
+
+
+@dataclass
+class GymTaskConf(TaskConf):
+    id: str = MISSING  # a Gymnasium id, "module:Id" allowed
+    kwargs: dict[str, Any] = field(default_factory=dict)  # passed to gymnasium.make
+
+
+@dataclass
+class LQRTaskConf(TaskConf):
+    state_dim: int = MISSING
+    action_dim: int = MISSING
+    redundant_features: int = MISSING
+    feature_noise: float = MISSING
+    action_cost: float = MISSING
+    init_range: float = MISSING
+    max_action: float = MISSING
+    dt: float = MISSING
+    mixing_seed: int = MISSING
+
+
+@dataclass
+class ReducerConf:
+    name: str = MISSING
+    explained_variance: float = MISSING
+    dims_rule: str = MISSING  # threshold | monotone
+    weighting: str = "rows"  # rwpca: rows (the paper's Cov(D Phi)) | cov
+    max_components: int | None = None
+    landmarks: int = 1000  # kpca
+    bandwidth: float | None = None  # kpca; None = median heuristic
+    pretrain_samples: int = 0  # pre_pca: samples of the initial controller
+    k: int | None = None  # cmi: features kept; None = the dimension PCA finds on the first batch
+    bins: int = 8  # cmi: discretisation of features and return
+
+
+@dataclass
+class AlgoConf:
+    name: str = MISSING
+    epsilon: float = MISSING  # KL bound (REPS)
+    advantage: str = "return_to_go"  # return_to_go | bellman (REPS step-based)
+    ridge: float = 1e-3  # on v, standardised features (SPEC §5)
+    standardize: bool = True  # psi standardised and returns scaled inside the dual (SPEC §5)
+    time_features: bool = True  # t/T, (t/T)^2, (t/T)^3 in psi (SPEC §5)
+    beta: float = 10.0  # RWR temperature
+    max_iter: int = 500  # L-BFGS iterations of the dual
+
+
+@dataclass
+class PolicyConf:
+    covariance: str = "diag"  # diag | full
+    init_std: float = 1.0  # paper: identity covariance
+    ridge: float = 1e-8  # weighted least squares, relative
+    min_std: float = 1e-6
+
+
+@dataclass
+class EvalConf:
+    episodes: int = 1000  # noise-free evaluation episodes (paper)
+    every: int = 5  # iterations between evaluations; the last iteration is always evaluated
+
+
+@dataclass
+class LogConf:
+    tensorboard: bool = True
+    components_every: int = 5  # iterations between component images (image tasks)
+    components_shown: int = 8
+    progress: bool = True
+
+
+@dataclass
+class BaselineConf:
+    name: str = "none"
+
+
+@dataclass
+class Config:
+    task: TaskConf = MISSING
+    reducer: ReducerConf = MISSING
+    algo: AlgoConf = MISSING
+    baseline: BaselineConf = MISSING
+    policy: PolicyConf = field(default_factory=PolicyConf)
+    eval: EvalConf = field(default_factory=EvalConf)
+    log: LogConf = field(default_factory=LogConf)
+    seed: int = 0
+    device: str = "cpu"
+    iterations: int = 50  # at most; REPS stops earlier when the controller KL < kl_stop
+    kl_stop: float = 0.1  # SPEC §1 step 7
+    stop_on_convergence: bool = True
+
+
+def register_configs() -> None:
+    store = ConfigStore.instance()
+    store.store(name="base_config", node=Config)
+    store.store(group="task", name="base_pixelworld", node=PixelWorldTaskConf)
+    store.store(group="task", name="base_gym", node=GymTaskConf)
+    store.store(group="task", name="base_lqr", node=LQRTaskConf)
+    store.store(group="reducer", name="base_reducer", node=ReducerConf)
+    store.store(group="algo", name="base_algo", node=AlgoConf)
+    store.store(group="baseline", name="none", node=BaselineConf(name="none"))
+
+
+def _require(condition: bool, key: str, allowed: str, value: Any) -> None:
+    if not condition:
+        raise ConfigError(f"{key}={value!r} is not allowed: {allowed}")
+
+
+def _choice(cfg: DictConfig, key: str, choices: tuple[str, ...]) -> None:
+    value = OmegaConf.select(cfg, key)
+    _require(value in choices, key, f"one of {', '.join(choices)}", value)
+
+
+def _positive(cfg: DictConfig, key: str, integer: bool = False) -> None:
+    value = OmegaConf.select(cfg, key)
+    ok = value is not None and math.isfinite(value) and value > 0
+    _require(ok, key, "a positive " + ("integer" if integer else "number"), value)
+
+
+def validate(cfg: DictConfig) -> DictConfig:
+    """Range and choice checks the types cannot express; raises :class:`ConfigError`."""
+    _choice(cfg, "task.name", TASKS)
+    _choice(cfg, "reducer.name", REDUCERS)
+    _choice(cfg, "algo.name", ALGORITHMS)
+    _choice(cfg, "baseline.name", BASELINES)
+    _choice(cfg, "reducer.dims_rule", ("threshold", "monotone"))
+    _choice(cfg, "reducer.weighting", ("rows", "cov"))
+    _choice(cfg, "algo.advantage", ("return_to_go", "bellman"))
+    _choice(cfg, "policy.covariance", ("diag", "full"))
+    for key in ("task.episodes", "task.horizon", "iterations", "eval.episodes", "eval.every"):
+        _positive(cfg, key, integer=True)
+    for key in ("algo.epsilon", "algo.beta", "policy.init_std", "kl_stop"):
+        _positive(cfg, key)
+    ev = cfg.reducer.explained_variance
+    _require(0 < ev <= 1, "reducer.explained_variance", "a fraction in (0, 1]", ev)
+    _require(cfg.algo.ridge >= 0, "algo.ridge", "a number >= 0", cfg.algo.ridge)
+    _require(cfg.algo.max_iter > 0, "algo.max_iter", "a positive integer", cfg.algo.max_iter)
+    if cfg.reducer.k is not None:
+        _positive(cfg, "reducer.k", integer=True)
+    if cfg.reducer.max_components is not None:
+        _positive(cfg, "reducer.max_components", integer=True)
+    device = cfg.device
+    _require(device == "cpu" or device.startswith("cuda"), "device", "cpu or cuda[:N]", device)
+    if device.startswith("cuda"):
+        import torch
+
+        _require(torch.cuda.is_available(), "device", "cpu here (no CUDA device)", device)
+    return cfg

@@ -1,0 +1,251 @@
+"""The refit of Algorithm 1 as TorchRL trainer hooks.
+
+:class:`RefitStepper` is the Trainer's optimisation step (a closed-form update, no optimiser):
+REPS/RWR weights -> reducer.fit -> policy.fit, in place, so the collector samples the new
+controller in the next batch. :class:`IterationLog` runs after it: evaluation, metrics.csv,
+TensorBoard, the progress bar, and the convergence stop.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
+
+from rwdr.policies import LinearGaussianHead, controller_kl
+
+
+def first_episode_mask(done: torch.Tensor) -> torch.Tensor:
+    """[B, T] bool: the steps of each row's first episode (rows start a fresh episode)."""
+    done = done.long()
+    return (done.cumsum(-1) - done) == 0
+
+
+def returns_to_go(reward: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """[B, T] undiscounted Monte-Carlo return from each step to the end of its episode."""
+    masked = torch.where(valid, reward, torch.zeros_like(reward))
+    return masked.flip(-1).cumsum(-1).flip(-1)
+
+
+def time_features(step: torch.Tensor, horizon: int) -> torch.Tensor:
+    """[N, 3]: t/T, (t/T)^2, (t/T)^3 (SPEC §5: V must see the time on finite horizons)."""
+    tau = step.float().reshape(-1, 1) / horizon
+    return torch.cat([tau, tau**2, tau**3], -1)
+
+
+@dataclass
+class EpisodeBatch:
+    """The flat samples of one iteration's first episodes, and per-episode statistics."""
+
+    samples: TensorDictBase  # [N]: observation, action, next/*, return_to_go, step_count
+    episode_returns: torch.Tensor  # [episodes]
+    successes: dict[str, float] = field(default_factory=dict)  # train success rates
+
+
+def episode_batch(batch: TensorDictBase, success_keys: dict[str, str]) -> EpisodeBatch:
+    """[B, T] collector batch -> the first episode of each row, flattened."""
+    done = batch.get(("next", "done")).squeeze(-1)
+    valid = first_episode_mask(done)
+    reward = batch.get(("next", "reward")).squeeze(-1)
+    batch = batch.clone(False)
+    rtg = returns_to_go(reward, valid)
+    batch.set("return_to_go", rtg.unsqueeze(-1))
+    successes = {
+        name: (batch.get(("next", key)).squeeze(-1) & valid).any(-1).float().mean().item()
+        for name, key in success_keys.items()
+    }
+    return EpisodeBatch(samples=batch[valid], episode_returns=rtg[:, 0], successes=successes)
+
+
+class RefitStepper(OptimizationStepper):
+    """Algorithm 1, steps 2-6: weights, reducer refit, weighted-ML controller refit."""
+
+    def __init__(
+        self,
+        algorithm,
+        reducer: torch.nn.Module,
+        head: LinearGaussianHead,
+        horizon: int,
+        success_keys: dict[str, str],
+        use_time_features: bool,
+    ):
+        self.algorithm = algorithm
+        self.reducer = reducer
+        self.head = head
+        self.horizon = horizon
+        self.success_keys = success_keys
+        self.use_time_features = use_time_features
+        self.skipped_total = 0
+        self.last: dict[str, float] = {}
+
+    def _value_features(self, observation, step) -> torch.Tensor:
+        psi = self.reducer(observation)
+        if self.use_time_features:
+            psi = torch.cat([psi, time_features(step, self.horizon).to(psi)], -1)
+        return psi
+
+    def step(self, trainer: Trainer, batch: TensorDictBase) -> TensorDictBase:
+        with torch.no_grad():
+            return self._refit(batch)
+
+    def _refit(self, batch: TensorDictBase) -> TensorDictBase:
+        episodes = episode_batch(batch, self.success_keys)
+        samples = episodes.samples
+        phi, step = samples.get("observation"), samples.get("step_count")
+        dual_input = TensorDict(
+            psi=self._value_features(phi, step),
+            return_to_go=samples.get("return_to_go"),
+            next=TensorDict(
+                psi=self._value_features(samples.get(("next", "observation")), step + 1),
+                reward=samples.get(("next", "reward")),
+                terminated=samples.get(("next", "terminated")),
+                batch_size=samples.batch_size,
+            ),
+            batch_size=samples.batch_size,
+        )
+        with torch.enable_grad():  # the dual is minimised by L-BFGS with autograd
+            result = self.algorithm(dual_input)
+        self.last = {
+            "train_return": episodes.episode_returns.mean().item(),
+            "n_episodes": episodes.episode_returns.numel(),
+            "samples": samples.numel(),
+            "eta": float(result["eta"]),
+            "sample_kl": float(result["kl"]),
+            "ess": float(result["ess"]),
+            **{f"train_{k}": v for k, v in episodes.successes.items()},
+        }
+        weights = result["weights"]
+        if bool(result["skipped"]) or not torch.isfinite(weights).all():
+            return self._skip()
+
+        old_head, old_features = self.head.snapshot(), self.reducer(phi)
+        old_reducer_state = {k: v.clone() for k, v in self.reducer.state_dict().items()}
+        self.reducer.fit(phi, weights, returns=samples.get("return_to_go").squeeze(-1))
+        features = self.reducer(phi)
+        fit = self.head.fit(features, samples.get("action"), weights)
+        if fit.get("skipped", False):
+            self.reducer.load_state_dict(old_reducer_state)
+            return self._skip()
+        kl = controller_kl(self.head, features, old_head, old_features)
+        self.last.update(kl=float(kl), dims=self.reducer.n_components, skipped=0)
+        return TensorDict(kl=torch.as_tensor(float(kl)), eta=torch.as_tensor(self.last["eta"]))
+
+    def _skip(self) -> TensorDictBase:
+        """Non-finite weights or fit: keep the controller (SPEC §5 guard) and count it."""
+        self.skipped_total += 1
+        self.last.update(kl=math.nan, dims=self.reducer.n_components, skipped=1)
+        return TensorDict(kl=torch.as_tensor(math.nan), eta=torch.as_tensor(math.nan))
+
+    def state_dict(self):
+        return {"skipped_total": self.skipped_total}
+
+    def load_state_dict(self, state_dict):
+        self.skipped_total = state_dict.get("skipped_total", 0)
+
+
+class IterationLog(TrainerHookBase):
+    """After each refit: evaluate when due, write the row, update the bar, stop on convergence."""
+
+    def __init__(
+        self,
+        stepper: RefitStepper,
+        evaluator,
+        recorder,
+        config,
+        progress=None,
+        tensorboard=None,
+        components=None,
+    ):
+        self.stepper = stepper
+        self.evaluator = evaluator  # () -> dict of eval metrics
+        self.recorder = recorder  # MetricsCSV
+        self.config = config
+        self.progress = progress
+        self.tensorboard = tensorboard
+        self.components = components  # (step) -> None, draws the reducer's components
+        self.iteration = 0
+        self.env_steps = 0
+        self.episodes = 0
+        self.converged = False
+        self.eval_history: list[float] = []
+        self.last_row: dict = {}
+        self._clock = time.perf_counter()
+
+    def __call__(self, batch: TensorDictBase | None = None):
+        trainer: Trainer = self._trainer
+        self.iteration += 1
+        last = self.stepper.last
+        self.env_steps += batch.numel()
+        self.episodes += last["n_episodes"]
+        kl = last.get("kl", math.nan)
+        converged = (
+            self.config.stop_on_convergence and math.isfinite(kl) and kl < self.config.kl_stop
+        )
+        final = converged or self.iteration >= self.config.iterations
+        row = {
+            "iteration": self.iteration,
+            "env_steps": self.env_steps,
+            "episodes": self.episodes,
+            **last,
+        }
+        if self.iteration % self.config.eval.every == 0 or final:
+            evaluation = self.evaluator()
+            row["eval_return"] = evaluation.pop("return")
+            row["eval_return_std"] = evaluation.pop("return_std")
+            row.update({f"eval_{k}": v for k, v in evaluation.items()})
+            self.eval_history.append(row["eval_return"])
+        row["seconds"] = time.perf_counter() - self._clock
+        self._clock = time.perf_counter()
+        self.recorder.write(row)
+        self.last_row = row
+        if self.tensorboard is not None:
+            self._log_tensorboard(row)
+        if self.progress is not None:
+            self.progress.update(1)
+            self.progress.set_postfix(
+                ret=f"{row['train_return']:.1f}", dims=row["dims"], kl=f"{kl:.3g}", refresh=False
+            )
+        if converged:
+            self.converged = True
+            trainer.request_stop(f"controller KL {kl:.3g} < {self.config.kl_stop}")
+        elif self.iteration >= self.config.iterations:
+            trainer.request_stop("iterations done")
+
+    def _log_tensorboard(self, row: dict) -> None:
+        step = row["env_steps"]
+        train = {
+            k: row[k]
+            for k in row
+            if k in ("train_return", "dims", "eta", "kl", "sample_kl", "ess", "skipped", "samples")
+        }
+        train.update({k: row[k] for k in row if k.startswith("train_") and k != "train_return"})
+        scalars = {f"train/{k.removeprefix('train_')}": v for k, v in train.items()}
+        scalars.update(
+            {f"eval/{k.removeprefix('eval_')}": v for k, v in row.items() if k.startswith("eval_")}
+        )
+        scalars["time/iteration_seconds"] = row["seconds"]
+        self.tensorboard.scalars(scalars, step)
+        every = self.config.log.components_every
+        if self.components is not None and (self.iteration == 1 or self.iteration % every == 0):
+            self.components(step)
+
+    def register(self, trainer: Trainer, name: str = "iteration_log"):
+        self._trainer = trainer
+        trainer.register_op("post_steps_log", self)
+        trainer.register_module(name, self)
+
+    def state_dict(self):
+        return {
+            "iteration": self.iteration,
+            "env_steps": self.env_steps,
+            "episodes": self.episodes,
+            "converged": self.converged,
+        }
+
+    def load_state_dict(self, state_dict):
+        for key, value in state_dict.items():
+            setattr(self, key, value)

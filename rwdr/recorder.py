@@ -1,0 +1,107 @@
+"""What a run leaves in its folder: metrics.csv, summary.json and TensorBoard events."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+# Columns every run writes, in this order; task success rates and diagnostics follow.
+BASE_COLUMNS = (
+    "iteration",
+    "env_steps",
+    "episodes",
+    "train_return",
+    "eval_return",
+    "dims",
+    "eta",
+    "kl",
+    "seconds",
+)
+DIAGNOSTIC_COLUMNS = ("sample_kl", "ess", "skipped", "eval_return_std")
+
+
+def flatten(config: dict, prefix: str = "") -> dict[str, Any]:
+    """Nested dict -> {"a.b": value}; lists become strings (TensorBoard hparams need scalars)."""
+    out = {}
+    for key, value in config.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, f"{name}."))
+        else:
+            out[name] = value if isinstance(value, int | float | str | bool) else str(value)
+    return out
+
+
+class MetricsCSV:
+    """One row per iteration, flushed at once so a killed run keeps every finished iteration."""
+
+    def __init__(self, path: Path, success_names: list[str]):
+        self.path = path
+        extra = [f"{split}_{name}" for split in ("train", "eval") for name in success_names]
+        self.columns = [*BASE_COLUMNS, *extra, *DIAGNOSTIC_COLUMNS]
+        self._file = open(path, "w", newline="")  # noqa: SIM115  (kept open for the run)
+        self._writer = csv.DictWriter(self._file, self.columns, extrasaction="ignore")
+        self._writer.writeheader()
+        self._file.flush()
+
+    def write(self, row: dict[str, Any]) -> None:
+        self._writer.writerow({k: _cell(row.get(k)) for k in self.columns})
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _cell(value):
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return "" if math.isnan(value) else f"{value:.6g}"
+    return value
+
+
+def write_summary(path: Path, summary: dict[str, Any], config: DictConfig) -> None:
+    """summary.json, written to a temporary file first so a kill never leaves half of it."""
+    payload = {**summary, "config": OmegaConf.to_container(config, resolve=True)}
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(payload, indent=2, default=float))
+    tmp.replace(path)
+
+
+class TensorBoard:
+    """Scalars under train/, eval/, time/; hyperparameters as a table; components as images."""
+
+    def __init__(self, log_dir: Path, config: DictConfig):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.writer = SummaryWriter(log_dir=str(log_dir))
+        flat = flatten(OmegaConf.to_container(config, resolve=True))
+        rows = "\n".join(f"|{k}|{v}|" for k, v in flat.items())
+        self.writer.add_text("hyperparameters", f"|parameter|value|\n|-|-|\n{rows}")
+        self._hparams = flat
+
+    def scalars(self, values: dict[str, float], step: int) -> None:
+        for name, value in values.items():
+            if value is not None and not (isinstance(value, float) and math.isnan(value)):
+                self.writer.add_scalar(name, value, step)
+
+    def components(self, components: torch.Tensor, shape: tuple[int, int], step: int) -> None:
+        """Columns of ``components`` [m, n] as images of ``shape``, each scaled to [0, 1]."""
+        images = components.T.reshape(-1, 1, *shape).float()
+        low = images.amin(dim=(1, 2, 3), keepdim=True)
+        high = images.amax(dim=(1, 2, 3), keepdim=True)
+        images = (images - low) / (high - low).clamp_min(1e-12)
+        self.writer.add_images("reducer/components", images.flip(-2), step)  # y up
+
+    def close(self, final: dict[str, float]) -> None:
+        metrics = {f"hparam/{k}": v for k, v in final.items() if v is not None}
+        self.writer.add_hparams(self._hparams, metrics, run_name=".")
+        self.writer.close()

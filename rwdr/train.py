@@ -1,0 +1,227 @@
+"""``python -m rwdr.train task=pixelworld reducer=rwpca algo=reps seed=0``
+
+Algorithm 1 of Parisi et al. (IROS 2017) on a TorchRL Trainer: a Collector samples the
+stochastic linear-Gaussian controller on the batched task env, and the refit hook computes
+REPS/RWR weights, refits the reducer on the complete features and refits the controller by
+weighted maximum likelihood on the reduced ones. Outputs go to the run's Hydra folder.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import sys
+import time
+import warnings
+from pathlib import Path
+
+os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+warnings.filterwarnings("ignore", category=DeprecationWarning, message=r"Creating .*WeightUpdater")
+
+import hydra  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from torchrl.collectors import Collector  # noqa: E402
+from torchrl.trainers import Trainer  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
+
+from rwdr.config import ConfigError, register_configs, validate  # noqa: E402
+from rwdr.evaluate import evaluate  # noqa: E402
+from rwdr.hooks import IterationLog, RefitStepper, episode_batch  # noqa: E402
+from rwdr.objectives import make_algorithm  # noqa: E402
+from rwdr.policies import LinearGaussianHead, make_policy  # noqa: E402
+from rwdr.recorder import MetricsCSV, TensorBoard, write_summary  # noqa: E402
+from rwdr.reducers import Identity, make_reducer  # noqa: E402
+from rwdr.tasks import Task, make_task  # noqa: E402
+
+register_configs()
+
+EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never share a random stream with training
+PRETRAIN_SEED_OFFSET = 2_000_003
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def make_head(cfg: DictConfig, n_features: int, n_actions: int) -> LinearGaussianHead:
+    return LinearGaussianHead(
+        n_features,
+        n_actions,
+        covariance=cfg.policy.covariance,
+        init_std=cfg.policy.init_std,
+        ridge=cfg.policy.ridge,
+        min_std=cfg.policy.min_std,
+    )
+
+
+def make_collector(env, policy, frames_per_batch: int) -> Collector:
+    # Each row starts a fresh episode every batch; the refit keeps each row's first episode.
+    return Collector(
+        env,
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=-1,
+        reset_at_each_iter=True,
+        track_traj_ids=False,
+        auto_register_policy_transforms=False,
+    )
+
+
+def initial_controller_observations(cfg: DictConfig, task: Task, n_samples: int) -> torch.Tensor:
+    """Observations of the initial controller (zero mean, identity covariance): [n, m]."""
+    env = task.make_env(task.episodes, cfg.seed + PRETRAIN_SEED_OFFSET)
+    head = make_head(cfg, task.n_features, task.n_actions)
+    policy = make_policy(Identity(task.n_features), head)
+    collector = make_collector(env, policy, task.episodes * task.horizon)
+    chunks, total = [], 0
+    for batch in collector:
+        observations = episode_batch(batch, {}).samples.get("observation")
+        chunks.append(observations)
+        total += observations.shape[0]
+        if total >= n_samples:
+            break
+    collector.shutdown()
+    return torch.cat(chunks)[:n_samples]
+
+
+def build_reducer(cfg: DictConfig, task: Task) -> torch.nn.Module:
+    """The configured reducer (each class takes the options of the flat config it knows)."""
+    options = OmegaConf.to_container(cfg.reducer)
+    name = options.pop("name")
+    pretrain_samples = options.pop("pretrain_samples")
+    reducer = make_reducer(name, task.n_features, strict=False, seed=cfg.seed, **options)
+    if name == "pre_pca":
+        samples = pretrain_samples or task.episodes * task.horizon
+        reducer.pretrain(initial_controller_observations(cfg, task, samples))
+    return reducer
+
+
+def make_components_drawer(task: Task, reducer, tensorboard: TensorBoard, shown: int):
+    if task.image_shape is None or tensorboard is None:
+        return None
+
+    def draw(step: int) -> None:
+        components = getattr(reducer, "components", None)
+        if components is not None and components.ndim == 2:
+            tensorboard.components(components[:, :shown], task.image_shape, step)
+
+    return draw
+
+
+def run(cfg: DictConfig, run_dir: Path) -> dict:
+    validate(cfg)
+    start = time.perf_counter()
+    seed_everything(cfg.seed)
+    device = torch.device(cfg.device)
+    task = make_task(cfg.task, device)
+
+    reducer = build_reducer(cfg, task).to(device)
+    head = make_head(cfg, reducer.n_components, task.n_actions).to(device)
+    policy = make_policy(reducer, head)
+    algorithm = make_algorithm(cfg.algo.name, **algorithm_options(cfg))
+
+    train_env = task.make_env(task.episodes, cfg.seed)
+    eval_env = task.make_env(cfg.eval.episodes, cfg.seed + EVAL_SEED_OFFSET)
+    frames = task.episodes * task.horizon
+    collector = make_collector(train_env, policy, frames)
+    stepper = RefitStepper(
+        algorithm,
+        reducer,
+        head,
+        task.horizon,
+        task.success_keys,
+        use_time_features=cfg.algo.time_features,
+    )
+    trainer = Trainer(
+        collector=collector,
+        total_frames=cfg.iterations * frames,
+        frame_skip=1,
+        optim_steps_per_batch=1,
+        loss_module=algorithm,
+        optimizer=None,
+        optimization_stepper=stepper,
+        progress_bar=False,
+        logger=None,
+    )
+
+    metrics = MetricsCSV(run_dir / "metrics.csv", list(task.success_keys))
+    tensorboard = TensorBoard(run_dir / "tensorboard", cfg) if cfg.log.tensorboard else None
+    progress = tqdm(
+        total=cfg.iterations,
+        desc=f"{task.name} {cfg.reducer.name}/{cfg.algo.name}",
+        unit="it",
+        disable=not cfg.log.progress,
+        file=sys.stderr,
+    )
+    log = IterationLog(
+        stepper,
+        evaluator=lambda: evaluate(eval_env, policy, task.horizon, task.success_keys),
+        recorder=metrics,
+        config=cfg,
+        progress=progress,
+        tensorboard=tensorboard,
+        components=make_components_drawer(task, reducer, tensorboard, cfg.log.components_shown),
+    )
+    log.register(trainer)
+    try:
+        trainer.train()
+    finally:
+        progress.close()
+        metrics.close()
+
+    history = log.eval_history
+    summary = {
+        "final_eval_return": history[-1] if history else None,
+        "best_eval_return": max(history) if history else None,
+        "dims": reducer.n_components,
+        "iterations": log.iteration,
+        "env_steps": log.env_steps,
+        "converged": log.converged,
+        "skipped": stepper.skipped_total,
+        "wall_seconds": time.perf_counter() - start,
+        **{f"final_eval_{k}": log.last_row.get(f"eval_{k}") for k in task.success_keys},
+    }
+    if tensorboard is not None:
+        tensorboard.close({k: v for k, v in summary.items() if isinstance(v, float)})
+    write_summary(run_dir / "summary.json", summary, cfg)
+    return summary
+
+
+def algorithm_options(cfg: DictConfig) -> dict:
+    a = cfg.algo
+    if a.name == "rwr":
+        return dict(beta=a.beta)
+    return dict(
+        epsilon=a.epsilon,
+        advantage=a.advantage,
+        ridge=a.ridge,
+        standardize=a.standardize,
+        max_iter=a.max_iter,
+    )
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+def main(cfg: DictConfig) -> float | None:
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        summary = run(cfg, run_dir)
+    except ConfigError as error:
+        print(f"rwdr: error: {error}", file=sys.stderr)
+        sys.exit(2)
+    print(
+        f"rwdr: done in {summary['wall_seconds']:.0f} s, final eval return "
+        f"{summary['final_eval_return']}, dims {summary['dims']}\n"
+        f"  metrics:     {run_dir / 'metrics.csv'}\n"
+        f"  summary:     {run_dir / 'summary.json'}\n"
+        f"  tensorboard: tensorboard --logdir {run_dir / 'tensorboard'}"
+    )
+    return summary["final_eval_return"]
+
+
+if __name__ == "__main__":
+    main()
