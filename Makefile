@@ -16,8 +16,10 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# The main job on a budget that ends in a few minutes on 2 cores; override with ARGS="...".
+TRAIN_ARGS ?= task=pixelworld reducer=rwpca algo=reps iterations=20 eval.every=5
 train: $(STAMP)
-	$(PY) -m rwdr.train $(ARGS)
+	$(PY) -m rwdr.train $(TRAIN_ARGS) $(ARGS)
 
 test: $(STAMP)
 	$(PY) -m pytest -q $(ARGS)

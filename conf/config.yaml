@@ -12,9 +12,11 @@ defaults:
 
 seed: 0
 device: cpu            # cpu | cuda[:N]
-iterations: 50         # at most; stops earlier when the controller KL < kl_stop
+iterations: 50         # at most (fewer with stop_on_convergence)
 kl_stop: 0.1           # SPEC §1 step 7: KL(pi_new || pi_old) averaged over the batch's states
-stop_on_convergence: true
+# Off by default: measured on pixelworld, the controller KL is ~0.04-0.09 from iteration 1 on while
+# the return still climbs (-800 -> -90 over 4 iterations), so the rule would stop at iteration 1.
+stop_on_convergence: false
 
 policy:
   covariance: diag     # pixelworld: diagonal (paper)

@@ -1,10 +1,17 @@
 """rwdr: REPS / RWR with return-weighted dimensionality reduction (Parisi et al., IROS 2017).
 
-Outside Hydra::
+Outside Hydra:
 
-    from rwdr import ReturnWeightedPCA, REPS
-    reducer = ReturnWeightedPCA(explained_variance=0.99).fit(phi, d)   # phi [N, m] -> [N, n]
-    weights = REPS(epsilon=1.0).solve(returns)["weights"]
+    >>> import torch
+    >>> from rwdr import REPS, ReturnWeightedPCA
+    >>> phi = torch.randn(500, 3) @ torch.randn(3, 20)        # 500 samples of 20 features, rank 3
+    >>> returns = phi[:, 0] + 0.1 * torch.randn(500)
+    >>> result = REPS(epsilon=1.0).solve(returns)             # contextual episodic dual, no context
+    >>> result["weights"].shape, round(result["kl"].item(), 3)
+    (torch.Size([500]), 1.0)
+    >>> reducer = ReturnWeightedPCA(explained_variance=0.99).fit(phi, result["weights"])
+    >>> reducer(phi).shape[1] == reducer.n_components <= 3
+    True
 """
 
 from rwdr.objectives import REPS, RWR, make_algorithm

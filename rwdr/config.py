@@ -137,9 +137,9 @@ class Config:
     log: LogConf = field(default_factory=LogConf)
     seed: int = 0
     device: str = "cpu"
-    iterations: int = 50  # at most; REPS stops earlier when the controller KL < kl_stop
+    iterations: int = 50  # at most; see stop_on_convergence
     kl_stop: float = 0.1  # SPEC §1 step 7
-    stop_on_convergence: bool = True
+    stop_on_convergence: bool = False
 
 
 def register_configs() -> None:

@@ -28,6 +28,7 @@ from torchrl.trainers import Trainer  # noqa: E402
 from tqdm.auto import tqdm  # noqa: E402
 
 from rwdr.config import ConfigError, register_configs, validate  # noqa: E402
+from rwdr.errors import exit_with, report_config_errors  # noqa: E402
 from rwdr.evaluate import evaluate  # noqa: E402
 from rwdr.hooks import IterationLog, RefitStepper, episode_batch  # noqa: E402
 from rwdr.objectives import make_algorithm  # noqa: E402
@@ -106,8 +107,9 @@ def make_components_drawer(task: Task, reducer, tensorboard: TensorBoard, shown:
         return None
 
     def draw(step: int) -> None:
-        components = getattr(reducer, "components", None)
-        if components is not None and components.ndim == 2:
+        components = getattr(reducer, "components", None)  # [m, n] for the linear reducers
+        pixels = task.image_shape[0] * task.image_shape[1]
+        if components is not None and components.ndim == 2 and components.shape[0] == pixels:
             tensorboard.components(components[:, :shown], task.image_shape, step)
 
     return draw
@@ -210,9 +212,8 @@ def main(cfg: DictConfig) -> float | None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
         summary = run(cfg, run_dir)
-    except ConfigError as error:
-        print(f"rwdr: error: {error}", file=sys.stderr)
-        sys.exit(2)
+    except ConfigError as error:  # exit here: Hydra would log the job's failure on a second line
+        exit_with(error)
     print(
         f"rwdr: done in {summary['wall_seconds']:.0f} s, final eval return "
         f"{summary['final_eval_return']}, dims {summary['dims']}\n"
@@ -223,5 +224,11 @@ def main(cfg: DictConfig) -> float | None:
     return summary["final_eval_return"]
 
 
+def cli() -> None:
+    """``python -m rwdr.train``: config errors become one line on stderr and exit status 2."""
+    with report_config_errors():
+        main()
+
+
 if __name__ == "__main__":
-    main()
+    cli()

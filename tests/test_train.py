@@ -1,0 +1,242 @@
+"""End to end: the Hydra entry point, its outputs, its errors, and a learning test on the LQR."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from envs.lqr import LQRParams, RedundantLQREnv
+from rwdr.hooks import first_episode_mask, returns_to_go, time_features
+from rwdr.recorder import BASE_COLUMNS
+from rwdr.train import EVAL_SEED_OFFSET, run
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = str(ROOT / "conf")
+TINY_PIXELWORLD = [
+    "task.episodes=4",
+    "task.horizon=30",
+    "iterations=2",
+    "eval.every=1",
+    "eval.episodes=6",
+    "reducer.pretrain_samples=100",
+    "reducer.landmarks=40",
+    "log.progress=false",
+]
+REDUCERS = ["none", "pca", "rwpca", "kpca", "pre_pca", "cmi"]
+ALGOS = ["reps", "rwr"]
+
+
+def rwdr_train(*overrides, check=True, env=None):
+    environment = {**os.environ, "RL_LOGGING_LEVEL": "WARNING", **(env or {})}
+    result = subprocess.run(
+        [sys.executable, "-m", "rwdr.train", *overrides],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=environment,
+        timeout=600,
+    )
+    if check:
+        assert result.returncode == 0, result.stderr[-3000:]
+    return result
+
+
+def read_metrics(folder: Path) -> list[dict]:
+    with open(folder / "metrics.csv") as file:
+        return list(csv.DictReader(file))
+
+
+# -- pieces of the hook ------------------------------------------------------------------------
+def test_first_episode_mask_and_returns_to_go_by_hand():
+    done = torch.tensor([[0, 0, 1, 0, 1], [0, 0, 0, 0, 1]], dtype=torch.bool)
+    valid = first_episode_mask(done)
+    assert valid.tolist() == [[True, True, True, False, False], [True] * 5]
+    reward = torch.tensor([[1.0, 2.0, 3.0, 100.0, 100.0], [1.0, 1.0, 1.0, 1.0, 1.0]])
+    assert returns_to_go(reward, valid).tolist() == [
+        [6.0, 5.0, 3.0, 0.0, 0.0],
+        [5.0, 4.0, 3.0, 2.0, 1.0],
+    ]
+
+
+def test_time_features():
+    assert time_features(torch.tensor([[0], [5], [10]]), 10).tolist() == [
+        [0.0, 0.0, 0.0],
+        [0.5, 0.25, 0.125],
+        [1.0, 1.0, 1.0],
+    ]
+
+
+# -- smoke runs of every reducer x algo -------------------------------------------------------
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("sweep")
+    rwdr_train(
+        "-m",
+        f"reducer={','.join(REDUCERS)}",
+        f"algo={','.join(ALGOS)}",
+        *TINY_PIXELWORLD,
+        f"hydra.sweep.dir={folder}",
+        "hydra.sweep.subdir=${algo.name}-${reducer.name}",
+    )
+    return folder
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("reducer", REDUCERS)
+def test_every_reducer_and_algo_writes_its_files(sweep, reducer, algo):
+    run_dir = sweep / f"{algo}-{reducer}"
+    rows = read_metrics(run_dir)
+    assert [int(r["iteration"]) for r in rows] == [1, 2]
+    assert list(rows[0])[: len(BASE_COLUMNS)] == list(BASE_COLUMNS)
+    for row in rows:
+        assert row["eval_return"] != "" and float(row["eval_return"]) <= 2.0
+        assert 0 <= float(row["eval_delivery_rate"]) <= float(row["eval_coin_rate"]) <= 1
+        assert int(row["dims"]) >= 1 and row["skipped"] == "0"
+    assert [int(r["env_steps"]) for r in rows] == [120, 240]
+    assert [int(r["episodes"]) for r in rows] == [4, 8]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    for key in (
+        "final_eval_return",
+        "best_eval_return",
+        "dims",
+        "iterations",
+        "env_steps",
+        "converged",
+        "wall_seconds",
+        "config",
+    ):
+        assert key in summary
+    assert summary["config"]["reducer"]["name"] == reducer
+    assert summary["iterations"] == 2 and summary["env_steps"] == 240
+    assert summary["final_eval_return"] == pytest.approx(float(rows[-1]["eval_return"]), rel=1e-5)
+    assert list((run_dir / "tensorboard").glob("events.out.tfevents.*"))
+
+
+def test_reducers_change_the_dimension_where_they_should(sweep):
+    dims = {r: int(read_metrics(sweep / f"reps-{r}")[-1]["dims"]) for r in REDUCERS}
+    assert dims["none"] == 441
+    assert all(dims[r] < 441 for r in ("pca", "rwpca", "pre_pca", "cmi"))
+
+
+def test_tensorboard_has_scalars_hparams_and_component_images(sweep):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(sweep / "reps-rwpca" / "tensorboard"))
+    events.Reload()
+    scalars = set(events.Tags()["scalars"])
+    assert {
+        "train/return",
+        "train/dims",
+        "eval/return",
+        "eval/delivery_rate",
+        "time/iteration_seconds",
+    } <= scalars
+    assert "reducer/components" in events.Tags()["images"]
+    assert [e.step for e in events.Scalars("train/return")] == [120, 240]
+    assert any("hyperparameters" in tag for tag in events.Tags()["tensors"])
+
+
+def test_gymnasium_task_runs(tmp_path):
+    rwdr_train(
+        "task=gym",
+        "task.id=Pendulum-v1",
+        "task.horizon=20",
+        "task.episodes=3",
+        "reducer=pca",
+        "iterations=2",
+        "eval.episodes=3",
+        "eval.every=1",
+        "log.progress=false",
+        f"hydra.run.dir={tmp_path}",
+    )
+    rows = read_metrics(tmp_path)
+    assert len(rows) == 2 and int(rows[-1]["env_steps"]) == 120
+    assert "eval_delivery_rate" not in rows[0]
+
+
+def test_module_colon_id_is_imported_by_gymnasium(tmp_path):
+    rwdr_train(
+        "task=gym",
+        "task.id=envs:rwdr/PixelWorld-v0",
+        "task.horizon=10",
+        "task.episodes=2",
+        "reducer=pca",
+        "iterations=1",
+        "eval.episodes=2",
+        "log.progress=false",
+        f"hydra.run.dir={tmp_path}",
+    )
+    assert len(read_metrics(tmp_path)) == 1
+
+
+# -- errors: one line naming the key ----------------------------------------------------------
+@pytest.mark.parametrize(
+    ("overrides", "names"),
+    [
+        (["algo.foo=1"], "algo.foo"),
+        (["algo.epsilon=abc"], "algo.epsilon"),
+        (["reducer=foo"], "reducer/foo"),
+        (["algo.epsilon=0"], "algo.epsilon"),
+        (["reducer.explained_variance=1.5"], "reducer.explained_variance"),
+        (["task.episodes=0"], "task.episodes"),
+        (["task=gym", "task.id=NoSuchEnv-v0"], "task.id"),
+        (["task=gym", "task.id=CartPole-v1"], "Discrete"),
+        (["reducer.dims_rule=sometimes"], "reducer.dims_rule"),
+    ],
+)
+def test_bad_invocations_fail_with_one_line(tmp_path, overrides, names):
+    result = rwdr_train(*overrides, f"hydra.run.dir={tmp_path}", check=False)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("rwdr: error:") and names in lines[0], lines
+    assert "Traceback" not in result.stderr
+    assert not (tmp_path / "metrics.csv").exists()
+
+
+def test_full_hydra_error_is_available(tmp_path):
+    result = rwdr_train(
+        "algo.foo=1", f"hydra.run.dir={tmp_path}", check=False, env={"HYDRA_FULL_ERROR": "1"}
+    )
+    assert result.returncode != 0 and "Traceback" in result.stderr
+
+
+# -- learning ----------------------------------------------------------------------------------
+def lqr_oracle_return(params: LQRParams, episodes: int, seed: int) -> float:
+    """The finite-horizon LQR controller (actions clipped by the env) on the same start states."""
+    env = RedundantLQREnv(episodes, params, seed=seed)
+    td, gains, total = env.reset(), env.optimal_gains(), torch.zeros(episodes)
+    for gain in gains:
+        td["action"] = -(td["state"].double() @ gain.T).float()
+        td = env.step(td)
+        total += td["next", "reward"].squeeze(-1)
+        td = td["next"]
+    return total.mean().item()
+
+
+def test_reps_with_rwpca_gets_close_to_the_lqr_optimum(tmp_path):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose(
+            "config",
+            overrides=[
+                "task=lqr",
+                "reducer=rwpca",
+                "iterations=10",
+                "eval.every=10",
+                "eval.episodes=200",
+                "log.progress=false",
+                "log.tensorboard=false",
+            ],
+        )
+    summary = run(cfg, tmp_path)
+    params = LQRParams.from_mapping(cfg.task)
+    oracle = lqr_oracle_return(params, 200, cfg.seed + EVAL_SEED_OFFSET)
+    first = float(read_metrics(tmp_path)[0]["train_return"])
+    assert first < 5 * oracle  # the initial controller is far from optimal
+    assert summary["final_eval_return"] >= 1.15 * oracle, (summary["final_eval_return"], oracle)
+    assert summary["dims"] <= params.n_features
