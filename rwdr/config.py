@@ -17,7 +17,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 TASKS = ("pixelworld", "gym", "lqr")
 REDUCERS = ("none", "pca", "rwpca", "kpca", "pre_pca", "cmi")
 ALGORITHMS = ("reps", "rwr")
-BASELINES = ("none",)
+BASELINES = ("none", "ddpg")
 
 
 class ConfigError(ValueError):
@@ -123,7 +123,21 @@ class LogConf:
 
 @dataclass
 class BaselineConf:
+    """``none`` (the REPS learner) or ``ddpg`` (TorchRL DDPG on the raw features; SPEC §4)."""
+
     name: str = "none"
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-3
+    critic_weight_decay: float = 1e-2
+    gamma: float = 0.99
+    tau: float = 0.001
+    batch_size: int = 64
+    buffer_size: int = 1_000_000
+    hidden: list[int] = field(default_factory=lambda: [400, 300])
+    ou_theta: float = 0.15
+    ou_sigma: float = 0.2
+    updates_per_step: float = 1.0  # update-to-data ratio (Lillicrap et al.: 1)
+    warmup_steps: int = 0  # steps collected before the first update
 
 
 @dataclass
@@ -150,6 +164,7 @@ def register_configs() -> None:
     store.store(group="task", name="base_lqr", node=LQRTaskConf)
     store.store(group="reducer", name="base_reducer", node=ReducerConf)
     store.store(group="algo", name="base_algo", node=AlgoConf)
+    store.store(group="baseline", name="base_baseline", node=BaselineConf)
     store.store(group="baseline", name="none", node=BaselineConf(name="none"))
 
 

@@ -121,6 +121,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     seed_everything(cfg.seed)
     device = torch.device(cfg.device)
     task = make_task(cfg.task, device)
+    if cfg.baseline.name == "ddpg":
+        from rwdr.baselines.ddpg import run_ddpg
+
+        return run_ddpg(cfg, task, run_dir)
 
     reducer = build_reducer(cfg, task).to(device)
     head = make_head(cfg, reducer.n_components, task.n_actions).to(device)
