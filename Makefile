@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export RL_LOGGING_LEVEL ?= WARNING
 
-.PHONY: install train test test-slow lint bench-env clean
+.PHONY: install train test test-slow lint bench-env reproduce-pixelworld report clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -33,6 +33,20 @@ lint: $(STAMP)
 
 bench-env: $(STAMP)
 	$(PY) -m envs.bench
+
+# Fig. 4: six methods x SEEDS seeds, one job per core, resumable (finished runs are skipped).
+SWEEP_DIR ?= outputs/reproduce/pixelworld
+SEEDS ?= 20
+METHODS ?= none,pre_pca,cmi,pca,rwpca,ddpg
+REPRO_ARGS ?= iterations=50 eval.every=5
+reproduce-pixelworld: $(STAMP)
+	$(PY) -m rwdr.train -m hydra/launcher=parallel +method=$(METHODS) 'seed=range(0,$(SEEDS))' \
+		skip_finished=true log.progress=false $(REPRO_ARGS) \
+		hydra.sweep.dir=$(SWEEP_DIR) 'hydra.sweep.subdir="$${method}/seed=$${seed}"'
+	$(PY) -m rwdr.report $(SWEEP_DIR) --expected-seeds $(SEEDS)
+
+report: $(STAMP)
+	$(PY) -m rwdr.report $(SWEEP_DIR) --expected-seeds $(SEEDS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache

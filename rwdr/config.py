@@ -154,6 +154,8 @@ class Config:
     iterations: int = 50  # at most; see stop_on_convergence
     kl_stop: float = 0.1  # SPEC §1 step 7
     stop_on_convergence: bool = False
+    method: str = "custom"  # a Fig. 4 method name when set through the method group
+    skip_finished: bool = False  # a run folder with summary.json is not run again (sweeps)
 
 
 def register_configs() -> None:

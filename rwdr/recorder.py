@@ -6,6 +6,7 @@ import csv
 import json
 import math
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +45,8 @@ class MetricsCSV:
 
     def __init__(self, path: Path, success_names: list[str]):
         self.path = path
+        if path.exists():  # a rerun starts over; keep what the earlier attempt wrote
+            path.replace(path.with_name(f"{path.stem}.{time.strftime('%Y%m%d-%H%M%S')}.csv.bak"))
         extra = [f"{split}_{name}" for split in ("train", "eval") for name in success_names]
         self.columns = [*BASE_COLUMNS, *extra, *DIAGNOSTIC_COLUMNS]
         self._file = open(path, "w", newline="")  # noqa: SIM115  (kept open for the run)

@@ -214,6 +214,9 @@ def algorithm_options(cfg: DictConfig) -> dict:
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> float | None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
+    if cfg.skip_finished and (run_dir / "summary.json").exists():
+        print(f"rwdr: {run_dir} is finished (summary.json exists): skipped")
+        return None
     try:
         summary = run(cfg, run_dir)
     except ConfigError as error:  # exit here: Hydra would log the job's failure on a second line
