@@ -151,6 +151,7 @@ class Config:
     log: LogConf = field(default_factory=LogConf)
     seed: int = 0
     device: str = "cpu"
+    threads: int = 1  # torch CPU threads (see conf/config.yaml)
     iterations: int = 50  # at most; see stop_on_convergence
     kl_stop: float = 0.1  # SPEC §1 step 7
     stop_on_convergence: bool = False
@@ -196,7 +197,14 @@ def validate(cfg: DictConfig) -> DictConfig:
     _choice(cfg, "reducer.weighting", ("rows", "cov"))
     _choice(cfg, "algo.advantage", ("return_to_go", "bellman"))
     _choice(cfg, "policy.covariance", ("diag", "full"))
-    for key in ("task.episodes", "task.horizon", "iterations", "eval.episodes", "eval.every"):
+    for key in (
+        "task.episodes",
+        "task.horizon",
+        "iterations",
+        "eval.episodes",
+        "eval.every",
+        "threads",
+    ):
         _positive(cfg, key, integer=True)
     for key in ("algo.epsilon", "algo.beta", "policy.init_std", "kl_stop"):
         _positive(cfg, key)

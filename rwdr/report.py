@@ -210,6 +210,7 @@ class Run:
     metrics: dict[str, np.ndarray] = field(default_factory=dict)
     summary: dict | None = None
     notes: list[str] = field(default_factory=list)
+    name: str = ""  # the folder relative to the sweep, as listed in table.md
 
     @property
     def finished(self) -> bool:
@@ -414,7 +415,8 @@ def load_run(run_dir: Path, root: Path) -> Run:
         notes.append(f"folder says seed {path_seed}, config says {config_seed}")
     method = path_method or config_method or run_dir.name
     seed = path_seed if path_seed is not None else config_seed
-    return Run(run_dir, method, seed, metrics, summary, notes)
+    name = run_dir.relative_to(root).as_posix() if run_dir != root else "."
+    return Run(run_dir, method, seed, metrics, summary, notes, name)
 
 
 # --------------------------------------------------------------------------- sweep analysis
@@ -471,7 +473,7 @@ def problems(
     seen: dict[tuple[str, int | None], list[Run]] = {}
     for run in runs:
         seen.setdefault((run.method, run.seed), []).append(run)
-        where = f"`{run.path}`"
+        where = f"`{run.name or run.path}`"
         if not run.finished:
             last = run.last_iteration
             at = f"last iteration {last}" if last is not None else "no iteration recorded"
@@ -580,12 +582,13 @@ def plot_curves(
     """Fig. 4: noise-free return and reduced dimension (and delivery rate when recorded)
     against iteration, mean ± std over runs, one line per method. Writes PNG and PDF."""
     from matplotlib.figure import Figure  # no pyplot: no global backend state (Agg by default)
+    from matplotlib.ticker import MaxNLocator
 
     panels = [("eval_return", "noise-free return"), ("dims", "reduced dimension")]
     if any(np.isfinite(r.column("eval_delivery_rate")).any() for g in groups.values() for r in g):
         panels.append(("eval_delivery_rate", "noise-free delivery rate"))
     fig = Figure(figsize=(5.0 * len(panels), 3.8), layout="constrained")
-    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    axes = fig.subplots(1, len(panels), squeeze=False, sharex=True)[0]
     colors = method_colors(groups)
     for method in sort_methods(groups):
         runs = groups[method]
@@ -612,10 +615,13 @@ def plot_curves(
                 alpha=0.2,
                 lw=0,
             )
-    for ax, (_, label) in zip(axes, panels, strict=True):
+    for ax, (column, label) in zip(axes, panels, strict=True):
         ax.set_xlabel("iteration")
         ax.set_ylabel(label)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.grid(alpha=0.3)
+        if column.endswith("_rate"):
+            ax.set_ylim(-0.02, 1.02)
     if axes[0].get_legend_handles_labels()[0]:
         axes[0].legend(fontsize=8, frameon=False)
     else:

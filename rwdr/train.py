@@ -118,6 +118,7 @@ def make_components_drawer(task: Task, reducer, tensorboard: TensorBoard, shown:
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     validate(cfg)
     start = time.perf_counter()
+    torch.set_num_threads(cfg.threads)
     seed_everything(cfg.seed)
     device = torch.device(cfg.device)
     task = make_task(cfg.task, device)
