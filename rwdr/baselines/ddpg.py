@@ -183,11 +183,11 @@ def make_agent(
     loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=baseline.gamma)
     target_updater = SoftUpdate(loss, tau=baseline.tau)  # before the first loss call
-    actor_optimizer = torch.optim.Adam(
-        list(loss.actor_network_params.flatten_keys().values()), lr=baseline.actor_lr
-    )
+    # The loss's parameters are the modules' own Parameter objects (plus the ActionBox buffers,
+    # which must not go to the optimisers): the collector's actor is the one that learns.
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=baseline.actor_lr)
     critic_optimizer = torch.optim.Adam(
-        list(loss.value_network_params.flatten_keys().values()),
+        critic.parameters(),
         lr=baseline.critic_lr,
         weight_decay=baseline.critic_weight_decay,  # L2 on the critic only (Lillicrap et al.)
     )

@@ -1,0 +1,332 @@
+"""The DDPG baseline (SPEC §4): outputs of a tiny run, the architecture, the optimisers, the
+soft target update, the TD(0) target, OU exploration, and learning on a contextual bandit."""
+
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from tensordict import TensorDict
+from torchrl.data import Bounded
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from rwdr.baselines.ddpg import (
+    FINAL_LAYER_INIT,
+    discounted_returns_to_go,
+    make_agent,
+    make_replay_buffer,
+)
+from rwdr.config import register_configs
+from rwdr.recorder import BASE_COLUMNS
+from rwdr.tasks import make_task
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = str(ROOT / "conf")
+CPU = torch.device("cpu")
+register_configs()
+
+
+def ddpg_config(*overrides):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose("config", overrides=["baseline=ddpg", *overrides])
+
+
+def pixelworld_agent(*overrides):
+    cfg = ddpg_config(*overrides)
+    task = make_task(cfg.task, CPU)
+    spec = task.make_env(1, 0).action_spec_unbatched
+    return cfg, task, make_agent(cfg.baseline, task.n_features, spec, CPU)
+
+
+def random_transitions(n: int, n_features: int, spec: Bounded, terminated: bool = False):
+    flag = torch.full((n, 1), terminated)
+    return TensorDict(
+        observation=torch.randn(n, n_features),
+        action=spec.rand((n,)),
+        next=TensorDict(
+            observation=torch.randn(n, n_features),
+            reward=torch.randn(n, 1),
+            done=flag.clone(),
+            terminated=flag.clone(),
+            batch_size=[n],
+        ),
+        batch_size=[n],
+    )
+
+
+# -- end to end --------------------------------------------------------------------------------
+def test_tiny_run_writes_metrics_summary_and_tensorboard(tmp_path):
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "rwdr.train",
+            "baseline=ddpg",
+            "task.episodes=4",
+            "task.horizon=30",
+            "iterations=2",
+            "eval.every=1",
+            "eval.episodes=6",
+            "baseline.updates_per_step=0.5",
+            "log.progress=false",
+            f"hydra.run.dir={tmp_path}",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, "RL_LOGGING_LEVEL": "WARNING"},
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+
+    with open(tmp_path / "metrics.csv") as file:
+        rows = list(csv.DictReader(file))
+    assert [int(r["iteration"]) for r in rows] == [1, 2]
+    assert list(rows[0])[: len(BASE_COLUMNS)] == list(BASE_COLUMNS)
+    assert [int(r["env_steps"]) for r in rows] == [120, 240]
+    assert [int(r["episodes"]) for r in rows] == [4, 8]
+    for row in rows:
+        assert row["eval_return"] != "" and float(row["eval_return"]) <= 2.0
+        assert row["eval_return_std"] != "" and float(row["eval_return_std"]) >= 0
+        assert row["dims"] == "441" and row["eta"] == "" and row["kl"] == ""
+        assert 0 <= float(row["eval_delivery_rate"]) <= float(row["eval_coin_rate"]) <= 1
+        assert 0 <= float(row["train_delivery_rate"]) <= float(row["train_coin_rate"]) <= 1
+        assert math.isfinite(float(row["train_return"])) and float(row["seconds"]) > 0
+
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    for key in (
+        "final_eval_return",
+        "best_eval_return",
+        "dims",
+        "iterations",
+        "env_steps",
+        "converged",
+        "skipped",
+        "wall_seconds",
+        "final_eval_coin_rate",
+        "final_eval_delivery_rate",
+        "updates",
+        "seconds_per_update",
+        "final_q_pred",
+        "final_discounted_return",
+        "final_q_initial",
+        "final_discounted_return_initial",
+        "final_train_return",
+    ):
+        assert key in summary, key
+    assert summary["config"]["baseline"]["name"] == "ddpg"
+    assert summary["iterations"] == 2 and summary["env_steps"] == 240 and summary["dims"] == 441
+    assert summary["converged"] is False and summary["skipped"] == 0
+    # 120 first-episode steps per batch at most; the first batch already fills a minibatch.
+    assert 0 < summary["updates"] <= 120 and summary["seconds_per_update"] > 0
+    assert summary["final_eval_return"] == pytest.approx(float(rows[-1]["eval_return"]), rel=1e-5)
+    assert summary["best_eval_return"] == pytest.approx(
+        max(float(r["eval_return"]) for r in rows), rel=1e-5
+    )
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(tmp_path / "tensorboard"))
+    events.Reload()
+    scalars = set(events.Tags()["scalars"])
+    assert {
+        "train/return",
+        "train/critic_loss",
+        "train/q_initial",
+        "eval/return",
+        "eval/delivery_rate",
+        "time/iteration_seconds",
+        "time/seconds_per_update",
+    } <= scalars
+    assert [e.step for e in events.Scalars("train/return")] == [120, 240]
+
+
+# -- architecture and optimisers ---------------------------------------------------------------
+def linear_shapes(module):
+    return [
+        (m.in_features, m.out_features) for m in module.modules() if isinstance(m, torch.nn.Linear)
+    ]
+
+
+def test_architecture_init_and_tanh_output_in_the_box():
+    cfg, task, agent = pixelworld_agent()
+    assert list(cfg.baseline.hidden) == [400, 300]
+    assert linear_shapes(agent.actor) == [(441, 400), (400, 300), (300, 2)]
+    # The action joins the critic at its second layer: 400 + 2 inputs.
+    assert linear_shapes(agent.critic) == [(441, 400), (402, 300), (300, 1)]
+    assert not any(isinstance(m, torch.nn.Dropout) for m in agent.actor.modules())
+    assert not any(isinstance(m, torch.nn.Dropout) for m in agent.critic.modules())
+    for net in (agent.actor, agent.critic):
+        linears = [m for m in net.modules() if isinstance(m, torch.nn.Linear)]
+        for layer in linears[:-1]:
+            bound = 1 / math.sqrt(layer.in_features)
+            assert layer.weight.abs().max() <= bound and layer.weight.abs().max() > 0.9 * bound
+        assert linears[-1].weight.abs().max() <= FINAL_LAYER_INIT
+        assert linears[-1].bias.abs().max() <= FINAL_LAYER_INIT
+
+    box = cfg.task.max_speed
+    with torch.no_grad():
+        for scale in (1.0, 1e4):
+            td = TensorDict(observation=scale * torch.randn(256, 441), batch_size=[256])
+            action = agent.actor(td)["action"]
+            assert action.shape == (256, 2) and action.abs().max() <= box
+        assert action.abs().max() > 0.99 * box  # tanh saturates at the box, not inside it
+        q = agent.critic(TensorDict(observation=td["observation"], action=action, batch_size=[256]))
+        assert q["state_action_value"].shape == (256, 1)
+
+
+def test_optimisers_weight_decay_on_the_critic_only():
+    cfg, _, agent = pixelworld_agent()
+    b = cfg.baseline
+    (critic_group,) = agent.critic_optimizer.param_groups
+    (actor_group,) = agent.actor_optimizer.param_groups
+    assert critic_group["weight_decay"] == b.critic_weight_decay == 1e-2
+    assert actor_group["weight_decay"] == 0
+    assert critic_group["lr"] == b.critic_lr == 1e-3 and actor_group["lr"] == b.actor_lr == 1e-4
+    critic_ids = {id(p) for p in critic_group["params"]}
+    actor_ids = {id(p) for p in actor_group["params"]}
+    assert critic_ids == {id(p) for p in agent.critic.parameters()}
+    assert actor_ids == {id(p) for p in agent.actor.parameters()}  # the collector's actor learns
+    for params, ids in (
+        (agent.loss.value_network_params, critic_ids),
+        (agent.loss.actor_network_params, actor_ids),
+    ):
+        learnable = [v for v in params.flatten_keys().values() if v.requires_grad]
+        assert {id(v) for v in learnable} == ids  # the loss trains these very tensors
+
+
+def test_soft_update_moves_the_targets_by_tau():
+    cfg, task, agent = pixelworld_agent()
+    tau = cfg.baseline.tau
+    loss = agent.loss
+    spec = task.make_env(1, 0).action_spec_unbatched
+    batch = random_transitions(cfg.baseline.batch_size, task.n_features, spec)
+    targets_before = {
+        "actor": loss.target_actor_network_params.detach().clone(),
+        "value": loss.target_value_network_params.detach().clone(),
+    }
+    online_before = loss.actor_network_params.detach().clone()
+    # The targets start equal to the online nets.
+    assert (targets_before["actor"] == online_before).all()
+    agent.update(batch)
+    for name, online in (
+        ("actor", loss.actor_network_params),
+        ("value", loss.value_network_params),
+    ):
+        target = getattr(loss, f"target_{name}_network_params")
+        moved = 0
+        for key, before in targets_before[name].flatten_keys().items():
+            expected = (1 - tau) * before + tau * online.flatten_keys()[key].detach()
+            torch.testing.assert_close(target.flatten_keys()[key].detach(), expected)
+            moved += (target.flatten_keys()[key] != before).sum().item()
+        assert moved > 0, name
+    assert not (loss.actor_network_params.detach() == online_before).all()
+
+
+def test_td0_target_bootstraps_with_gamma_unless_terminated():
+    cfg, task, agent = pixelworld_agent()
+    spec = task.make_env(1, 0).action_spec_unbatched
+    batch = random_transitions(8, task.n_features, spec)
+    batch["next", "terminated"][:4] = True
+    batch["next", "done"][:4] = True
+    loss = agent.loss
+    with torch.no_grad():
+        out = loss(batch.clone())
+        nxt = batch["next"].clone()
+        with loss.target_actor_network_params.to_module(loss.actor_network):
+            nxt = loss.actor_network(nxt)
+        with loss.target_value_network_params.to_module(loss.value_network):
+            q_next = loss.value_network(nxt)["state_action_value"].squeeze(-1)
+    reward = batch["next", "reward"].squeeze(-1)
+    alive = ~batch["next", "terminated"].squeeze(-1)
+    expected = reward + cfg.baseline.gamma * alive * q_next
+    torch.testing.assert_close(out["target_value"], expected)
+
+
+def test_ou_noise_full_strength_in_box_units_and_off_when_deterministic():
+    cfg, task, agent = pixelworld_agent()
+    env = task.make_env(16, 0)
+    from torchrl.envs import InitTracker, TransformedEnv
+
+    env = TransformedEnv(env, InitTracker())
+    with torch.no_grad():
+        rollout = env.rollout(200, agent.exploration, break_when_any_done=False)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = rollout[:, 0].exclude("action")
+            torch.testing.assert_close(
+                agent.exploration(td.clone())["action"], agent.actor(td.clone())["action"]
+            )
+        mean = agent.actor(rollout.select("observation").clone())["action"]
+    noise = rollout["action"] - mean
+    assert agent.noise.eps.item() == agent.noise.eps_init.item()  # never annealed
+    # Autocorrelated: the OU state is carried from step to step, reset at each episode start.
+    lagged = torch.corrcoef(torch.stack([noise[:, 1:-1].flatten(), noise[:, 2:].flatten()]))
+    assert lagged[0, 1] > 0.9
+    # Sigma relative to the box half-width (0.05): at step 200 the OU std (dt 0.01) is about
+    # sigma sqrt(dt) sqrt((1 - a^(2t)) / (1 - a^2)) half-widths, a = 1 - theta dt: ~0.25 * 0.05.
+    late = noise[:, -1].std().item()
+    assert 0.02 * cfg.task.max_speed < late < 0.5 * cfg.task.max_speed
+
+
+def test_discounted_returns_to_go_by_hand():
+    reward = torch.tensor([[1.0, 1.0, 1.0, 5.0], [1.0, 2.0, 3.0, 4.0]])
+    valid = torch.tensor([[True, True, True, False], [True, True, True, True]])
+    out = discounted_returns_to_go(reward, valid, 0.5)
+    torch.testing.assert_close(out[0], torch.tensor([1.75, 1.5, 1.0, 0.0]))
+    torch.testing.assert_close(out[1], torch.tensor([3.25, 4.5, 5.0, 4.0]))
+
+
+# -- learning ----------------------------------------------------------------------------------
+def test_learns_a_contextual_bandit():
+    """One-step episodes, r = -|a - clip(K s)|^2 (terminated): with the paper's learning rates,
+    1000 updates cut the critic's TD error on held-out pairs and the actor's regret by > 5x."""
+    torch.manual_seed(0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # small nets: two threads on the shared CPUs are far slower
+    try:
+        _learn_a_contextual_bandit()
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _learn_a_contextual_bandit():
+    cfg = ddpg_config("baseline.hidden=[64,64]")
+    n_features, n_actions = 4, 2
+    spec = Bounded(-1.0, 1.0, shape=(n_actions,))
+    gain = torch.tensor([[0.8, -0.5, 0.0, 0.3], [0.0, 0.6, -0.7, 0.2]])
+
+    def best(states):
+        return (states @ gain.T).clamp(-1, 1)
+
+    def bandit(n):
+        data = random_transitions(n, n_features, spec, terminated=True)
+        data["observation"] = torch.rand(n, n_features) * 2 - 1
+        regret = (data["action"] - best(data["observation"])).pow(2).sum(-1, keepdim=True)
+        data["next", "reward"] = -regret
+        return data
+
+    agent = make_agent(cfg.baseline, n_features, spec, CPU)
+    buffer = make_replay_buffer(cfg.baseline, 10_000, CPU, seed=0)
+    buffer.extend(bandit(10_000))
+    held_out = bandit(2000)
+
+    @torch.no_grad()
+    def scores():
+        q = agent.critic(held_out.select("observation", "action").clone())["state_action_value"]
+        td_error = (q - held_out["next", "reward"]).pow(2).mean().item()
+        action = agent.actor(held_out.select("observation").clone())["action"]
+        regret = (action - best(held_out["observation"])).pow(2).sum(-1).mean().item()
+        return td_error, regret
+
+    td_before, regret_before = scores()
+    for _ in range(1000):
+        agent.update(buffer.sample())
+    td_after, regret_after = scores()
+    assert td_after < 0.2 * td_before, (td_before, td_after)
+    assert regret_after < 0.2 * regret_before, (regret_before, regret_after)
