@@ -14,6 +14,10 @@ Outside Hydra:
     True
 """
 
+import os
+
+os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")  # before torchrl is imported: no INFO lines
+
 from rwdr.objectives import REPS, RWR, make_algorithm
 from rwdr.policies import LinearGaussianHead, controller_kl, gaussian_kl, make_policy
 from rwdr.reducers import (

@@ -43,12 +43,12 @@ def flatten(config: dict, prefix: str = "") -> dict[str, Any]:
 class MetricsCSV:
     """One row per iteration, flushed at once so a killed run keeps every finished iteration."""
 
-    def __init__(self, path: Path, success_names: list[str]):
+    def __init__(self, path: Path, success_names: list[str], extra_columns=()):
         self.path = path
         if path.exists():  # a rerun starts over; keep what the earlier attempt wrote
             path.replace(path.with_name(f"{path.stem}.{time.strftime('%Y%m%d-%H%M%S')}.csv.bak"))
         extra = [f"{split}_{name}" for split in ("train", "eval") for name in success_names]
-        self.columns = [*BASE_COLUMNS, *extra, *DIAGNOSTIC_COLUMNS]
+        self.columns = [*BASE_COLUMNS, *extra, *DIAGNOSTIC_COLUMNS, *extra_columns]
         self._file = open(path, "w", newline="")  # noqa: SIM115  (kept open for the run)
         self._writer = csv.DictWriter(self._file, self.columns, extrasaction="ignore")
         self._writer.writeheader()

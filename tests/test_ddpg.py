@@ -32,6 +32,16 @@ CPU = torch.device("cpu")
 register_configs()
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Measured here: with the 2 shared cores busy, a DDPG update takes 10-13 ms on one thread
+    and 75-570 ms on two (the threads wait for each other)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def ddpg_config(*overrides):
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         return compose("config", overrides=["baseline=ddpg", *overrides])
@@ -80,7 +90,7 @@ def test_tiny_run_writes_metrics_summary_and_tensorboard(tmp_path):
         capture_output=True,
         text=True,
         cwd=ROOT,
-        env={**os.environ, "RL_LOGGING_LEVEL": "WARNING"},
+        env={**os.environ, "RL_LOGGING_LEVEL": "WARNING", "OMP_NUM_THREADS": "1"},
         timeout=300,
     )
     assert result.returncode == 0, result.stderr[-3000:]
@@ -287,15 +297,6 @@ def test_learns_a_contextual_bandit():
     """One-step episodes, r = -|a - clip(K s)|^2 (terminated): with the paper's learning rates,
     1000 updates cut the critic's TD error on held-out pairs and the actor's regret by > 5x."""
     torch.manual_seed(0)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # small nets: two threads on the shared CPUs are far slower
-    try:
-        _learn_a_contextual_bandit()
-    finally:
-        torch.set_num_threads(threads)
-
-
-def _learn_a_contextual_bandit():
     cfg = ddpg_config("baseline.hidden=[64,64]")
     n_features, n_actions = 4, 2
     spec = Bounded(-1.0, 1.0, shape=(n_actions,))

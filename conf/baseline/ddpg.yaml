@@ -1,5 +1,5 @@
-# DDPG on the raw features (SPEC §4; Lillicrap et al., "Continuous control with deep
-# reinforcement learning", ICLR 2016, Sec. 7 "Experiment details"): python -m rwdr.train baseline=ddpg
+# DDPG on the raw features (SPEC §4): python -m rwdr.train baseline=ddpg. Lillicrap et al.,
+# "Continuous control with deep reinforcement learning", ICLR 2016, Sec. 7 "Experiment details".
 defaults:
   - base_baseline
   - _self_
@@ -16,6 +16,12 @@ hidden: [400, 300]          # two hidden layers, ReLU, low-dimensional case (Lil
 ou_theta: 0.15              # Ornstein-Uhlenbeck exploration noise (Lillicrap et al.)
 ou_sigma: 0.2               # (Lillicrap et al.), relative to the half-width of the action box
 warmup_steps: 0             # updates start as soon as the buffer holds one minibatch
-# Update-to-data ratio. Lillicrap et al.: 1 update per environment step, i.e. 25,000 updates per
-# pixelworld iteration (25 episodes x 1000 steps). PLACEHOLDER
-updates_per_step: 0.1
+# Update-to-data ratio: gradient steps per first-episode transition added to the buffer.
+# Lillicrap et al.: 1 per environment step, i.e. 25,000 updates per pixelworld iteration
+# (25 episodes x 1000 steps). Measured on this project's 2 shared CPU cores (one torch thread,
+# the other core busy): one update (batch 64, 400-300 nets, TorchRL DDPGLoss + SoftUpdate + the
+# two Adams) costs 10-13 ms (11.4 ms in a full pixelworld iteration), so 1.0 would cost ~285 s
+# of updates per iteration (~4 h per 50-iteration run). 0.03 = 750 updates, ~8.6 s per
+# iteration, within the ~10 s budget chosen for the 20-trial sweeps. Two torch threads on the
+# shared cores made each update 75-570 ms: run DDPG with one thread (OMP_NUM_THREADS=1).
+updates_per_step: 0.03

@@ -7,20 +7,24 @@ each iteration the TorchRL ``Collector`` of :func:`rwdr.train.make_collector` sa
 ``task.episodes`` episodes of ``task.horizon`` steps, and each row's first episode (rows restart
 after an early delivery, like the REPS refit) goes to the replay buffer. After each batch,
 ``round(updates_per_step * transitions added)`` gradient steps follow, once the buffer holds
-``max(batch_size, warmup_steps)`` transitions. Evaluation and outputs are those of the REPS runs.
+``max(batch_size, warmup_steps)`` transitions. Evaluation and outputs are those of the REPS runs;
+``env_steps`` counts every collected frame, as there. The storage holds
+``min(buffer_size, iterations * episodes * horizon)`` transitions (a full pixelworld run: 10^6,
+about 3.5 GB of float32 pixels, allocated lazily). On shared CPUs run it with one torch thread.
 
 Networks (Lillicrap et al., Sec. 7, low-dimensional case): ``hidden`` = [400, 300], ReLU.
 
-* actor ``mu(s) = mid + half * tanh(.)``, the action box being ``mid +- half``;
+* actor ``mu(s) = center + scale * tanh(.)``, the action box being ``center +- scale``;
 * critic ``Q(s, a)``: the state goes through the first layer alone and the action joins at the
   second layer, as in the paper;
 * init: hidden layers U[-1/sqrt(f), 1/sqrt(f)] (f = fan-in), final layers U[-3e-3, 3e-3];
 * no batch normalisation (the paper used it in the low-dimensional case) and no dropout.
 
-The action space is treated in the box's normalised coordinates ``(a - mid) / half`` in
-[-1, 1], which is where Lillicrap et al.'s tasks live: the OU noise is ``ou_sigma * half`` in
+The action space is treated in the box's normalised coordinates ``(a - center) / scale`` in
+[-1, 1], which is where Lillicrap et al.'s tasks live: the OU noise is ``ou_sigma * scale`` in
 action units (pixelworld's box is +-0.05: the paper's sigma 0.2 in absolute units would be four
-times the box), and the critic reads the normalised action. The OU process is TorchRL's (its
+times the box's half-width, and clipping would make the exploration bang-bang), and the critic
+reads the normalised action. The OU process is TorchRL's (its
 default ``dt`` 0.01, as in OpenAI baselines) at full strength throughout: its ``eps`` is only
 annealed by ``OrnsteinUhlenbeckProcessModule.step``, which is never called, and its ``sigma``
 is not annealed (no ``sigma_min``). ``InitTracker`` resets the noise at each episode start. The
@@ -47,7 +51,7 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from tqdm.auto import tqdm
 
 from rwdr.evaluate import evaluate
-from rwdr.hooks import episode_batch
+from rwdr.hooks import episode_batch, first_episode_mask
 from rwdr.recorder import MetricsCSV, TensorBoard, write_summary
 from rwdr.tasks import Task
 
@@ -75,7 +79,7 @@ def fan_in_uniform_(layer: nn.Linear, bound: float | None = None) -> nn.Linear:
 
 
 class ActionBox(nn.Module):
-    """The affine map between the action box ``mid +- half`` and [-1, 1]."""
+    """The affine map between the action box ``center +- scale`` and [-1, 1]."""
 
     def __init__(self, spec: Bounded):
         super().__init__()
@@ -218,12 +222,13 @@ def make_replay_buffer(
 # -- diagnostics -------------------------------------------------------------------------------
 def discounted_returns_to_go(reward: torch.Tensor, valid: torch.Tensor, gamma: float):
     """[B, T] Monte-Carlo sum_k gamma^k r_{t+k} within each row's first episode."""
-    steps = reward.shape[-1]
-    index = torch.arange(steps, device=reward.device)
-    lag = index[None, :] - index[:, None]  # [t, j] = j - t
-    discount = torch.where(lag >= 0, gamma ** lag.clamp_min(0).to(reward.dtype), 0.0)
     masked = torch.where(valid, reward, torch.zeros_like(reward))
-    return masked @ discount.T
+    returns = torch.empty_like(masked)
+    running = torch.zeros_like(masked[..., 0])
+    for t in reversed(range(masked.shape[-1])):  # zero past the first episode: nothing leaks
+        running = masked[..., t] + gamma * running
+        returns[..., t] = running
+    return returns
 
 
 @torch.no_grad()
@@ -233,8 +238,7 @@ def critic_check(agent: DDPGAgent, batch: TensorDictBase, gamma: float) -> dict[
     ``q_pred`` / ``discounted_return``: means over all those steps (state, action taken);
     ``q_initial`` / ``discounted_return_initial``: the same at each episode's first step.
     """
-    done = batch.get(("next", "done")).squeeze(-1)
-    valid = (done.long().cumsum(-1) - done.long()) == 0
+    valid = first_episode_mask(batch.get(("next", "done")).squeeze(-1))
     reward = batch.get(("next", "reward")).squeeze(-1)
     returns = discounted_returns_to_go(reward, valid, gamma)
     q = agent.critic(batch.select("observation", "action")).get("state_action_value").squeeze(-1)
@@ -263,7 +267,7 @@ def _tensorboard_scalars(row: dict, success_names: list[str]) -> dict[str, float
     return scalars
 
 
-# Per-iteration DDPG columns (MetricsCSV keeps only its own columns; these go to TensorBoard).
+# Per-iteration DDPG columns, after the common ones in metrics.csv (and in TensorBoard).
 DDPG_COLUMNS = (
     "updates",
     "buffer",
@@ -295,7 +299,7 @@ def run_ddpg(cfg: DictConfig, task: Task, run_dir: Path) -> dict:
     warmup = max(b.batch_size, b.warmup_steps)
     success_names = list(task.success_keys)
 
-    metrics = MetricsCSV(run_dir / "metrics.csv", success_names)
+    metrics = MetricsCSV(run_dir / "metrics.csv", success_names, DDPG_COLUMNS)
     tensorboard = TensorBoard(run_dir / "tensorboard", cfg) if cfg.log.tensorboard else None
     progress = tqdm(
         total=cfg.iterations,
