@@ -240,3 +240,25 @@ def test_reps_with_rwpca_gets_close_to_the_lqr_optimum(tmp_path):
     assert first < 5 * oracle  # the initial controller is far from optimal
     assert summary["final_eval_return"] >= 1.15 * oracle, (summary["final_eval_return"], oracle)
     assert summary["dims"] <= params.n_features
+
+
+@pytest.mark.slow
+def test_rwpca_reps_learns_pixelworld(tmp_path):
+    """SPEC §5's prototype delivered 0.93 at iteration 15; make train delivers 1.0 at 10."""
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose(
+            "config",
+            overrides=[
+                "reducer=rwpca",
+                "iterations=20",
+                "eval.every=5",
+                "eval.episodes=200",
+                "log.progress=false",
+                "log.tensorboard=false",
+            ],
+        )
+    run(cfg, tmp_path)
+    rows = read_metrics(tmp_path)
+    evaluated = [r for r in rows if r["eval_return"]]
+    assert max(float(r["eval_delivery_rate"]) for r in evaluated) >= 0.9
+    assert float(rows[0]["train_return"]) < -500 and float(rows[-1]["train_return"]) > -200
