@@ -9,8 +9,8 @@ There is exactly one implementation of the rules, :class:`PixelWorldDynamics`, w
 torch tensors on any device. Two thin views sit on top of it:
 
 * :class:`PixelWorldEnv`, a TorchRL ``EnvBase`` with ``batch_size=[B]`` (partial resets through
-  ``_reset``; one ``torch.Generator`` per row, so row ``i`` seeded with ``seed + i`` replays the
-  single env seeded with ``seed + i``);
+  ``_reset``; one ``torch.Generator`` per row, so row ``i`` of the env seeded with ``seed``
+  replays the single env reset with ``seed=row_seeds(seed, B)[i]``);
 * :class:`PixelWorldGymEnv`, a Gymnasium env, registered as ``rwdr/PixelWorld-v0`` by
   ``import envs``.
 
@@ -313,10 +313,29 @@ class PixelWorldDynamics:
         return min(codes), max(codes)
 
 
-def _row_generators(seed: int | None, n: int) -> list[torch.Generator]:
+def row_seeds(seed: int | None, n: int) -> list[int]:
+    """The episode-stream seed of each of ``n`` rows of a batched env seeded with ``seed``.
+
+    Hashed through ``numpy.random.SeedSequence([seed, row])``, so that envs with nearby seeds
+    (runs with seeds 0, 1, 2, ... or a training and an evaluation env) share no row's stream;
+    ``seed + row`` would give seeds 0 and 1 all but one row in common. Row ``i`` replays the
+    Gymnasium env reset with ``seed=row_seeds(seed, n)[i]``.
+    """
     if seed is None:
         seed = int(torch.randint(0, 2**62, (1,)).item())
-    return [torch.Generator().manual_seed(int(seed) + i) for i in range(n)]
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0, got {seed}")
+    return [
+        int(
+            np.random.SeedSequence([seed, row]).generate_state(2, np.uint32).view(np.uint64)[0] >> 1
+        )
+        for row in range(n)
+    ]
+
+
+def _stream(seed: int) -> torch.Generator:
+    """The random stream of one row's (or one Gymnasium env's) episodes."""
+    return torch.Generator().manual_seed(int(seed))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -387,7 +406,7 @@ class PixelWorldEnv(EnvBase):
         return self.dynamics.params
 
     def _set_seed(self, seed: int | None):
-        self._generators = _row_generators(seed, self.batch_size[0])
+        self._generators = [_stream(s) for s in row_seeds(seed, self.batch_size[0])]
         self._noise = (
             torch.Generator().manual_seed(
                 int(torch.randint(0, 2**62, (1,), generator=self._generators[0]).item())
@@ -520,7 +539,7 @@ class PixelWorldGymEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None or self._generator is None:
             start = seed if seed is not None else int(self.np_random.integers(2**62))
-            (self._generator,) = _row_generators(start, 1)
+            self._generator = _stream(start)
             if self.params.pixel_noise > 0:
                 self._noise = torch.Generator().manual_seed(
                     int(torch.randint(0, 2**62, (1,), generator=self._generator).item())

@@ -14,7 +14,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 import envs
-from envs.pixelworld import PixelWorldEnv, PixelWorldGymEnv, PixelWorldParams
+from envs.pixelworld import PixelWorldEnv, PixelWorldGymEnv, PixelWorldParams, row_seeds
 
 ROOT = Path(__file__).resolve().parents[1]
 COIN, GOAL = np.array([0.2, 0.1]), np.array([0.9, 0.8])
@@ -92,7 +92,7 @@ def test_batched_equals_single_envs_for_a_whole_episode():
     batched = PixelWorldEnv(batch_size=batch, seed=seed)
     td = batched.reset()
     singles = [gym.make("rwdr/PixelWorld-v0") for _ in range(batch)]
-    first = [env.reset(seed=seed + i)[0] for i, env in enumerate(singles)]
+    first = [env.reset(seed=s)[0] for env, s in zip(singles, row_seeds(seed, batch), strict=True)]
     np.testing.assert_array_equal(td["observation"].numpy(), np.stack(first))
     alive = [True] * batch
     for t in range(horizon):
@@ -114,6 +114,15 @@ def test_batched_equals_single_envs_for_a_whole_episode():
         if not any(alive):
             break
     assert t == horizon - 1  # a whole episode: truncated at the horizon
+
+
+def test_nearby_seeds_share_no_row_stream():
+    seeds = [set(row_seeds(seed, 1000)) for seed in (0, 1, 2, 1_000_003)]
+    assert all(len(s) == 1000 for s in seeds)
+    assert all(not (a & b) for i, a in enumerate(seeds) for b in seeds[i + 1 :])
+    starts = [PixelWorldEnv(batch_size=25, seed=seed).reset()["state"] for seed in (0, 1)]
+    assert not (starts[0][1:] == starts[1][:-1]).all(-1).any()  # no row shifted by one
+    assert row_seeds(7, 3) == row_seeds(7, 5)[:3]
 
 
 def test_partial_reset_resets_only_masked_rows():
