@@ -22,6 +22,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from envs.specs import done_spec
+
 
 @dataclass(frozen=True)
 class LQRParams:
@@ -65,7 +67,6 @@ class RedundantLQREnv(EnvBase):
             self.device
         )
         bs = self.batch_size
-        flag = dict(shape=(*bs, 1), dtype=torch.bool, device=self.device)
         self.observation_spec = Composite(
             observation=Unbounded(shape=(*bs, p.n_features), device=self.device),
             state=Unbounded(shape=(*bs, p.state_dim), device=self.device),
@@ -77,13 +78,7 @@ class RedundantLQREnv(EnvBase):
             -p.max_action, p.max_action, shape=(*bs, p.action_dim), device=self.device
         )
         self.reward_spec = Unbounded(shape=(*bs, 1), device=self.device)
-        self.done_spec = Composite(
-            done=Unbounded(**flag),
-            terminated=Unbounded(**flag),
-            truncated=Unbounded(**flag),
-            shape=bs,
-            device=self.device,
-        )
+        self.done_spec = done_spec(bs, self.device)
         self._set_seed(seed)
         self._x = torch.zeros(*bs, p.state_dim, device=self.device)
         self._t = torch.zeros(*bs, 1, dtype=torch.long, device=self.device)

@@ -66,6 +66,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from envs.specs import done_spec, flag_spec
+
 # Guard for cell indices (in cells): the SPEC's floor/ceil are meant in exact arithmetic, and
 # positions are float32.
 _INDEX_EPS = 1e-5
@@ -366,28 +368,21 @@ class PixelWorldEnv(EnvBase):
         p = self.dynamics.params
         bs = self.batch_size
         low, high = self.dynamics.observation_bounds()
-        flag = dict(shape=(*bs, 1), dtype=torch.bool, device=self.device)
         self.observation_spec = Composite(
             observation=Unbounded(shape=(*bs, p.n_features), device=self.device)
             if math.isinf(high)
             else Bounded(low, high, shape=(*bs, p.n_features), device=self.device),
             state=Unbounded(shape=(*bs, 4), device=self.device),
             step_count=Unbounded(shape=(*bs, 1), dtype=torch.int64, device=self.device),
-            coin_collected=Unbounded(**flag),
-            delivered=Unbounded(**flag),
-            bumped=Unbounded(**flag),
+            coin_collected=flag_spec(bs, self.device),
+            delivered=flag_spec(bs, self.device),
+            bumped=flag_spec(bs, self.device),
             shape=bs,
             device=self.device,
         )
         self.action_spec = Bounded(-p.max_speed, p.max_speed, shape=(*bs, 2), device=self.device)
         self.reward_spec = Unbounded(shape=(*bs, 1), device=self.device)
-        self.done_spec = Composite(
-            done=Unbounded(**flag),
-            terminated=Unbounded(**flag),
-            truncated=Unbounded(**flag),
-            shape=bs,
-            device=self.device,
-        )
+        self.done_spec = done_spec(bs, self.device)
         self._set_seed(seed)
         self._state = self._placeholder_state()
 
