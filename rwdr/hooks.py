@@ -17,6 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
 
 from rwdr.policies import LinearGaussianHead, controller_kl
+from rwdr.recorder import namespaced_scalars
 
 
 def first_episode_mask(done: torch.Tensor) -> torch.Tensor:
@@ -217,17 +218,9 @@ class IterationLog(TrainerHookBase):
 
     def _log_tensorboard(self, row: dict) -> None:
         step = row["env_steps"]
-        train = {
-            k: row[k]
-            for k in row
-            if k in ("train_return", "dims", "eta", "kl", "sample_kl", "ess", "skipped", "samples")
-        }
-        train.update({k: row[k] for k in row if k.startswith("train_") and k != "train_return"})
-        scalars = {f"train/{k.removeprefix('train_')}": v for k, v in train.items()}
-        scalars.update(
-            {f"eval/{k.removeprefix('eval_')}": v for k, v in row.items() if k.startswith("eval_")}
-        )
-        scalars["time/iteration_seconds"] = row["seconds"]
+        train_keys = ["dims", "eta", "kl", "sample_kl", "ess", "skipped", "samples"]
+        train_keys += [k for k in row if k.startswith("train_")]
+        scalars = namespaced_scalars(row, train_keys)
         self.tensorboard.scalars(scalars, step)
         every = self.config.log.components_every
         if self.components is not None and (self.iteration == 1 or self.iteration % every == 0):

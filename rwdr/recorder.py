@@ -6,6 +6,7 @@ import csv
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -77,6 +78,35 @@ def write_summary(path: Path, summary: dict[str, Any], config: DictConfig) -> No
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(payload, indent=2, default=float))
     tmp.replace(path)
+
+
+def namespaced_scalars(row: dict[str, Any], train_keys) -> dict[str, Any]:
+    """A metrics row as TensorBoard scalars: ``train_keys`` under train/, eval_* under eval/,
+    the iteration's wall time under time/."""
+    scalars = {f"train/{k.removeprefix('train_')}": row[k] for k in train_keys if k in row}
+    scalars.update(
+        {f"eval/{k.removeprefix('eval_')}": v for k, v in row.items() if k.startswith("eval_")}
+    )
+    scalars["time/iteration_seconds"] = row["seconds"]
+    return scalars
+
+
+def open_run_outputs(
+    run_dir: Path, config: DictConfig, success_names: list[str], description: str, extra_columns=()
+):
+    """metrics.csv, TensorBoard (when ``log.tensorboard``) and the progress bar of one run."""
+    from tqdm.auto import tqdm
+
+    metrics = MetricsCSV(run_dir / "metrics.csv", success_names, extra_columns)
+    tensorboard = TensorBoard(run_dir / "tensorboard", config) if config.log.tensorboard else None
+    progress = tqdm(
+        total=config.iterations,
+        desc=description,
+        unit="it",
+        disable=not config.log.progress,
+        file=sys.stderr,
+    )
+    return metrics, tensorboard, progress
 
 
 class TensorBoard:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import random
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -25,7 +24,6 @@ from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
 from torchrl.trainers import Trainer  # noqa: E402
-from tqdm.auto import tqdm  # noqa: E402
 
 from rwdr.config import ConfigError, register_configs, validate  # noqa: E402
 from rwdr.errors import exit_with, report_config_errors  # noqa: E402
@@ -33,7 +31,7 @@ from rwdr.evaluate import evaluate  # noqa: E402
 from rwdr.hooks import IterationLog, RefitStepper, episode_batch  # noqa: E402
 from rwdr.objectives import make_algorithm  # noqa: E402
 from rwdr.policies import LinearGaussianHead, make_policy  # noqa: E402
-from rwdr.recorder import MetricsCSV, TensorBoard, write_summary  # noqa: E402
+from rwdr.recorder import TensorBoard, open_run_outputs, write_summary  # noqa: E402
 from rwdr.reducers import Identity, make_reducer  # noqa: E402
 from rwdr.tasks import Task, make_task  # noqa: E402
 
@@ -156,14 +154,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         logger=None,
     )
 
-    metrics = MetricsCSV(run_dir / "metrics.csv", list(task.success_keys))
-    tensorboard = TensorBoard(run_dir / "tensorboard", cfg) if cfg.log.tensorboard else None
-    progress = tqdm(
-        total=cfg.iterations,
-        desc=f"{task.name} {cfg.reducer.name}/{cfg.algo.name}",
-        unit="it",
-        disable=not cfg.log.progress,
-        file=sys.stderr,
+    metrics, tensorboard, progress = open_run_outputs(
+        run_dir, cfg, list(task.success_keys), f"{task.name} {cfg.reducer.name}/{cfg.algo.name}"
     )
     log = IterationLog(
         stepper,

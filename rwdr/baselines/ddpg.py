@@ -34,7 +34,6 @@ noise is off under DETERMINISTIC exploration, and evaluation calls the actor alo
 from __future__ import annotations
 
 import math
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,11 +47,10 @@ from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import InitTracker, TransformedEnv
 from torchrl.modules import Actor, OrnsteinUhlenbeckProcessModule, ValueOperator
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
-from tqdm.auto import tqdm
 
 from rwdr.evaluate import evaluate
 from rwdr.hooks import episode_batch, first_episode_mask
-from rwdr.recorder import MetricsCSV, TensorBoard, write_summary
+from rwdr.recorder import namespaced_scalars, open_run_outputs, write_summary
 from rwdr.tasks import Task
 
 # Lillicrap et al. (2016), Sec. 7: final layers of actor and critic U[-3e-3, 3e-3], "to ensure the
@@ -252,15 +250,7 @@ def critic_check(agent: DDPGAgent, batch: TensorDictBase, gamma: float) -> dict[
 
 def _tensorboard_scalars(row: dict, success_names: list[str]) -> dict[str, float]:
     train_keys = ["train_return", "dims", *[f"train_{k}" for k in success_names], *DDPG_COLUMNS]
-    scalars = {
-        f"train/{k.removeprefix('train_')}": row[k]
-        for k in train_keys
-        if k in row and k != "update_seconds"
-    }
-    scalars.update(
-        {f"eval/{k.removeprefix('eval_')}": v for k, v in row.items() if k.startswith("eval_")}
-    )
-    scalars["time/iteration_seconds"] = row["seconds"]
+    scalars = namespaced_scalars(row, [k for k in train_keys if k != "update_seconds"])
     scalars["time/update_seconds"] = row["update_seconds"]
     if row["updates"]:
         scalars["time/seconds_per_update"] = row["update_seconds"] / row["updates"]
@@ -299,14 +289,8 @@ def run_ddpg(cfg: DictConfig, task: Task, run_dir: Path) -> dict:
     warmup = max(b.batch_size, b.warmup_steps)
     success_names = list(task.success_keys)
 
-    metrics = MetricsCSV(run_dir / "metrics.csv", success_names, DDPG_COLUMNS)
-    tensorboard = TensorBoard(run_dir / "tensorboard", cfg) if cfg.log.tensorboard else None
-    progress = tqdm(
-        total=cfg.iterations,
-        desc=f"{task.name} ddpg",
-        unit="it",
-        disable=not cfg.log.progress,
-        file=sys.stderr,
+    metrics, tensorboard, progress = open_run_outputs(
+        run_dir, cfg, success_names, f"{task.name} ddpg", DDPG_COLUMNS
     )
     env_steps = episodes_seen = updates_total = 0
     update_seconds_total = 0.0
