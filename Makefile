@@ -41,7 +41,7 @@ METHODS ?= none,pre_pca,cmi,pca,rwpca,ddpg
 REPRO_ARGS ?= iterations=50 eval.every=5
 reproduce-pixelworld: $(STAMP)
 	$(PY) -m rwdr.train -m hydra/launcher=parallel +method=$(METHODS) 'seed=range(0,$(SEEDS))' \
-		skip_finished=true log.progress=false $(REPRO_ARGS) \
+		skip_finished=true resume=true log.progress=false $(REPRO_ARGS) \
 		hydra.sweep.dir=$(SWEEP_DIR) 'hydra.sweep.subdir="$${method}/seed=$${seed}"'
 	$(PY) -m rwdr.report $(SWEEP_DIR) --expected-seeds $(SEEDS)
 

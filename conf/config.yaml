@@ -21,6 +21,8 @@ kl_stop: 0.1           # SPEC §1 step 7: KL(pi_new || pi_old) averaged over the
 # Off by default: measured on pixelworld, the controller KL is ~0.04-0.09 from iteration 1 on while
 # the return still climbs (-800 -> -90 over 4 iterations), so the rule would stop at iteration 1.
 stop_on_convergence: false
+skip_finished: false   # sweeps: a run folder with summary.json is not run again
+resume: false          # continue from the run folder's checkpoint.pt (written every iteration)
 
 policy:
   covariance: diag     # pixelworld: diagonal (paper)

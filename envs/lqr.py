@@ -87,6 +87,14 @@ class RedundantLQREnv(EnvBase):
         self.rng = torch.Generator()
         self.rng.manual_seed(seed if seed is not None else int(torch.seed() % 2**62))
 
+    def rng_state(self) -> list[torch.Tensor]:
+        """The env's generator state: what a checkpoint keeps."""
+        return [self.rng.get_state()]
+
+    def set_rng_state(self, states: list[torch.Tensor]) -> None:
+        (state,) = states
+        self.rng.set_state(state)
+
     def _observe(self, x):
         p = self.params
         clean = torch.cat([x, x @ self.mixing.T], -1)

@@ -410,6 +410,20 @@ class PixelWorldEnv(EnvBase):
             else None
         )
 
+    def _all_generators(self) -> list[torch.Generator]:
+        return [*self._generators, *([self._noise] if self._noise is not None else [])]
+
+    def rng_state(self) -> list[torch.Tensor]:
+        """Every row's generator state (and the pixel noise's): what a checkpoint keeps."""
+        return [generator.get_state() for generator in self._all_generators()]
+
+    def set_rng_state(self, states: list[torch.Tensor]) -> None:
+        generators = self._all_generators()
+        if len(states) != len(generators):
+            raise ValueError(f"rng state has {len(states)} generators, this env {len(generators)}")
+        for generator, state in zip(generators, states, strict=True):
+            generator.set_state(state)
+
     def _output(self, state, reward=None, terminated=None, truncated=None, events=None):
         b = self.batch_size[0]
         zeros = torch.zeros(b, 1, dtype=torch.bool, device=self.device)

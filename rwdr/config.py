@@ -157,6 +157,7 @@ class Config:
     stop_on_convergence: bool = False
     method: str = "custom"  # a Fig. 4 method name when set through the method group
     skip_finished: bool = False  # a run folder with summary.json is not run again (sweeps)
+    resume: bool = False  # continue the run folder's last checkpoint.pt (if any)
 
 
 def register_configs() -> None:

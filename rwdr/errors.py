@@ -19,6 +19,7 @@ from omegaconf.errors import OmegaConfBaseException
 from rwdr.config import ConfigError
 
 EXIT_CONFIG_ERROR = 2
+EXIT_RUN_ERROR = 3  # the run itself stopped (non-finite data); outputs so far are kept
 _NOISE = (
     "full_key:",
     "object_type=",
@@ -57,16 +58,30 @@ def one_line(error: BaseException) -> str:
     return "; ".join(parts)
 
 
-def exit_with(error: BaseException) -> None:
-    print(f"rwdr: error: {one_line(error)}", file=sys.stderr)
-    sys.exit(EXIT_CONFIG_ERROR)
+class RunFailed(RuntimeError):
+    """A sweep job that stopped with a one-line reason (already printed and in error.txt)."""
+
+    def __init__(self, message: str, code: int = EXIT_RUN_ERROR):
+        super().__init__(message)
+        self.code = code
+
+
+def exit_with(error: BaseException | str, code: int = EXIT_CONFIG_ERROR) -> None:
+    message = error if isinstance(error, str) else one_line(error)
+    print(f"rwdr: error: {message}", file=sys.stderr)
+    sys.exit(code)
 
 
 def _condensing_run_and_report(func):
     try:
         return func()
+    except RunFailed as error:  # a sweep's failed job, re-raised by Hydra after the others ran
+        exit_with(f"{error} (the sweep's other jobs ran)", error.code)
     except (ConfigError, HydraException, OmegaConfBaseException) as error:
         exit_with(error)
+    except OSError as error:  # e.g. an output folder that cannot be made or written
+        where = f"cannot write {error.filename}: " if error.filename else ""
+        exit_with(f"{where}{error.strerror or error}")
 
 
 @contextlib.contextmanager

@@ -62,6 +62,22 @@ def episode_batch(batch: TensorDictBase, success_keys: dict[str, str]) -> Episod
     return EpisodeBatch(samples=batch[valid], episode_returns=rtg[:, 0], successes=successes)
 
 
+class NonFiniteBatchError(RuntimeError):
+    """A collected batch with NaN or infinite rewards or observations: the run must stop."""
+
+
+def check_finite_batch(samples: TensorDictBase, iteration: int) -> None:
+    for key in ("observation", ("next", "reward"), ("next", "observation")):
+        values = samples.get(key)
+        bad = int((~torch.isfinite(values)).sum())
+        if bad:
+            name = key if isinstance(key, str) else "/".join(key)
+            raise NonFiniteBatchError(
+                f"iteration {iteration}: {bad} non-finite values in {name!r} of the collected "
+                "batch; the run stopped before the refit"
+            )
+
+
 class RefitStepper(OptimizationStepper):
     """Algorithm 1, steps 2-6: weights, reducer refit, weighted-ML controller refit."""
 
@@ -81,6 +97,7 @@ class RefitStepper(OptimizationStepper):
         self.success_keys = success_keys
         self.use_time_features = use_time_features
         self.skipped_total = 0
+        self.iterations_done = 0
         self.last: dict[str, float] = {}
 
     def _value_features(self, observation, step) -> torch.Tensor:
@@ -96,6 +113,8 @@ class RefitStepper(OptimizationStepper):
     def _refit(self, batch: TensorDictBase) -> TensorDictBase:
         episodes = episode_batch(batch, self.success_keys)
         samples = episodes.samples
+        self.iterations_done += 1
+        check_finite_batch(samples, self.iterations_done)
         phi, step = samples.get("observation"), samples.get("step_count")
         dual_input = TensorDict(
             psi=self._value_features(phi, step),
@@ -142,10 +161,11 @@ class RefitStepper(OptimizationStepper):
         return TensorDict(kl=torch.as_tensor(math.nan), eta=torch.as_tensor(math.nan))
 
     def state_dict(self):
-        return {"skipped_total": self.skipped_total}
+        return {"skipped_total": self.skipped_total, "iterations_done": self.iterations_done}
 
     def load_state_dict(self, state_dict):
         self.skipped_total = state_dict.get("skipped_total", 0)
+        self.iterations_done = state_dict.get("iterations_done", 0)
 
 
 class IterationLog(TrainerHookBase):
@@ -237,6 +257,8 @@ class IterationLog(TrainerHookBase):
             "env_steps": self.env_steps,
             "episodes": self.episodes,
             "converged": self.converged,
+            "eval_history": list(self.eval_history),
+            "last_row": dict(self.last_row),
         }
 
     def load_state_dict(self, state_dict):

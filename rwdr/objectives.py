@@ -42,6 +42,16 @@ SPEC section 5 are handled as follows:
   variable ``x`` (in the scaled units). ``eta_min`` (1e-10) keeps ``delta/eta`` finite when the
   KL bound is inactive (constant returns, a single sample, ``eps >= log N``); the optimiser then
   drives ``x`` down and the weights are those of the hard maximum of ``delta``.
+* **Constant returns** (``b`` constant to ``1e-12`` relative, also without ``scale_returns``):
+  the dual's infimum lies at ``eta -> 0`` with ``v = eta w``, ``w`` minimising
+  ``c.w + log(mean_i exp(A_i w))``, whenever that minimum is ``>= -eps``: the weights are
+  ``p = softmax(A w)``, the distribution closest to uniform (in KL) that meets the dual's
+  matching constraints ``sum_i p_i A_i + c = 0`` (uniform for the episodic form; for the
+  step-based forms uniform only if ``mean psi = mean psi'``). This information projection
+  is solved directly (L-BFGS over ``w``), since at ``eta ~ eta_min`` the joint solver only
+  sees the ratio ``v/eta`` through rounding noise. If it does not converge (no finite
+  minimiser, e.g. ``bellman`` with terminal steps) or its KL exceeds ``eps``, the joint solver
+  runs as for any other batch.
 * **Solver**: L-BFGS on ``(x, u)`` with ``v = P u``, ``P`` a fixed whitening preconditioner
   (same minimiser, far fewer iterations with correlated features), alternated with an exact
   1-D minimisation over eta, restarted until the gradient is below ``tolerance_grad``.
@@ -477,6 +487,43 @@ def _preconditioner(
     return (U * lam.rsqrt()) @ U.T
 
 
+def _information_projection(
+    A: torch.Tensor,
+    c: torch.Tensor | None,
+    P: torch.Tensor | None,
+    epsilon: float,
+    convergence_tol: float,
+    **lbfgs,
+) -> tuple[torch.Tensor | None, int]:
+    """``(u, iterations)``: ``w = P u`` minimises ``c.w + log(mean_i exp(A_i w))`` (constant
+    returns, see the module docstring); ``u`` is ``None`` unless L-BFGS converged (largest
+    entry of the gradient ``c + sum_i p_i A_i``, ``p = softmax(A w)``, ``<= convergence_tol``)
+    and ``KL(p || uniform) = -min <= epsilon``."""
+    n = A.shape[0]
+    u = torch.zeros(A.shape[1], dtype=A.dtype, device=A.device, requires_grad=True)
+
+    def closure() -> torch.Tensor:
+        u.grad = None
+        w = u if P is None else P @ u
+        f = torch.logsumexp(A @ w, 0) - math.log(n)
+        if c is not None:
+            f = f + c @ w
+        f.backward()
+        return f
+
+    opt = torch.optim.LBFGS([u], lr=1.0, line_search_fn="strong_wolfe", **lbfgs)
+    opt.step(closure)
+    f = closure().detach()
+    with torch.no_grad():
+        w = u if P is None else P @ u
+        grad_w = A.T @ torch.softmax(A @ w, 0) + (0.0 if c is None else c)
+    iterations = opt.state[u].get("n_iter", 0)
+    ok = bool(torch.isfinite(u).all() and torch.isfinite(f) and f >= -epsilon)
+    if ok and bool(grad_w.abs().max() <= convergence_tol):
+        return u.detach(), iterations
+    return None, iterations
+
+
 def _with_autograd(fn):
     """Run ``fn`` with autograd on, also when called under ``no_grad`` or ``inference_mode``."""
 
@@ -562,8 +609,8 @@ def solve_reps_dual(
     zero = torch.zeros((), dtype=DTYPE, device=b.device)
     b_mean = b.mean() if n else zero
     b_std = b.std(correction=0) if n else zero
-    if scale_returns:
-        constant = n == 0 or not bool(b_std > _RETURN_CONST_TOL * b.abs().max())
+    constant = n == 0 or not bool(b_std > _RETURN_CONST_TOL * b.abs().max())
+    if scale_returns or constant:
         scale = zero + 1.0 if constant else b_std
         shift = b_mean
         b_s = torch.zeros_like(b) if constant else (b - b_mean) / b_std
@@ -599,7 +646,25 @@ def solve_reps_dual(
         return g
 
     num_iter, grad_max = 0, zero + float("nan")
-    if inputs_finite and n > 0:
+    projection = None
+    if constant and inputs_finite and n > 1:
+        projection, num_iter = _information_projection(
+            A,
+            c,
+            P,
+            epsilon,
+            convergence_tol,
+            max_iter=max_iter,
+            max_eval=int(max_iter * 1.25) + 1,
+            tolerance_grad=tolerance_grad,
+            tolerance_change=tolerance_change,
+            history_size=history_size,
+        )
+    if projection is not None:  # bound inactive: eta at its floor, v = eta w
+        with torch.no_grad():
+            theta[0] = math.log(eta_min) - 30.0
+            theta[1:] = eta_of(theta[0]) * projection
+    elif inputs_finite and n > 0:
         previous = math.inf
         for _ in range(max_restarts + 1):
             opt = torch.optim.LBFGS(
@@ -634,6 +699,7 @@ def solve_reps_dual(
             if grad_u <= tolerance_grad or not previous - value > tolerance_change:
                 break
             previous = value
+    if inputs_finite and n > 0:
         # gradient in the dual's own variables (x, v) for the report
         xv = torch.cat([theta.detach()[:1], v_of(theta.detach()[1:])]).requires_grad_(True)
         reps_dual(eta_of(xv[0]), xv[1:], problem, epsilon, ridge, ridge_constant).backward()

@@ -251,6 +251,20 @@ class LinearGaussianHead(nn.Module):
         if isinstance(stored_K, torch.Tensor) and stored_K.ndim == 2:
             if stored_K.shape[0] == self.n_actions and stored_K.shape[1] != self.n_features:
                 self.K = self.K.new_zeros(stored_K.shape)
+        for name in ("k", "K", "scale_tril"):  # the stored layout: resumed runs are bit-exact
+            stored, current = state_dict.get(prefix + name), getattr(self, name)
+            if isinstance(stored, torch.Tensor) and stored.shape == current.shape:
+                if stored.stride() != current.stride():
+                    setattr(
+                        self,
+                        name,
+                        torch.empty_strided(
+                            stored.shape,
+                            stored.stride(),
+                            dtype=current.dtype,
+                            device=current.device,
+                        ),
+                    )
         stored_tril = state_dict.get(prefix + "scale_tril")
         if self.is_diagonal and isinstance(stored_tril, torch.Tensor) and stored_tril.ndim == 2:
             if (stored_tril - torch.diag(stored_tril.diagonal())).abs().max() > 0:

@@ -6,6 +6,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -42,18 +43,52 @@ def flatten(config: dict, prefix: str = "") -> dict[str, Any]:
 
 
 class MetricsCSV:
-    """One row per iteration, flushed at once so a killed run keeps every finished iteration."""
+    """One row per iteration, flushed at once so a killed run keeps every finished iteration.
 
-    def __init__(self, path: Path, success_names: list[str], extra_columns=()):
+    A new run moves an existing file aside (``metrics.<time>.csv.bak``). A resumed run
+    (``resume_after=k``) keeps the rows of iterations 1..k and appends to them; rows past k (an
+    iteration finished after the last checkpoint) are dropped, the original kept as ``.bak``.
+    """
+
+    def __init__(self, path: Path, success_names: list[str], extra_columns=(), resume_after=None):
         self.path = path
-        if path.exists():  # a rerun starts over; keep what the earlier attempt wrote
-            path.replace(path.with_name(f"{path.stem}.{time.strftime('%Y%m%d-%H%M%S')}.csv.bak"))
         extra = [f"{split}_{name}" for split in ("train", "eval") for name in success_names]
         self.columns = [*BASE_COLUMNS, *extra, *DIAGNOSTIC_COLUMNS, *extra_columns]
-        self._file = open(path, "w", newline="")  # noqa: SIM115  (kept open for the run)
+        if resume_after is not None and path.exists():
+            self._file = self._reopen(resume_after)
+        else:
+            if path.exists():  # a rerun starts over; keep what the earlier attempt wrote
+                path.replace(self._backup_name())
+            self._file = open(path, "w", newline="")  # noqa: SIM115  (kept open for the run)
+            csv.DictWriter(self._file, self.columns).writeheader()
+            self._file.flush()
         self._writer = csv.DictWriter(self._file, self.columns, extrasaction="ignore")
-        self._writer.writeheader()
-        self._file.flush()
+
+    def _backup_name(self) -> Path:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        return self.path.with_name(f"{self.path.stem}.{stamp}.csv.bak")
+
+    def _reopen(self, resume_after: int):
+        with open(self.path, newline="") as file:
+            reader = csv.DictReader(file)
+            header, rows = reader.fieldnames, list(reader)
+        if header != self.columns:
+            raise ValueError(
+                f"{self.path}: columns {header} differ from this run's {self.columns}; "
+                "resume with the same config"
+            )
+        kept = [row for row in rows if int(row["iteration"]) <= resume_after]
+        if len(kept) != len(rows):
+            shutil.copy2(self.path, self._backup_name())
+        tmp = self.path.with_name(f"{self.path.name}.tmp")
+        with open(tmp, "w", newline="") as file:
+            writer = csv.DictWriter(file, self.columns)
+            writer.writeheader()
+            writer.writerows(kept)
+            file.flush()
+            os.fsync(file.fileno())
+        tmp.replace(self.path)
+        return open(self.path, "a", newline="")  # noqa: SIM115  (kept open for the run)
 
     def write(self, row: dict[str, Any]) -> None:
         self._writer.writerow({k: _cell(row.get(k)) for k in self.columns})
@@ -92,15 +127,31 @@ def namespaced_scalars(row: dict[str, Any], train_keys) -> dict[str, Any]:
 
 
 def open_run_outputs(
-    run_dir: Path, config: DictConfig, success_names: list[str], description: str, extra_columns=()
+    run_dir: Path,
+    config: DictConfig,
+    success_names: list[str],
+    description: str,
+    extra_columns=(),
+    resumed_at: dict | None = None,
 ):
-    """metrics.csv, TensorBoard (when ``log.tensorboard``) and the progress bar of one run."""
+    """metrics.csv, TensorBoard (when ``log.tensorboard``) and the progress bar of one run.
+
+    ``resumed_at`` (``{"iteration": k, "env_steps": n}`` of the checkpoint) continues the
+    outputs of an earlier attempt: metrics rows past k and TensorBoard events past n are dropped.
+    """
     from tqdm.auto import tqdm
 
-    metrics = MetricsCSV(run_dir / "metrics.csv", success_names, extra_columns)
-    tensorboard = TensorBoard(run_dir / "tensorboard", config) if config.log.tensorboard else None
+    resumed_at = resumed_at or {}
+    metrics = MetricsCSV(
+        run_dir / "metrics.csv", success_names, extra_columns, resumed_at.get("iteration")
+    )
+    tensorboard = None
+    if config.log.tensorboard:
+        purge = resumed_at["env_steps"] + 1 if resumed_at else None
+        tensorboard = TensorBoard(run_dir / "tensorboard", config, purge_step=purge)
     progress = tqdm(
         total=config.iterations,
+        initial=resumed_at.get("iteration", 0),
         desc=description,
         unit="it",
         disable=not config.log.progress,
@@ -112,10 +163,11 @@ def open_run_outputs(
 class TensorBoard:
     """Scalars under train/, eval/, time/; hyperparameters as a table; components as images."""
 
-    def __init__(self, log_dir: Path, config: DictConfig):
+    def __init__(self, log_dir: Path, config: DictConfig, purge_step: int | None = None):
         from torch.utils.tensorboard import SummaryWriter
 
-        self.writer = SummaryWriter(log_dir=str(log_dir))
+        # purge_step: a resumed run hides the events an earlier attempt wrote past its checkpoint
+        self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step)
         flat = flatten(OmegaConf.to_container(config, resolve=True))
         rows = "\n".join(f"|{k}|{v}|" for k, v in flat.items())
         self.writer.add_text("hyperparameters", f"|parameter|value|\n|-|-|\n{rows}")

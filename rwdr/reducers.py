@@ -194,12 +194,16 @@ class _Reducer(nn.Module):
         self._buffers[name] = value.detach().to(device=current.device, dtype=dtype).clone()
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        # The stored n (or landmark count, or k) may differ from ours: resize before copying.
+        # The stored n (or landmark count, or k) may differ from ours: resize before copying,
+        # in the stored memory layout (a transposed layout changes matmul rounding, and a
+        # resumed run must compute bit for bit what the uninterrupted one did).
         for name, current in self._buffers.items():
             stored = state_dict.get(prefix + name)
-            if current is not None and stored is not None and stored.shape != current.shape:
-                self._buffers[name] = torch.empty(
-                    stored.shape, dtype=current.dtype, device=current.device
+            if current is None or not isinstance(stored, Tensor):
+                continue
+            if stored.shape != current.shape or stored.stride() != current.stride():
+                self._buffers[name] = torch.empty_strided(
+                    stored.shape, stored.stride(), dtype=current.dtype, device=current.device
                 )
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 

@@ -477,9 +477,13 @@ def problems(
         if not run.finished:
             last = run.last_iteration
             at = f"last iteration {last}" if last is not None else "no iteration recorded"
-            out.append(
-                (run.method, run.seed, f"failed or incomplete (no summary.json), {at}: {where}")
+            error = run.path / "error.txt"  # written by rwdr.train when a run stops on an error
+            what = (
+                f"failed ({error.read_text().strip()})"
+                if error.exists()
+                else "failed or incomplete (no summary.json)"
             )
+            out.append((run.method, run.seed, f"{what}, {at}: {where}"))
         elif not math.isfinite(run.final("final_eval_return", "eval_return")):
             out.append((run.method, run.seed, f"finished without a finite final return: {where}"))
         for note in run.notes:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import random
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -21,14 +22,29 @@ import hydra  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from hydra.types import RunMode  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
 from torchrl.trainers import Trainer  # noqa: E402
 
+from rwdr.checkpoint import (  # noqa: E402
+    Checkpointer,
+    CheckpointError,
+    check_same_run,
+    latest_checkpoint,
+    load_checkpoint,
+)
 from rwdr.config import ConfigError, register_configs, validate  # noqa: E402
-from rwdr.errors import exit_with, report_config_errors  # noqa: E402
+from rwdr.errors import (  # noqa: E402
+    EXIT_CONFIG_ERROR,
+    EXIT_RUN_ERROR,
+    RunFailed,
+    exit_with,
+    one_line,
+    report_config_errors,
+)
 from rwdr.evaluate import evaluate  # noqa: E402
-from rwdr.hooks import IterationLog, RefitStepper, episode_batch  # noqa: E402
+from rwdr.hooks import IterationLog, NonFiniteBatchError, RefitStepper, episode_batch  # noqa: E402
 from rwdr.objectives import make_algorithm  # noqa: E402
 from rwdr.policies import LinearGaussianHead, make_policy  # noqa: E402
 from rwdr.recorder import TensorBoard, open_run_outputs, write_summary  # noqa: E402
@@ -88,13 +104,16 @@ def initial_controller_observations(cfg: DictConfig, task: Task, n_samples: int)
     return torch.cat(chunks)[:n_samples]
 
 
-def build_reducer(cfg: DictConfig, task: Task) -> torch.nn.Module:
-    """The configured reducer (each class takes the options of the flat config it knows)."""
+def build_reducer(cfg: DictConfig, task: Task, pretrain: bool = True) -> torch.nn.Module:
+    """The configured reducer (each class takes the options of the flat config it knows).
+
+    ``pretrain=False`` skips pre_pca's pretraining (a resumed run loads the fitted state).
+    """
     options = OmegaConf.to_container(cfg.reducer)
     name = options.pop("name")
     pretrain_samples = options.pop("pretrain_samples")
     reducer = make_reducer(name, task.n_features, strict=False, seed=cfg.seed, **options)
-    if name == "pre_pca":
+    if name == "pre_pca" and pretrain:
         samples = pretrain_samples or task.episodes * task.horizon
         reducer.pretrain(initial_controller_observations(cfg, task, samples))
     return reducer
@@ -113,6 +132,19 @@ def make_components_drawer(task: Task, reducer, tensorboard: TensorBoard, shown:
     return draw
 
 
+def resume_point(cfg: DictConfig, run_dir: Path) -> dict | None:
+    """The checkpoint to continue from (``resume=true``), checked to belong to this config."""
+    path = latest_checkpoint(run_dir) if cfg.resume else None
+    if path is None:
+        if cfg.resume:
+            print(f"rwdr: no checkpoint in {run_dir}: starting from iteration 1", file=sys.stderr)
+        return None
+    checkpoint = load_checkpoint(path)
+    check_same_run(path, checkpoint["config"], cfg)
+    print(f"rwdr: resuming {run_dir} after iteration {checkpoint['iteration']}", file=sys.stderr)
+    return checkpoint
+
+
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     validate(cfg)
     start = time.perf_counter()
@@ -123,9 +155,12 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     if cfg.baseline.name == "ddpg":
         from rwdr.baselines.ddpg import run_ddpg
 
+        if cfg.resume:  # its replay buffer (up to 1e6 frames) is not checkpointed
+            print("rwdr: baseline=ddpg does not resume: starting over", file=sys.stderr)
         return run_ddpg(cfg, task, run_dir)
 
-    reducer = build_reducer(cfg, task).to(device)
+    checkpoint = resume_point(cfg, run_dir)
+    reducer = build_reducer(cfg, task, pretrain=checkpoint is None).to(device)
     head = make_head(cfg, reducer.n_components, task.n_actions).to(device)
     policy = make_policy(reducer, head)
     algorithm = make_algorithm(cfg.algo.name, **algorithm_options(cfg))
@@ -154,8 +189,13 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         logger=None,
     )
 
+    resumed_at = checkpoint["modules"]["log"] if checkpoint else None
     metrics, tensorboard, progress = open_run_outputs(
-        run_dir, cfg, list(task.success_keys), f"{task.name} {cfg.reducer.name}/{cfg.algo.name}"
+        run_dir,
+        cfg,
+        list(task.success_keys),
+        f"{task.name} {cfg.reducer.name}/{cfg.algo.name}",
+        resumed_at=resumed_at,
     )
     log = IterationLog(
         stepper,
@@ -167,8 +207,26 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         components=make_components_drawer(task, reducer, tensorboard, cfg.log.components_shown),
     )
     log.register(trainer)
+    checkpointer = Checkpointer(
+        run_dir,
+        cfg,
+        modules={"reducer": reducer, "head": head, "stepper": stepper, "log": log},
+        envs={"train": train_env, "eval": eval_env},
+        log=log,
+    )
+    checkpointer.register(trainer)
     try:
-        trainer.train()
+        if checkpoint is not None:  # after the collector's first reset, which it discards
+            unrestored = checkpointer.restore(checkpoint)
+            if unrestored:
+                print(
+                    f"rwdr: the {' and '.join(unrestored)} env of task {task.name} keeps no "
+                    "random state: the resumed run is not bit-identical to an uninterrupted one",
+                    file=sys.stderr,
+                )
+            trainer.total_frames = max(cfg.iterations - log.iteration, 0) * frames
+        if log.iteration < cfg.iterations and not log.converged:
+            trainer.train()
     finally:
         progress.close()
         metrics.close()
@@ -204,16 +262,36 @@ def algorithm_options(cfg: DictConfig) -> dict:
     )
 
 
+ERROR_FILE = "error.txt"  # a failed run's one-line reason, read by rwdr.report
+
+
+def fail(run_dir: Path, message: str, code: int) -> None:
+    """Stop this job with one line, written to ``error.txt`` too (the run's outputs stay).
+
+    In a multirun the job raises instead of exiting: Hydra marks it failed and the other jobs
+    of the sweep finish (a ``sys.exit`` inside a joblib worker would end them all).
+    """
+    (run_dir / ERROR_FILE).write_text(message + "\n")
+    if HydraConfig.get().mode == RunMode.MULTIRUN:
+        print(f"rwdr: error: {message}", file=sys.stderr)
+        raise RunFailed(message, code)
+    exit_with(message, code)
+
+
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> float | None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     if cfg.skip_finished and (run_dir / "summary.json").exists():
         print(f"rwdr: {run_dir} is finished (summary.json exists): skipped")
         return None
+    (run_dir / ERROR_FILE).unlink(missing_ok=True)
     try:
         summary = run(cfg, run_dir)
-    except ConfigError as error:  # exit here: Hydra would log the job's failure on a second line
-        exit_with(error)
+    except (ConfigError, CheckpointError) as error:  # one line: Hydra would add a second
+        fail(run_dir, one_line(error), EXIT_CONFIG_ERROR)
+    except NonFiniteBatchError as error:
+        kept = latest_checkpoint(run_dir)
+        fail(run_dir, f"{error}; last good checkpoint kept: {kept or 'none yet'}", EXIT_RUN_ERROR)
     print(
         f"rwdr: done in {summary['wall_seconds']:.0f} s, final eval return "
         f"{summary['final_eval_return']}, dims {summary['dims']}\n"

@@ -1,11 +1,6 @@
 """End to end: the Hydra entry point, its outputs, its errors, and a learning test on the LQR."""
 
-import csv
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -15,41 +10,11 @@ from envs.lqr import LQRParams, RedundantLQREnv
 from rwdr.hooks import first_episode_mask, returns_to_go, time_features
 from rwdr.recorder import BASE_COLUMNS
 from rwdr.train import EVAL_SEED_OFFSET, run
+from tests.support.cli import ROOT, TINY_PIXELWORLD, read_metrics, rwdr_train
 
-ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")
-TINY_PIXELWORLD = [
-    "task.episodes=4",
-    "task.horizon=30",
-    "iterations=2",
-    "eval.every=1",
-    "eval.episodes=6",
-    "reducer.pretrain_samples=100",
-    "reducer.landmarks=40",
-    "log.progress=false",
-]
 REDUCERS = ["none", "pca", "rwpca", "kpca", "pre_pca", "cmi"]
 ALGOS = ["reps", "rwr"]
-
-
-def rwdr_train(*overrides, check=True, env=None):
-    environment = {**os.environ, "RL_LOGGING_LEVEL": "WARNING", **(env or {})}
-    result = subprocess.run(
-        [sys.executable, "-m", "rwdr.train", *overrides],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        env=environment,
-        timeout=600,
-    )
-    if check:
-        assert result.returncode == 0, result.stderr[-3000:]
-    return result
-
-
-def read_metrics(folder: Path) -> list[dict]:
-    with open(folder / "metrics.csv") as file:
-        return list(csv.DictReader(file))
 
 
 # -- pieces of the hook ------------------------------------------------------------------------
@@ -173,37 +138,6 @@ def test_module_colon_id_is_imported_by_gymnasium(tmp_path):
         f"hydra.run.dir={tmp_path}",
     )
     assert len(read_metrics(tmp_path)) == 1
-
-
-# -- errors: one line naming the key ----------------------------------------------------------
-@pytest.mark.parametrize(
-    ("overrides", "names"),
-    [
-        (["algo.foo=1"], "algo.foo"),
-        (["algo.epsilon=abc"], "algo.epsilon"),
-        (["reducer=foo"], "reducer/foo"),
-        (["algo.epsilon=0"], "algo.epsilon"),
-        (["reducer.explained_variance=1.5"], "reducer.explained_variance"),
-        (["task.episodes=0"], "task.episodes"),
-        (["task=gym", "task.id=NoSuchEnv-v0"], "task.id"),
-        (["task=gym", "task.id=CartPole-v1"], "Discrete"),
-        (["reducer.dims_rule=sometimes"], "reducer.dims_rule"),
-    ],
-)
-def test_bad_invocations_fail_with_one_line(tmp_path, overrides, names):
-    result = rwdr_train(*overrides, f"hydra.run.dir={tmp_path}", check=False)
-    assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("rwdr: error:") and names in lines[0], lines
-    assert "Traceback" not in result.stderr
-    assert not (tmp_path / "metrics.csv").exists()
-
-
-def test_full_hydra_error_is_available(tmp_path):
-    result = rwdr_train(
-        "algo.foo=1", f"hydra.run.dir={tmp_path}", check=False, env={"HYDRA_FULL_ERROR": "1"}
-    )
-    assert result.returncode != 0 and "Traceback" in result.stderr
 
 
 # -- learning ----------------------------------------------------------------------------------

@@ -1,0 +1,49 @@
+"""Running ``python -m rwdr.train`` from tests, and reading what a run wrote."""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+# A pixelworld run that takes a second or two (every reducer's options included).
+TINY_PIXELWORLD = [
+    "task.episodes=4",
+    "task.horizon=30",
+    "iterations=2",
+    "eval.every=1",
+    "eval.episodes=6",
+    "reducer.pretrain_samples=100",
+    "reducer.landmarks=40",
+    "log.progress=false",
+]
+
+
+def train_command(*overrides) -> list[str]:
+    return [sys.executable, "-m", "rwdr.train", *overrides]
+
+
+def train_environment(env=None) -> dict:
+    return {**os.environ, "RL_LOGGING_LEVEL": "WARNING", **(env or {})}
+
+
+def rwdr_train(*overrides, check=True, env=None):
+    result = subprocess.run(
+        train_command(*overrides),
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=train_environment(env),
+        timeout=600,
+    )
+    if check:
+        assert result.returncode == 0, result.stderr[-3000:]
+    return result
+
+
+def read_metrics(folder: Path) -> list[dict]:
+    with open(folder / "metrics.csv") as file:
+        return list(csv.DictReader(file))

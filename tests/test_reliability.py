@@ -1,0 +1,292 @@
+"""Reliability: exact resume after SIGKILL, determinism, safe checkpoints, a NaN batch, a failing
+sweep job, and a catalogue of invalid invocations that each get one line."""
+
+import json
+import shutil
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from rwdr.checkpoint import CHECKPOINT, PREVIOUS, load_checkpoint
+from rwdr.recorder import MetricsCSV
+from tests.support.cli import (
+    ROOT,
+    TINY_PIXELWORLD,
+    read_metrics,
+    rwdr_train,
+    train_command,
+    train_environment,
+)
+
+LQR = [
+    "task=lqr",
+    "reducer=rwpca",
+    "iterations=30",
+    "eval.every=3",
+    "eval.episodes=50",
+    "log.progress=false",
+]
+PIXELWORLD = [*TINY_PIXELWORLD, "reducer=pre_pca", "iterations=40", "eval.every=4"]
+WALL_TIME = {"seconds", "wall_seconds"}
+NAN_ENV = ["task=gym", "task.id=tests.support.faulty_env:rwdr_tests/NaNReward-v0"]
+NAN_ENV += ["task.horizon=10", "task.episodes=3", "eval.episodes=2", "reducer=pca"]
+NAN_ENV += ["log.progress=false", "log.tensorboard=false"]
+
+
+def metrics_without_wall_time(folder: Path) -> list[dict]:
+    return [{k: v for k, v in row.items() if k not in WALL_TIME} for row in read_metrics(folder)]
+
+
+def summary_without_wall_time(folder: Path) -> dict:
+    summary = json.loads((folder / "summary.json").read_text())
+    return {k: v for k, v in summary.items() if k not in WALL_TIME | {"config"}}
+
+
+def kill_when_rows(overrides: list[str], folder: Path, rows: int) -> int:
+    """Start a run, SIGKILL it once metrics.csv has ``rows`` rows; the rows it had."""
+    process = subprocess.Popen(
+        train_command(*overrides, f"hydra.run.dir={folder}"),
+        cwd=ROOT,
+        env=train_environment(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 300
+    written = 0
+    while process.poll() is None and time.monotonic() < deadline:
+        if (folder / "metrics.csv").exists():
+            written = len(read_metrics(folder))
+            if written >= rows:
+                process.send_signal(signal.SIGKILL)
+                break
+        time.sleep(0.01)
+    process.wait(timeout=60)
+    assert process.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    assert not (folder / "summary.json").exists()
+    return written
+
+
+# -- resume and determinism ------------------------------------------------------------------
+@pytest.mark.parametrize("overrides", [LQR, PIXELWORLD], ids=["lqr-rwpca", "pixelworld-pre_pca"])
+def test_killed_run_resumes_to_the_metrics_of_an_uninterrupted_run(tmp_path, overrides):
+    rwdr_train(*overrides, f"hydra.run.dir={tmp_path / 'whole'}")
+    at_kill = kill_when_rows(overrides, tmp_path / "killed", rows=5)
+    iterations = int(next(o for o in overrides[::-1] if o.startswith("iterations=")).split("=")[1])
+    assert 5 <= at_kill < iterations
+
+    resumed = rwdr_train(*overrides, "resume=true", f"hydra.run.dir={tmp_path / 'killed'}")
+    assert "resuming" in resumed.stderr
+    whole = metrics_without_wall_time(tmp_path / "whole")
+    assert len(whole) == iterations
+    assert metrics_without_wall_time(tmp_path / "killed") == whole
+    assert summary_without_wall_time(tmp_path / "killed") == summary_without_wall_time(
+        tmp_path / "whole"
+    )
+
+
+def test_same_seed_twice_gives_identical_metrics_and_another_seed_does_not(tmp_path):
+    short = [*LQR, "iterations=6"]
+    for name, seed in (("a", 0), ("b", 0), ("c", 1)):
+        rwdr_train(*short, f"seed={seed}", f"hydra.run.dir={tmp_path / name}")
+    a, b, c = (metrics_without_wall_time(tmp_path / n) for n in "abc")
+    assert a == b
+    assert a != c
+
+
+# -- checkpoints -----------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("finished")
+    rwdr_train(*LQR, "iterations=4", f"hydra.run.dir={folder}")
+    return folder
+
+
+def test_checkpoints_hold_the_run_and_load_with_weights_only(finished_run):
+    state = torch.load(finished_run / CHECKPOINT, weights_only=True)
+    previous = torch.load(finished_run / PREVIOUS, weights_only=True)
+    assert state["iteration"] == 4 and previous["iteration"] == 3
+    assert set(state["modules"]) == {"reducer", "head", "stepper", "log"}
+    assert state["modules"]["head"]["K"].shape[1] == int(read_metrics(finished_run)[-1]["dims"])
+    assert {"python", "numpy", "torch", "cuda"} <= set(state["rng"]["global"])
+    assert len(state["rng"]["envs"]["train"]) == 1  # the LQR env's generator
+    assert state["config"]["algo.epsilon"] == 1.0
+    assert not list(finished_run.glob("*.tmp"))
+
+
+def copy_run(source: Path, target: Path) -> Path:
+    shutil.copytree(source, target)
+    return target
+
+
+def test_truncated_checkpoint_is_one_clear_line_and_the_previous_one_is_kept(
+    finished_run, tmp_path
+):
+    folder = copy_run(finished_run, tmp_path / "run")
+    data = (folder / CHECKPOINT).read_bytes()
+    (folder / CHECKPOINT).write_bytes(data[: len(data) // 2])
+    previous, metrics = (folder / PREVIOUS).read_bytes(), (folder / "metrics.csv").read_text()
+
+    result = rwdr_train(*LQR, "iterations=6", "resume=true", f"hydra.run.dir={folder}", check=False)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2 and len(lines) == 1 and "Traceback" not in result.stderr
+    assert str(folder / CHECKPOINT) in lines[0] and "not a readable checkpoint" in lines[0]
+    assert str(folder / PREVIOUS) in lines[0]
+    assert (folder / PREVIOUS).read_bytes() == previous
+    assert (folder / "metrics.csv").read_text() == metrics
+
+    (folder / PREVIOUS).replace(folder / CHECKPOINT)  # what the message says to do
+    rwdr_train(*LQR, "iterations=6", "resume=true", f"hydra.run.dir={folder}")
+    assert [int(r["iteration"]) for r in read_metrics(folder)] == [1, 2, 3, 4, 5, 6]
+
+
+def test_checkpoint_of_another_config_is_refused(finished_run, tmp_path):
+    folder = copy_run(finished_run, tmp_path / "run")
+    result = rwdr_train(
+        *LQR, "algo.epsilon=0.5", "resume=true", f"hydra.run.dir={folder}", check=False
+    )
+    assert result.returncode == 2
+    assert "algo.epsilon=1.0 (now 0.5)" in result.stderr.strip()
+
+
+def test_resume_may_extend_the_iterations(finished_run, tmp_path):
+    folder = copy_run(finished_run, tmp_path / "run")
+    rwdr_train(*LQR, "iterations=7", "resume=true", f"hydra.run.dir={folder}")
+    rows = read_metrics(folder)
+    assert [int(r["iteration"]) for r in rows] == list(range(1, 8))
+    assert json.loads((folder / "summary.json").read_text())["iterations"] == 7
+
+
+def test_metrics_rows_past_the_checkpoint_are_dropped_and_backed_up(tmp_path):
+    path = tmp_path / "metrics.csv"
+    first = MetricsCSV(path, ["coin_rate"])
+    for i in (1, 2, 3):
+        first.write({"iteration": i, "train_return": -i})
+    first.close()
+    resumed = MetricsCSV(path, ["coin_rate"], resume_after=2)
+    resumed.write({"iteration": 3, "train_return": -30})
+    resumed.close()
+    assert [(r["iteration"], r["train_return"]) for r in read_metrics(tmp_path)] == [
+        ("1", "-1"),
+        ("2", "-2"),
+        ("3", "-30"),
+    ]
+    (backup,) = tmp_path.glob("metrics.*.csv.bak")
+    assert backup.read_text().count("\n") == 4  # header and the three original rows
+
+
+def test_loading_a_file_that_is_no_checkpoint_names_it(tmp_path):
+    path = tmp_path / CHECKPOINT
+    torch.save({"hello": torch.zeros(2)}, path)
+    with pytest.raises(RuntimeError, match="format None"):
+        load_checkpoint(path)
+
+
+# -- non-finite data and failing sweep jobs --------------------------------------------------
+def test_nan_reward_stops_the_run_with_one_line_and_keeps_the_last_good_checkpoint(tmp_path):
+    result = rwdr_train(*NAN_ENV, "iterations=6", f"hydra.run.dir={tmp_path}", check=False)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 3 and "Traceback" not in result.stderr
+    assert "iteration 3" in lines[-1] and "next/reward" in lines[-1] and CHECKPOINT in lines[-1]
+    assert (tmp_path / "error.txt").read_text().strip() in lines[-1]
+    assert torch.load(tmp_path / CHECKPOINT, weights_only=True)["iteration"] == 2
+    assert [int(r["iteration"]) for r in read_metrics(tmp_path)] == [1, 2]
+    assert not (tmp_path / "summary.json").exists()
+
+
+def test_a_failing_sweep_job_leaves_the_others_finished_and_is_reported(tmp_path):
+    result = rwdr_train(
+        "-m",
+        "hydra/launcher=parallel",
+        *NAN_ENV,
+        "iterations=3",
+        "+task.kwargs.nan_after_steps=1000,10,1000",
+        f"hydra.sweep.dir={tmp_path}",
+        "hydra.sweep.subdir=job${hydra.job.num}",
+        "hydra.launcher.n_jobs=2",
+        check=False,
+    )
+    assert result.returncode == 3, result.stderr[-2000:]
+    assert "the sweep's other jobs ran" in result.stderr
+    assert (tmp_path / "job0" / "summary.json").exists()
+    assert (tmp_path / "job2" / "summary.json").exists()
+    assert "non-finite" in (tmp_path / "job1" / "error.txt").read_text()
+
+    report = subprocess.run(
+        [*train_command()[:2], "rwdr.report", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert report.returncode == 0, report.stderr
+    table = (tmp_path / "table.md").read_text()
+    assert "failed (iteration 2: " in table and "`job1`" in table
+
+
+# -- a catalogue of invalid invocations ------------------------------------------------------
+CATALOGUE = [
+    (["algo.foo=1"], "algo.foo"),  # unknown key
+    (["algo.epsilon=abc"], "algo.epsilon"),  # wrong type
+    (["iterations=2.5"], "iterations"),
+    (["seed=abc"], "seed"),
+    (["reducer=foo"], "reducer/foo"),  # unknown group option
+    (["algo=ppo"], "algo/ppo"),
+    (["task=foo"], "task/foo"),
+    (["baseline=sac"], "baseline/sac"),
+    (["+method=foo"], "method/foo"),
+    (["algo.epsilon=0"], "algo.epsilon"),  # epsilon <= 0
+    (["algo.epsilon=-1"], "algo.epsilon"),
+    (["reducer.explained_variance=1.5"], "reducer.explained_variance"),  # outside (0, 1]
+    (["reducer.explained_variance=0"], "reducer.explained_variance"),
+    (["task.episodes=0"], "task.episodes"),  # episodes <= 0
+    (["task.horizon=-5"], "task.horizon"),
+    (["iterations=0"], "iterations"),
+    (["eval.episodes=0"], "eval.episodes"),
+    (["eval.every=0"], "eval.every"),
+    (["threads=0"], "threads"),
+    (["algo.ridge=-1"], "algo.ridge"),
+    (["reducer.dims_rule=sometimes"], "reducer.dims_rule"),
+    (["reducer.weighting=diag"], "reducer.weighting"),
+    (["algo.advantage=td"], "algo.advantage"),
+    (["policy.covariance=spherical"], "policy.covariance"),
+    (["device=tpu"], "device"),
+    (["task=gym", "task.id=NoSuchEnv-v0"], "task.id"),  # an unknown Gymnasium id
+    (["task=gym", "task.id=CartPole-v1"], "Discrete"),  # a non-Box task
+    (["hydra.run.dir=/dev/null/run"], "/dev/null/run"),  # an unwritable output folder
+]
+if not torch.cuda.is_available():
+    CATALOGUE.append((["device=cuda"], "device"))
+
+
+@pytest.mark.parametrize(("overrides", "names"), CATALOGUE, ids=lambda v: " ".join(v))
+def test_bad_invocation_fails_with_one_line_naming_it(tmp_path, overrides, names):
+    folder = [] if any(o.startswith("hydra.run.dir") for o in overrides) else [tmp_path]
+    result = rwdr_train(*overrides, *(f"hydra.run.dir={f}" for f in folder), check=False)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2
+    assert len(lines) == 1 and lines[0].startswith("rwdr: error:") and names in lines[0], lines
+    assert "Traceback" not in result.stderr
+    assert not (tmp_path / "metrics.csv").exists()
+
+
+def test_catalogue_is_at_least_twenty_cases():
+    assert len(CATALOGUE) >= 20
+
+
+def test_corrupt_checkpoint_is_one_line(tmp_path):
+    (tmp_path / CHECKPOINT).write_bytes(b"not a checkpoint at all")
+    result = rwdr_train(*LQR, "resume=true", f"hydra.run.dir={tmp_path}", check=False)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2 and len(lines) == 1 and "Traceback" not in result.stderr
+    assert str(tmp_path / CHECKPOINT) in lines[0] and "resume=false" in lines[0]
+    assert (tmp_path / CHECKPOINT).read_bytes() == b"not a checkpoint at all"
+
+
+def test_full_hydra_error_is_available(tmp_path):
+    result = rwdr_train(
+        "algo.foo=1", f"hydra.run.dir={tmp_path}", check=False, env={"HYDRA_FULL_ERROR": "1"}
+    )
+    assert result.returncode != 0 and "Traceback" in result.stderr
