@@ -483,7 +483,11 @@ def _preconditioner(
     H.diagonal().add_(2.0 * ridge)
     H[0, 0] += 2.0 * (ridge_constant - ridge)
     lam, U = torch.linalg.eigh(0.5 * (H + H.T))
-    lam = lam.clamp(min=1e-10 * max(lam.max().item(), 1e-300))
+    # (numerically) singular directions get the smallest gain, not the largest: H is zero
+    # there (ridge 0, duplicated features), the dual flat up to rounding, and a gain of
+    # 1/sqrt(floor) let rounding noise drive v along them and spoil the L-BFGS memory
+    lam_max = max(lam.max().item(), 1e-300)
+    lam = torch.where(lam > 1e-10 * lam_max, lam, lam_max)
     return (U * lam.rsqrt()) @ U.T
 
 
@@ -577,9 +581,10 @@ def solve_reps_dual(
 
     ``precondition``: L-BFGS runs on ``u`` with ``v = P u``, ``P = H^(-1/2)`` for the dual's
     Hessian in v at uniform weights and the initial eta, ``H = Cov(A)/eta_0 + 2 diag(ridge)``
-    (eigenvalues floored at 1e-10 of the largest). A fixed invertible change of variables: the
-    minimiser is the same, the conditioning much better with correlated features (e.g. image
-    pixels). The gradient tolerances above apply to ``u``; ``grad_max`` is reported in (x, v).
+    (eigenvalues below 1e-10 of the largest replaced by the largest). A fixed invertible change
+    of variables: the minimiser is the same, the conditioning much better with correlated
+    features (e.g. image pixels). The gradient tolerances above apply to ``u``; ``grad_max`` is
+    reported in (x, v).
 
     Autograd is switched on inside, so it may be called under ``torch.no_grad()`` or
     ``torch.inference_mode()``.

@@ -409,7 +409,8 @@ def load_run(run_dir: Path, root: Path) -> Run:
             notes.append(f"unreadable metrics.csv ({error})")
     path_method, path_seed = _path_identity(run_dir, root)
     config_method, config_seed = _config_identity(run_dir, summary)
-    if path_method and config_method and path_method != config_method:
+    variant = bool(path_method and config_method) and path_method.startswith(f"{config_method}_")
+    if path_method and config_method and path_method != config_method and not variant:
         notes.append(f"folder says method {path_method}, config says {config_method}")
     if path_seed is not None and config_seed is not None and path_seed != config_seed:
         notes.append(f"folder says seed {path_seed}, config says {config_seed}")

@@ -1,4 +1,5 @@
 #!/usr/bin/env bash
+# pca_bellman was rerun once with resume=true (see docs/results/variants_table.md).
 # Remaining issue-4 variants (seeds 0-2, 30 iterations, eval every 5), same folder as run_variants2/3.
 set -x
 V=outputs/reproduce/pixelworld_variants
@@ -11,6 +12,6 @@ for m in rwpca pca; do
     'hydra.sweep.subdir="${method}_bellman/seed=${seed}"'
 done
 .venv/bin/python -m rwdr.train -m "${COMMON[@]}" +method=rwpca reducer=kpca \
-  'hydra.sweep.subdir="kpca/seed=${seed}"'
+  'hydra.sweep.subdir="${method}_kpca/seed=${seed}"'
 .venv/bin/python -m rwdr.train -m "${COMMON[@]}" +method=none algo.standardize=false algo.ridge=0 \
   'hydra.sweep.subdir="${method}_unguarded/seed=${seed}"'
