@@ -4,6 +4,8 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 export RL_LOGGING_LEVEL ?= WARNING
+# headless MuJoCo rendering (Mesa EGL); the rendering tests skip where GL is missing
+export MUJOCO_GL ?= egl
 
 .PHONY: install train test test-slow lint bench-env reproduce-pixelworld report clean
 

@@ -1,14 +1,14 @@
 # rwdr: REPS / RWR with return-weighted dimensionality reduction (Parisi et al., IROS 2017).
 #   python -m rwdr.train task=pixelworld reducer=rwpca algo=reps seed=0
-# Groups: task (pixelworld gym lqr), reducer (none pca rwpca kpca pre_pca cmi), algo (reps rwr),
+# Groups: task (pixelworld gym lqr tetherball), reducer (none pca rwpca kpca pre_pca cmi), algo (reps rwr),
 # baseline (none ddpg), method (Fig. 4 presets). Every constant is here or in a group file, never in code.
 defaults:
   - base_config
   - _self_
-  - task: pixelworld
   - reducer: rwpca
   - algo: reps
   - baseline: none
+  - task: pixelworld   # last: a task may set other groups' values (tetherball: algo.epsilon)
 
 seed: 0
 device: cpu            # cpu | cuda[:N]

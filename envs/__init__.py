@@ -16,6 +16,8 @@ if "rwdr/PixelWorld-v0" not in gym.registry:
         entry_point="envs.pixelworld:PixelWorldGymEnv",
         max_episode_steps=1000,
     )
+if "rwdr/Tetherball-v0" not in gym.registry:  # MuJoCo is imported only by gym.make
+    gym.register(id="rwdr/Tetherball-v0", entry_point="envs.tetherball.env:TetherballEnv")
 
 __all__ = [
     "PixelWorldDynamics",

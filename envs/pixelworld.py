@@ -165,6 +165,9 @@ class PixelWorldDynamics:
         background[self._cell(p.goal[1]), self._cell(p.goal[0])] = p.goal_value
         self._background = background
         self._coin_cell = (self._cell(p.coin[1]), self._cell(p.coin[0]))
+        self._under_coin = float(background[self._coin_cell])  # the code once it is picked up
+        # (row, column) offsets of the agent's plus-shaped cross, its centre first
+        self._cross = torch.tensor([[0, 0], [-1, 0], [1, 0], [0, -1], [0, 1]], device=self.device)
 
     def _cell(self, coordinate: float) -> int:
         return min(
@@ -241,17 +244,13 @@ class PixelWorldDynamics:
         new_agent = torch.where(blocked[:, None], agent, moved)
         new_hole = torch.remainder(state.hole + p.hole_speed, 1.0)
 
-        distance_penalty = torch.where(
-            state.has_coin,
-            -(agent - self._goal).norm(dim=-1),
-            -(agent - self._coin).norm(dim=-1),
-        )
-        delivered = state.has_coin & ((new_agent - self._goal).norm(dim=-1) < p.reach_radius)
-        collected = ~state.has_coin & ((new_agent - self._coin).norm(dim=-1) < p.reach_radius)
-        reward = torch.where(
-            delivered, torch.full_like(distance_penalty, p.delivery_reward), distance_penalty
-        )
-        reward = torch.where(collected, torch.full_like(reward, p.pickup_reward), reward)
+        target = torch.where(state.has_coin[:, None], self._goal, self._coin)  # the next stop
+        distance_penalty = -(agent - target).norm(dim=-1)
+        reached = (new_agent - target).norm(dim=-1) < p.reach_radius
+        delivered = state.has_coin & reached
+        collected = ~state.has_coin & reached
+        bonus = torch.where(state.has_coin, p.delivery_reward, p.pickup_reward)
+        reward = torch.where(reached, bonus, distance_penalty)
         bumped = out_of_bounds | blocked
         reward = reward - p.penalty * bumped.to(reward.dtype)
 
@@ -269,34 +268,30 @@ class PixelWorldDynamics:
 
     # -- observation ------------------------------------------------------------------------
     def render(self, state: PixelWorldState, noise: torch.Generator | None = None) -> torch.Tensor:
-        """The [B, grid, grid] image of codes (rows = y cells, columns = x cells)."""
+        """The [B, grid, grid] image of codes (rows = y cells, columns = x cells).
+
+        Drawn in place, back to front (background and goal, coin, agent cross, wall): a few
+        [B]- and [B, 5]-sized ops and one scatter, not full-image masks (every step renders B
+        images, and at B = 25 the op count, not the pixel count, sets the cost).
+        """
         p = self.params
         n, size = state.agent.shape[0], p.grid_size
         image = self._background.expand(n, size, size).clone()
         coin_row, coin_col = self._coin_cell
-        image[:, coin_row, coin_col] = torch.where(
-            state.has_coin, image[:, coin_row, coin_col], torch.full_like(state.hole, p.coin_value)
-        )
+        image[:, coin_row, coin_col] = torch.where(state.has_coin, self._under_coin, p.coin_value)
 
-        cells = self._cells
+        ij = torch.floor(state.agent.double() / p.cell_size + _INDEX_EPS).long().clamp(0, size - 1)
+        cross = ij[:, None, :].flip(-1) + self._cross  # [B, 5, (row, column)]
+        on_grid = ((cross >= 0) & (cross < size)).all(-1)
+        flat = cross[..., 0] * size + cross[..., 1]
+        flat = torch.where(on_grid, flat, flat[:, :1])  # arms off the grid: the centre again
+        image.view(n, size * size).scatter_(1, flat, p.agent_value)
+
         hole = state.hole.double()
         hole_lo = torch.ceil((hole - p.hole_width) / p.cell_size - _INDEX_EPS)
         hole_hi = torch.floor((hole + p.hole_width) / p.cell_size + _INDEX_EPS)
-        in_hole = (cells >= hole_lo[:, None]) & (cells <= hole_hi[:, None])  # [B, size]
-        wall = torch.zeros(n, size, size, dtype=torch.bool, device=self.device)
-        wall[:, self._wall_row, :] = ~in_hole
-
-        ij = torch.floor(state.agent.double() / p.cell_size + _INDEX_EPS).long().clamp(0, size - 1)
-        col, row = ij[:, 0, None], ij[:, 1, None]
-        same_row = cells == row  # [B, size]
-        same_col = cells == col
-        near_row = (cells - row).abs() <= 1
-        near_col = (cells - col).abs() <= 1
-        cross = (same_row[:, :, None] & near_col[:, None, :]) | (
-            near_row[:, :, None] & same_col[:, None, :]
-        )
-        image = torch.where(cross, torch.full_like(image, p.agent_value), image)
-        image = torch.where(wall, torch.full_like(image, p.wall_value), image)
+        in_hole = (self._cells >= hole_lo[:, None]) & (self._cells <= hole_hi[:, None])
+        image[:, self._wall_row, :].masked_fill_(~in_hole, p.wall_value)
         if p.pixel_noise > 0:
             image = image + p.pixel_noise * torch.randn(
                 image.shape, generator=noise, device="cpu"

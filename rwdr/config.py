@@ -14,7 +14,7 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-TASKS = ("pixelworld", "gym", "lqr")
+TASKS = ("pixelworld", "gym", "lqr", "tetherball")
 REDUCERS = ("none", "pca", "rwpca", "kpca", "pre_pca", "cmi")
 ALGORITHMS = ("reps", "rwr")
 BASELINES = ("none", "ddpg")
@@ -71,6 +71,15 @@ class LQRTaskConf(TaskConf):
     max_action: float = MISSING
     dt: float = MISSING
     mixing_seed: int = MISSING
+
+
+@dataclass
+class TetherballTaskConf(TaskConf):
+    keep_episodes: int = MISSING  # contextual REPS fits on the last this many episodes
+    demonstrations: int = MISSING  # imitation start: scripted demos in random contexts
+    exploration: float = MISSING  # initial policy std, as a fraction of the demos' weight std
+    nthread: int = MISSING  # mujoco.rollout threads
+    params: dict[str, Any] = field(default_factory=dict)  # TetherballParams overrides
 
 
 @dataclass
@@ -166,6 +175,7 @@ def register_configs() -> None:
     store.store(group="task", name="base_pixelworld", node=PixelWorldTaskConf)
     store.store(group="task", name="base_gym", node=GymTaskConf)
     store.store(group="task", name="base_lqr", node=LQRTaskConf)
+    store.store(group="task", name="base_tetherball", node=TetherballTaskConf)
     store.store(group="reducer", name="base_reducer", node=ReducerConf)
     store.store(group="algo", name="base_algo", node=AlgoConf)
     store.store(group="baseline", name="base_baseline", node=BaselineConf)
@@ -213,6 +223,11 @@ def validate(cfg: DictConfig) -> DictConfig:
     _require(0 < ev <= 1, "reducer.explained_variance", "a fraction in (0, 1]", ev)
     _require(cfg.algo.ridge >= 0, "algo.ridge", "a number >= 0", cfg.algo.ridge)
     _require(cfg.algo.max_iter > 0, "algo.max_iter", "a positive integer", cfg.algo.max_iter)
+    if cfg.task.name == "tetherball":
+        for key in ("task.keep_episodes", "task.demonstrations", "task.nthread"):
+            _positive(cfg, key, integer=True)
+        _positive(cfg, "task.exploration")
+        _require(cfg.task.horizon == 1, "task.horizon", "1 (one step per turn)", cfg.task.horizon)
     if cfg.reducer.k is not None:
         _positive(cfg, "reducer.k", integer=True)
     if cfg.reducer.max_components is not None:

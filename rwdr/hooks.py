@@ -69,6 +69,8 @@ class NonFiniteBatchError(RuntimeError):
 def check_finite_batch(samples: TensorDictBase, iteration: int) -> None:
     for key in ("observation", ("next", "reward"), ("next", "observation")):
         values = samples.get(key)
+        if torch.isfinite(values.sum()):  # a NaN or inf entry makes the sum non-finite
+            continue
         bad = int((~torch.isfinite(values)).sum())
         if bad:
             name = key if isinstance(key, str) else "/".join(key)
@@ -100,8 +102,9 @@ class RefitStepper(OptimizationStepper):
         self.iterations_done = 0
         self.last: dict[str, float] = {}
 
-    def _value_features(self, observation, step) -> torch.Tensor:
-        psi = self.reducer(observation)
+    def _value_features(self, observation, step, reduced=None) -> torch.Tensor:
+        """psi = [phi~(x), time features]; ``reduced`` = phi~(x) when already computed."""
+        psi = self.reducer(observation) if reduced is None else reduced
         if self.use_time_features:
             psi = torch.cat([psi, time_features(step, self.horizon).to(psi)], -1)
         return psi
@@ -116,8 +119,9 @@ class RefitStepper(OptimizationStepper):
         self.iterations_done += 1
         check_finite_batch(samples, self.iterations_done)
         phi, step = samples.get("observation"), samples.get("step_count")
+        reduced = self.reducer(phi)  # also the old controller's features in the KL
         dual_input = TensorDict(
-            psi=self._value_features(phi, step),
+            psi=self._value_features(phi, step, reduced),
             return_to_go=samples.get("return_to_go"),
             next=TensorDict(
                 psi=self._value_features(samples.get(("next", "observation")), step + 1),
@@ -138,15 +142,24 @@ class RefitStepper(OptimizationStepper):
             "ess": float(result["ess"]),
             **{f"train_{k}": v for k, v in episodes.successes.items()},
         }
+        returns = samples.get("return_to_go").squeeze(-1)
+        return self._refit_controller(result, phi, samples.get("action"), returns, reduced)
+
+    def _refit_controller(self, result, phi, actions, returns, reduced=None) -> TensorDictBase:
+        """Algorithm 1, steps 5-6: the reducer on the weighted samples, then the controller.
+
+        ``reduced`` = phi~(phi) under the reducer before its refit, when already computed.
+        """
         weights = result["weights"]
         if bool(result["skipped"]) or not torch.isfinite(weights).all():
             return self._skip()
 
-        old_head, old_features = self.head.snapshot(), self.reducer(phi)
+        old_head = self.head.snapshot()
+        old_features = self.reducer(phi) if reduced is None else reduced
         old_reducer_state = {k: v.clone() for k, v in self.reducer.state_dict().items()}
-        self.reducer.fit(phi, weights, returns=samples.get("return_to_go").squeeze(-1))
+        self.reducer.fit(phi, weights, returns=returns)
         features = self.reducer(phi)
-        fit = self.head.fit(features, samples.get("action"), weights)
+        fit = self.head.fit(features, actions, weights)
         if fit.get("skipped", False):
             self.reducer.load_state_dict(old_reducer_state)
             return self._skip()

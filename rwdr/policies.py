@@ -9,9 +9,9 @@ SPEC §1 "Controller" (paper Sec. III; mips ``GaussianLinearDiag``/``GaussianLin
   and ``load_state_dict`` resizes them to the stored ``n``.
 * :func:`gaussian_kl` and :func:`controller_kl` give the closed-form KL used by the stopping rule
   (SPEC §1 step 7), also between controllers that read features of different dimension.
-* :func:`make_policy` chains reducer -> head -> sampler into a
-  :class:`~tensordict.nn.ProbabilisticTensorDictSequential` that samples under
-  ``ExplorationType.RANDOM`` (its default) and returns ``loc`` under ``DETERMINISTIC``.
+* :func:`make_policy` chains reducer -> head -> sampler into one
+  :class:`LinearGaussianPolicy` (a :class:`~tensordict.nn.TensorDictModuleBase`) that samples
+  under ``ExplorationType.RANDOM`` (its default) and returns ``loc`` under ``DETERMINISTIC``.
 
 Actions are never clipped here, neither by the fit nor by the policy: the environment clips them
 to its action space (SPEC §1).
@@ -23,14 +23,13 @@ import copy
 import math
 
 import torch
-from tensordict.nn import (
-    InteractionType,
-    ProbabilisticTensorDictModule,
-    ProbabilisticTensorDictSequential,
-    TensorDictModule,
-)
+from tensordict import TensorDictBase
+from tensordict.nn import InteractionType, TensorDictModuleBase
+from tensordict.nn.probabilistic import interaction_type
 from torch import nn
 from torchrl.modules import IndependentNormal
+
+RELATIVE_EIGENVALUE_FLOOR = 1e-12  # full Sigma: eigenvalues >= this x the largest (Cholesky)
 
 COVARIANCE_TYPES = ("diag", "full")
 
@@ -214,12 +213,24 @@ class LinearGaussianHead(nn.Module):
             return torch.diag(std)
         covariance = 0.5 * (covariance + covariance.T)
         eigenvalues, eigenvectors = torch.linalg.eigh(covariance)
-        eigenvalues = eigenvalues.clamp_min(self.min_std**2)
+        # the floor is also relative: actions of scale 1e4-1e5 (tetherball's DMP weights) put
+        # Sigma's largest eigenvalue near 1e9, and 1e-12 next to it fails the Cholesky
+        largest = float(eigenvalues.max().clamp_min(0.0))
+        eigenvalues = eigenvalues.clamp_min(
+            max(self.min_std**2, RELATIVE_EIGENVALUE_FLOOR * largest)
+        )
         floored = (eigenvectors * eigenvalues) @ eigenvectors.T
         scale_tril, info = torch.linalg.cholesky_ex(0.5 * (floored + floored.T))
         if info.item() != 0:
             return torch.full_like(covariance, math.nan)
         return scale_tril
+
+    def set_covariance(self, covariance: torch.Tensor) -> None:
+        """Replace Sigma (e.g. widen an imitation start for exploration), floored as in ``fit``."""
+        scale_tril = self._floored_scale_tril(covariance.to(self.scale_tril))
+        if not torch.isfinite(scale_tril).all():
+            raise ValueError("covariance is not positive semi-definite")
+        self._replace_parameters(self.k, self.K, scale_tril)
 
     def _replace_parameters(
         self, k: torch.Tensor, K: torch.Tensor, scale_tril: torch.Tensor
@@ -396,6 +407,66 @@ def controller_kl(
 
 
 # --------------------------------------------------------------------------------------- policy
+class LinearGaussianPolicy(TensorDictModuleBase):
+    """observation -> ``reducer`` -> ``head`` -> (loc, scale) -> action, in one TensorDict module.
+
+    What a ``ProbabilisticTensorDictSequential`` of the three steps computes, with the same
+    distribution (:class:`torchrl.modules.IndependentNormal` for diag,
+    :class:`torch.distributions.MultivariateNormal` for full) and the same draws, in a single
+    ``forward``: the sequence spent ~0.5 ms per call in TensorDict plumbing (three module
+    dispatches, and a ``TensorDict.from_any`` per output that searches ``sys.path`` for pandas),
+    five times the controller's own arithmetic, on each of the 25,000 steps of a batch.
+
+    * Under ``ExplorationType.RANDOM`` (also when none is set) the action is ``dist.rsample()``;
+      under any other interaction type it is ``dist.mean`` (= ``loc``: a Gaussian's mean, mode
+      and median coincide).
+    * Writes ``"loc"``, the scale (``head.scale_key``), the action and, with
+      ``return_log_prob``, ``f"{action_key}_log_prob"`` into the input tensordict and returns
+      it. The reduced features are never written: their width changes whenever the reducer's
+      does, and a TorchRL ``Collector`` preallocates its buffers from the first batch.
+    """
+
+    def __init__(
+        self,
+        reducer: nn.Module,
+        head: LinearGaussianHead,
+        observation_key: str = "observation",
+        action_key: str = "action",
+        return_log_prob: bool = True,
+    ) -> None:
+        super().__init__()
+        self.reducer = reducer
+        self.head = head
+        self.observation_key = observation_key
+        self.action_key = action_key
+        self.log_prob_key = f"{action_key}_log_prob" if return_log_prob else None
+        self.in_keys = [observation_key]
+        self.out_keys = ["loc", head.scale_key, action_key]
+        if return_log_prob:
+            self.out_keys.append(self.log_prob_key)
+
+    def _distribution(self, loc: torch.Tensor, scale: torch.Tensor):
+        if self.head.is_diagonal:
+            return IndependentNormal(loc, scale)
+        return torch.distributions.MultivariateNormal(loc, scale_tril=scale)
+
+    def get_dist(self, tensordict: TensorDictBase) -> torch.distributions.Distribution:
+        """pi(. | phi~(x)) for the observations in ``tensordict`` (which is not modified)."""
+        return self._distribution(*self.head(self.reducer(tensordict.get(self.observation_key))))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        loc, scale = self.head(self.reducer(tensordict.get(self.observation_key)))
+        dist = self._distribution(loc, scale)
+        random = interaction_type() in (None, InteractionType.RANDOM)
+        action = dist.rsample() if random else dist.mean
+        tensordict.set("loc", loc)
+        tensordict.set(self.head.scale_key, scale)
+        tensordict.set(self.action_key, action)
+        if self.log_prob_key is not None:
+            tensordict.set(self.log_prob_key, dist.log_prob(action))
+        return tensordict
+
+
 def make_policy(
     reducer: nn.Module,
     head: LinearGaussianHead,
@@ -403,24 +474,24 @@ def make_policy(
     features_key: str = "features",
     action_key: str = "action",
     return_log_prob: bool = True,
-) -> ProbabilisticTensorDictSequential:
-    """The stochastic policy observation -> phi~ -> (loc, scale) -> action, as TensorDict modules.
+) -> LinearGaussianPolicy:
+    """The stochastic policy observation -> phi~ -> (loc, scale) -> action, as a TensorDict module.
 
-    ``observation_key`` -> ``reducer`` -> ``features_key`` -> ``head`` -> ``"loc"`` and
-    ``head.scale_key`` (``"scale"`` = std for diag, ``"scale_tril"`` for full) -> sampler
+    ``observation_key`` -> ``reducer`` -> phi~ -> ``head`` -> ``"loc"`` and ``head.scale_key``
+    (``"scale"`` = std for diag, ``"scale_tril"`` for full) -> sampler
     (:class:`torchrl.modules.IndependentNormal` or :class:`torch.distributions.MultivariateNormal`)
-    -> ``action_key`` (and ``f"{action_key}_log_prob"`` if ``return_log_prob``).
+    -> ``action_key`` (and ``f"{action_key}_log_prob"`` if ``return_log_prob``); see
+    :class:`LinearGaussianPolicy`.
 
     * Default interaction type RANDOM (samples); under
       ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the action equals ``loc``.
     * Only the fixed-shape keys ``"loc"``, the scale, the action and its log-prob are written into
-      the tensordict (``selected_out_keys``), never ``features_key``: its width changes whenever
-      the reducer's dimension does, and a TorchRL ``Collector`` preallocates its buffers from the
-      first batch. Reducer and head are held by reference, so refitting them (even with new
-      buffer shapes) shows in the next collected batch with no deep copy and no
-      ``update_policy_weights_()`` as long as the collector does not move the policy to another
-      device. ``policy.get_dist(td)`` runs the modules on ``td`` itself and so *does* write
-      ``features_key`` into it: pass ``td.copy()`` when that matters.
+      the tensordict, never the features (``features_key`` is accepted for compatibility and
+      unused): their width changes whenever the reducer's dimension does, and a TorchRL
+      ``Collector`` preallocates its buffers from the first batch. Reducer and head are held by
+      reference, so refitting them (even with new buffer shapes) shows in the next collected
+      batch with no deep copy and no ``update_policy_weights_()`` as long as the collector does
+      not move the policy to another device. ``policy.get_dist(td)`` leaves ``td`` unchanged.
     * Actions are not clipped: the environment clips them to its action space.
 
     Example:
@@ -435,20 +506,5 @@ def make_policy(
         >>> bool((td["action"] == td["loc"]).all())
         True
     """
-    loc_key, scale_key = "loc", head.scale_key
-    distribution_class = (
-        IndependentNormal if head.is_diagonal else torch.distributions.MultivariateNormal
-    )
-    sampler = ProbabilisticTensorDictModule(
-        in_keys=[loc_key, scale_key],
-        out_keys=[action_key],
-        distribution_class=distribution_class,
-        return_log_prob=return_log_prob,
-        default_interaction_type=InteractionType.RANDOM,
-    )
-    return ProbabilisticTensorDictSequential(
-        TensorDictModule(reducer, in_keys=[observation_key], out_keys=[features_key]),
-        TensorDictModule(head, in_keys=[features_key], out_keys=[loc_key, scale_key]),
-        sampler,
-        selected_out_keys=[loc_key, scale_key, *sampler.out_keys],
-    )
+    del features_key  # the features are never written (see above)
+    return LinearGaussianPolicy(reducer, head, observation_key, action_key, return_log_prob)

@@ -110,16 +110,22 @@ def _check_weights(weights: Tensor | None, n_samples: int, device) -> Tensor | N
 # --------------------------------------------------------------------------------------------
 
 
-def sample_covariance(rows: Tensor) -> Tensor:
-    """Unbiased covariance of the rows of ``rows`` [N, m]; zero for a single sample."""
-    centred = rows - rows.mean(dim=0)
+def sample_covariance(rows: Tensor, overwrite: bool = False) -> Tensor:
+    """Unbiased covariance of the rows of ``rows`` [N, m]; zero for a single sample.
+
+    ``overwrite=True`` centres ``rows`` in place (for a temporary: at N = 25,000, m = 441 a
+    fresh centred copy costs about as much as a quarter of the product that follows).
+    """
+    mean = rows.mean(dim=0)
+    centred = rows.sub_(mean) if overwrite else rows - mean
     return centred.T @ centred / max(rows.shape[0] - 1, 1)
 
 
 def row_weighted_covariance(features: Tensor, weights: Tensor | None) -> Tensor:
     """The paper's Cov(D Phi): the covariance of the rows d_i * phi_i."""
-    rows = features if weights is None else features * weights[:, None]
-    return sample_covariance(rows)
+    if weights is None:
+        return sample_covariance(features)
+    return sample_covariance(features * weights[:, None], overwrite=True)
 
 
 def weighted_mean(features: Tensor, weights: Tensor | None) -> Tensor:

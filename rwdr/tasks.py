@@ -29,10 +29,24 @@ class Task:
     horizon: int
     success_keys: dict[str, str] = field(default_factory=dict)  # metric -> per-step bool key
     image_shape: tuple[int, int] | None = None  # features drawn as images in TensorBoard
+    # contextual episodic tasks (one step per episode; the refit keeps the last keep_episodes)
+    keep_episodes: int | None = None
+    # rows flagged by this key (e.g. numerically unstable turns) are left out of fits and returns
+    exclude_key: str | None = None
+    # (n, seed) -> [n, m] observations of the initial controller, where a task can draw them
+    # without simulating (contexts); otherwise they are collected
+    initial_observations: Callable[[int, int], torch.Tensor] | None = None
+    # seed -> (observations [N, m], actions [N, a]): demonstrations for an imitation start
+    demonstrations: Callable[[int], tuple[torch.Tensor, torch.Tensor]] | None = None
 
 
 def make_task(cfg: DictConfig, device: torch.device) -> Task:
-    maker = {"pixelworld": _pixelworld, "lqr": _lqr, "gym": _gymnasium}[cfg.name]
+    maker = {
+        "pixelworld": _pixelworld,
+        "lqr": _lqr,
+        "gym": _gymnasium,
+        "tetherball": _tetherball,
+    }[cfg.name]
     return maker(cfg, device)
 
 
@@ -100,4 +114,46 @@ def _gymnasium(cfg: DictConfig, device) -> Task:
         n_actions=n_actions,
         episodes=cfg.episodes,
         horizon=cfg.horizon,
+    )
+
+
+def _tetherball(cfg: DictConfig, device) -> Task:
+    from envs.tetherball.batched import TetherballBatchEnv  # imports MuJoCo
+    from envs.tetherball.model import TetherballParams
+    from envs.tetherball.planner import InterceptPlanner, demonstrations
+    from envs.tetherball.sim import TetherballSimulator
+
+    try:
+        params = TetherballParams.from_kwargs(**OmegaConf.to_container(cfg.params))
+    except (TypeError, ValueError) as error:
+        raise ConfigError(f"task.params: {error}") from None
+
+    def make_env(batch: int, seed: int) -> EnvBase:
+        return TetherballBatchEnv(batch, params, seed=seed, nthread=cfg.nthread, device=device)
+
+    def initial_observations(n: int, seed: int) -> torch.Tensor:
+        simulator = TetherballSimulator(params)
+        contexts, _, _ = simulator.reset_batch(np.random.default_rng(seed), n)
+        return torch.as_tensor(contexts, dtype=torch.float32, device=device)
+
+    def imitation_demonstrations(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+        demos = demonstrations(
+            InterceptPlanner(params), np.random.default_rng(seed), cfg.demonstrations
+        )
+        as_tensor = lambda x: torch.as_tensor(x, dtype=torch.float32, device=device)  # noqa: E731
+        return as_tensor(demos["contexts"]), as_tensor(demos["weights"])
+
+    simulator = TetherballSimulator(params)
+    return Task(
+        name="tetherball",
+        make_env=make_env,
+        n_features=simulator.context_dim,
+        n_actions=simulator.action_dim,
+        episodes=cfg.episodes,
+        horizon=1,
+        success_keys={"return_rate": "returned", "hit_rate": "hit", "unstable_rate": "unstable"},
+        keep_episodes=cfg.keep_episodes,
+        exclude_key="unstable",
+        initial_observations=initial_observations,
+        demonstrations=imitation_demonstrations,
     )

@@ -35,6 +35,7 @@ from rwdr.checkpoint import (  # noqa: E402
     load_checkpoint,
 )
 from rwdr.config import ConfigError, register_configs, validate  # noqa: E402
+from rwdr.contextual import ContextualRefitStepper, EpisodeWindow  # noqa: E402
 from rwdr.errors import (  # noqa: E402
     EXIT_CONFIG_ERROR,
     EXIT_RUN_ERROR,
@@ -55,6 +56,7 @@ register_configs()
 
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never share a random stream with training
 PRETRAIN_SEED_OFFSET = 2_000_003
+DEMONSTRATION_SEED_OFFSET = 3_000_003
 
 
 def seed_everything(seed: int) -> None:
@@ -75,20 +77,32 @@ def make_head(cfg: DictConfig, n_features: int, n_actions: int) -> LinearGaussia
 
 
 def make_collector(env, policy, frames_per_batch: int) -> Collector:
-    # Each row starts a fresh episode every batch; the refit keeps each row's first episode.
+    """The Collector of one batch per iteration; each row starts a fresh episode every batch.
+
+    The refit keeps each row's first episode. ``device=env.device`` puts policy, env and
+    storage on one device: left unset, the Collector copies its carrier tensordict to the env's
+    device on every step (``.to(cpu)`` of ~20 entries, even on the CPU). ``return_same_td``
+    yields the Collector's own buffer instead of a clone of it (one 60 MB copy per pixelworld
+    batch): every consumer here (the refit, DDPG's replay buffer) copies the samples it keeps
+    before the next batch overwrites the buffer.
+    """
     return Collector(
         env,
         policy,
         frames_per_batch=frames_per_batch,
         total_frames=-1,
+        device=env.device,
         reset_at_each_iter=True,
         track_traj_ids=False,
+        return_same_td=True,
         auto_register_policy_transforms=False,
     )
 
 
 def initial_controller_observations(cfg: DictConfig, task: Task, n_samples: int) -> torch.Tensor:
     """Observations of the initial controller (zero mean, identity covariance): [n, m]."""
+    if task.initial_observations is not None:  # contexts: drawn without simulating
+        return task.initial_observations(n_samples, cfg.seed + PRETRAIN_SEED_OFFSET)
     env = task.make_env(task.episodes, cfg.seed + PRETRAIN_SEED_OFFSET)
     head = make_head(cfg, task.n_features, task.n_actions)
     policy = make_policy(Identity(task.n_features), head)
@@ -117,6 +131,20 @@ def build_reducer(cfg: DictConfig, task: Task, pretrain: bool = True) -> torch.n
         samples = pretrain_samples or task.episodes * task.horizon
         reducer.pretrain(initial_controller_observations(cfg, task, samples))
     return reducer
+
+
+def imitation_start(cfg: DictConfig, task: Task, reducer, head: LinearGaussianHead) -> None:
+    """Contextual tasks: pi(theta | s) regressed on demonstrations (paper Sec. IV-B).
+
+    Weighted ML with uniform weights on the reduced contexts gives k, K and the residual Sigma
+    (about 0 with 20 demos for 20+ features); Sigma is then widened by ``task.exploration`` times
+    the demos' per-parameter standard deviation, squared, so that REPS has something to weigh.
+    """
+    contexts, actions = task.demonstrations(cfg.seed + DEMONSTRATION_SEED_OFFSET)
+    features = reducer(contexts)
+    head.fit(features, actions, torch.ones(actions.shape[0], device=actions.device))
+    spread = actions.std(0, correction=0) * cfg.task.exploration
+    head.set_covariance(head.covariance_matrix + torch.diag(spread**2))
 
 
 def make_components_drawer(task: Task, reducer, tensorboard: TensorBoard, shown: int):
@@ -169,14 +197,22 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     eval_env = task.make_env(cfg.eval.episodes, cfg.seed + EVAL_SEED_OFFSET)
     frames = task.episodes * task.horizon
     collector = make_collector(train_env, policy, frames)
-    stepper = RefitStepper(
-        algorithm,
-        reducer,
-        head,
-        task.horizon,
-        task.success_keys,
-        use_time_features=cfg.algo.time_features,
-    )
+    if task.keep_episodes is not None:  # contextual episodic: one step per episode
+        window = EpisodeWindow(task.keep_episodes)
+        stepper = ContextualRefitStepper(
+            algorithm, reducer, head, window, task.success_keys, task.exclude_key
+        )
+    else:
+        stepper = RefitStepper(
+            algorithm,
+            reducer,
+            head,
+            task.horizon,
+            task.success_keys,
+            use_time_features=cfg.algo.time_features,
+        )
+    if task.demonstrations is not None and checkpoint is None:
+        imitation_start(cfg, task, reducer, head)
     trainer = Trainer(
         collector=collector,
         total_frames=cfg.iterations * frames,
@@ -199,7 +235,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     )
     log = IterationLog(
         stepper,
-        evaluator=lambda: evaluate(eval_env, policy, task.horizon, task.success_keys),
+        evaluator=lambda: evaluate(
+            eval_env, policy, task.horizon, task.success_keys, task.exclude_key
+        ),
         recorder=metrics,
         config=cfg,
         progress=progress,

@@ -1,0 +1,131 @@
+"""Contextual episodic REPS (tetherball's learner): the episode window, the refit on a planted
+linear-quadratic contextual problem, unstable turns, and the tetherball task end to end."""
+
+import json
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rwdr.contextual import ContextualRefitStepper, EpisodeWindow
+from rwdr.objectives import make_algorithm
+from rwdr.policies import LinearGaussianHead
+from rwdr.reducers import make_reducer
+from tests.support.cli import read_metrics, rwdr_train
+
+
+def test_window_keeps_the_last_episodes_in_order():
+    window = EpisodeWindow(5)
+    for start in (0, 3, 6):
+        values = torch.arange(start, start + 3.0)
+        window.add(values[:, None], values[:, None], values)
+    assert len(window) == 5
+    assert window.returns.tolist() == [4.0, 5.0, 6.0, 7.0, 8.0]
+    restored = EpisodeWindow(5)
+    restored.load_state_dict(window.state_dict())
+    assert torch.equal(restored.contexts, window.contexts)
+
+
+def one_step_batch(contexts, actions, rewards, unstable=None) -> TensorDict:
+    n = contexts.shape[0]
+    unstable = torch.zeros(n, 1, dtype=torch.bool) if unstable is None else unstable[:, None]
+    return TensorDict(
+        observation=contexts,
+        action=actions,
+        next=TensorDict(
+            observation=contexts,
+            reward=rewards[:, None],
+            unstable=unstable,
+            returned=(rewards > -0.5)[:, None],
+            batch_size=[n],
+        ),
+        batch_size=[n],
+    )
+
+
+def make_stepper(n_contexts: int, n_actions: int, capacity: int, reducer="none"):
+    head = LinearGaussianHead(n_contexts, n_actions, covariance="full", init_std=1.0)
+    stepper = ContextualRefitStepper(
+        make_algorithm("reps", epsilon=0.9),
+        make_reducer(reducer, n_contexts),
+        head,
+        EpisodeWindow(capacity),
+        {"return_rate": "returned", "unstable_rate": "unstable"},
+        exclude_key="unstable",
+    )
+    return stepper, head
+
+
+def test_refit_learns_a_planted_contextual_linear_map():
+    """r = -|theta - M s|^2: contextual REPS must move K towards M and raise the return."""
+    generator = torch.Generator().manual_seed(0)
+    M = torch.tensor([[1.0, -0.5, 0.0], [0.3, 0.8, -1.0]])
+    stepper, head = make_stepper(3, 2, capacity=300)
+    torch.manual_seed(0)
+    first = None
+    for _ in range(40):
+        s = torch.randn(60, 3, generator=generator)
+        loc, scale_tril = head(s)
+        theta = torch.distributions.MultivariateNormal(loc, scale_tril=scale_tril).sample()
+        reward = -((theta - s @ M.T) ** 2).sum(-1)
+        stepper.step(None, one_step_batch(s, theta, reward))
+        first = first if first is not None else stepper.last["train_return"]
+    assert stepper.last["sample_kl"] <= 0.9 * (1 + 1e-3)
+    assert (head.K - M).abs().max() < 0.25
+    assert stepper.last["train_return"] > 0.2 * first  # returns are negative: 5x closer to 0
+    assert stepper.skipped_total == 0
+
+
+def test_unstable_turns_are_counted_and_left_out_of_the_fit():
+    stepper, _ = make_stepper(3, 2, capacity=100)
+    s, theta = torch.randn(10, 3), torch.randn(10, 2)
+    reward = -theta.pow(2).sum(-1)
+    reward[[2, 7]] = math.nan
+    unstable = torch.zeros(10, dtype=torch.bool)
+    unstable[[2, 7]] = True
+    stepper.step(None, one_step_batch(s, theta, reward, unstable))
+    assert len(stepper.window) == 8 and torch.isfinite(stepper.window.returns).all()
+    assert stepper.last["train_unstable_rate"] == pytest.approx(0.2)
+    assert math.isfinite(stepper.last["train_return"])
+
+
+TINY_TETHERBALL = [
+    "task=tetherball",
+    "task.episodes=8",
+    "task.keep_episodes=16",
+    "task.demonstrations=4",
+    "task.nthread=1",
+    "eval.episodes=6",
+    "eval.every=2",
+    "reducer.pretrain_samples=200",
+    "log.progress=false",
+]
+
+
+@pytest.mark.parametrize("reducer", ["none", "pca", "rwpca", "pre_pca", "cmi"])
+def test_tetherball_runs_with_every_reducer(tmp_path, reducer):
+    rwdr_train(*TINY_TETHERBALL, "iterations=2", f"reducer={reducer}", f"hydra.run.dir={tmp_path}")
+    rows = read_metrics(tmp_path)
+    assert [int(r["episodes"]) for r in rows] == [8, 16]
+    for split in ("train", "eval"):
+        assert {f"{split}_return_rate", f"{split}_hit_rate", f"{split}_unstable_rate"} <= set(
+            rows[0]
+        )
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["config"]["algo"]["epsilon"] == 0.9
+    assert summary["config"]["policy"]["covariance"] == "full"
+    assert 1 <= summary["dims"] <= 20
+
+
+def test_tetherball_resume_continues_the_window_exactly(tmp_path):
+    rwdr_train(*TINY_TETHERBALL, "iterations=4", f"hydra.run.dir={tmp_path / 'whole'}")
+    rwdr_train(*TINY_TETHERBALL, "iterations=2", f"hydra.run.dir={tmp_path / 'part'}")
+    rwdr_train(
+        *TINY_TETHERBALL, "iterations=4", "resume=true", f"hydra.run.dir={tmp_path / 'part'}"
+    )
+
+    def strip(rows):
+        return [{k: v for k, v in r.items() if k != "seconds"} for r in rows]
+
+    assert strip(read_metrics(tmp_path / "part")) == strip(read_metrics(tmp_path / "whole"))
