@@ -7,7 +7,7 @@ export RL_LOGGING_LEVEL ?= WARNING
 # headless MuJoCo rendering (Mesa EGL); the rendering tests skip where GL is missing
 export MUJOCO_GL ?= egl
 
-.PHONY: install train test test-slow lint bench-env reproduce-pixelworld report clean
+.PHONY: install train test test-slow lint bench bench-env reproduce-pixelworld reproduce-tetherball report clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -33,6 +33,12 @@ lint: $(STAMP)
 	$(PY) -m ruff check rwdr envs tests
 	$(PY) -m ruff format --check rwdr envs tests
 
+# Issue 6: items 1-7 side by side in one process (a few minutes); writes docs/benchmarks.md.
+# BENCH_ARGS="--quick" is the smoke run, "--items 1,3" a subset, "--repeats 7" more repeats.
+bench: $(STAMP)
+	$(PY) -m rwdr.bench $(BENCH_ARGS)
+
+# Item 5 of `make bench` on its own (batched pixelworld vs Gymnasium's SyncVectorEnv).
 bench-env: $(STAMP)
 	$(PY) -m envs.bench
 
@@ -46,6 +52,20 @@ reproduce-pixelworld: $(STAMP)
 		skip_finished=true resume=true log.progress=false $(REPRO_ARGS) \
 		hydra.sweep.dir=$(SWEEP_DIR) 'hydra.sweep.subdir="$${method}/seed=$${seed}"'
 	$(PY) -m rwdr.report $(SWEEP_DIR) --expected-seeds $(SEEDS)
+
+# Fig. 5: five methods x TB_TRIALS trials on tetherball, resumable like reproduce-pixelworld. Jobs run
+# one per core, so each simulates on one thread (task.nthread=1); seeds are the outer loop, so an
+# interrupted sweep has the same trials for every method.
+TB_SWEEP_DIR ?= outputs/reproduce/tetherball
+TB_TRIALS ?= 10
+TB_METHODS ?= none,pre_pca,cmi,pca,rwpca
+TB_ARGS ?=
+reproduce-tetherball: $(STAMP)
+	$(PY) -m rwdr.train -m hydra/launcher=parallel task=tetherball task.nthread=1 \
+		'seed=range(0,$(TB_TRIALS))' +method=$(TB_METHODS) skip_finished=true resume=true \
+		log.progress=false $(TB_ARGS) hydra.sweep.dir=$(TB_SWEEP_DIR) \
+		'hydra.sweep.subdir="$${method}/seed=$${seed}"'
+	$(PY) -m rwdr.report $(TB_SWEEP_DIR) --expected-seeds $(TB_TRIALS) --title "Tetherball (Fig. 5)"
 
 report: $(STAMP)
 	$(PY) -m rwdr.report $(SWEEP_DIR) --expected-seeds $(SEEDS)
