@@ -1,12 +1,22 @@
-"""Sweep folder -> Fig. 4-style figure, a markdown table of final scores and final_scores.csv.
+"""Sweep folder -> Fig. 4/5-style figure, a markdown table of final scores and final_scores.csv.
 
     python -m rwdr.report outputs/multirun/2026-12-12_17-00-00 --expected-seeds 20
+    python -m rwdr.report outputs/reproduce/tetherball --expected-seeds 10 --success return_rate
 
 A sweep folder holds one run folder per (method, seed), ``<sweep>/<method>/seed=<k>/`` (Hydra's
 ``method=<m>,seed=<k>`` sub-folders and plain run folders are recognised too). A run folder is
 any folder with a ``metrics.csv``, a ``summary.json`` or a ``.hydra/`` folder; a run is finished
 when it has ``summary.json``. Unfinished runs and, with ``--expected-seeds``, missing ones are
 listed under the table, never dropped silently.
+
+The report is task-generic: the success rates are the ``eval_<name>_rate`` columns found in the
+runs' metrics.csv (and ``final_eval_<name>_rate`` in summary.json), e.g. pixelworld's
+``delivery_rate, coin_rate`` and tetherball's ``return_rate, hit_rate, unstable_rate``. The table
+has one "final <name> rate" column per rate; the figure plots the return, the reduced dimension
+and the primary success rate (``--success``; default the first found of ``delivery_rate``,
+``return_rate``, any other), whose IQM [95% CI] is a table column too. Where a task flags
+unstable turns (``eval_unstable_rate`` / ``train_unstable_rate``), the runs with any are
+counted under the table with the largest rate.
 
 This module stands apart from the trainer: it reads files and imports neither torch nor any
 other ``rwdr`` module. The metrics follow rliable (Agarwal et al., 2021): per-run final scores
@@ -61,17 +71,32 @@ METHOD_COLORS = {
     "rwpca": "#d62728",
     "ddpg": "#9467bd",
 }
-FINAL_SCORE_COLUMNS = (
-    "method",
-    "seed",
-    "final_eval_return",
-    "final_eval_delivery_rate",
-    "final_eval_coin_rate",
-    "dims",
-    "iterations",
-    "env_steps",
-    "wall_seconds",
-)
+# Success rates in a stable order (pixelworld's, then tetherball's); others follow alphabetically.
+RATE_ORDER = ("delivery_rate", "coin_rate", "return_rate", "hit_rate", "unstable_rate")
+# The default primary success rate (figure panel, IQM column): the first of these found, else
+# the first rate found.
+PRIMARY_RATES = ("delivery_rate", "return_rate")
+UNSTABLE_COLUMNS = ("eval_unstable_rate", "train_unstable_rate")
+_EVAL_RATE = re.compile(r"^eval_(\w+_rate)$")
+_FINAL_RATE = re.compile(r"^final_eval_(\w+_rate)$")
+
+
+def final_score_columns(rates: Sequence[str]) -> tuple[str, ...]:
+    """final_scores.csv's header: one ``final_eval_<rate>`` column per success rate."""
+    return (
+        "method",
+        "seed",
+        "final_eval_return",
+        *(f"final_eval_{r}" for r in rates),
+        "dims",
+        "iterations",
+        "env_steps",
+        "wall_seconds",
+    )
+
+
+# final_scores.csv's header for a pixelworld sweep
+FINAL_SCORE_COLUMNS = final_score_columns(("delivery_rate", "coin_rate"))
 DEFAULT_REPS = 2000
 DEFAULT_BOOTSTRAP_SEED = 0
 _SEED_DIR = re.compile(r"^seed=(-?\d+)$")
@@ -187,6 +212,25 @@ def sort_methods(names) -> list[str]:
     return known + sorted(names - set(METHOD_ORDER))
 
 
+def sort_rates(names) -> list[str]:
+    """The known success rates in RATE_ORDER, then the others alphabetically."""
+    names = set(names)
+    return [r for r in RATE_ORDER if r in names] + sorted(names - set(RATE_ORDER))
+
+
+def primary_rate(rates: Sequence[str]) -> str | None:
+    """The first of PRIMARY_RATES in ``rates``, else the first rate, else None."""
+    for name in PRIMARY_RATES:
+        if name in rates:
+            return name
+    return rates[0] if rates else None
+
+
+def rate_label(rate: str) -> str:
+    """``delivery_rate`` -> ``delivery rate``."""
+    return rate.replace("_", " ")
+
+
 def method_colors(names) -> dict[str, str]:
     """Fixed colours for the known methods, the remaining palette for the others in order."""
     spare = [c for c in _PALETTE if c not in METHOD_COLORS.values()]
@@ -239,21 +283,34 @@ class Run:
             value = self.last_finite(column)
         return value
 
-    def final_scores(self) -> dict[str, float | int | str | None]:
+    @property
+    def rates(self) -> list[str]:
+        """The success rates this run recorded (metrics.csv or summary.json), sorted."""
+        found = {m.group(1) for k in self.metrics if (m := _EVAL_RATE.match(k))}
+        found |= {m.group(1) for k in (self.summary or {}) if (m := _FINAL_RATE.match(k))}
+        return sort_rates(found)
+
+    def final_scores(
+        self, rates: Sequence[str] | None = None
+    ) -> dict[str, float | int | str | None]:
+        """The run's final scores, one ``final_eval_<rate>`` per rate (default: its own)."""
         s = self.summary or {}
+        rates = self.rates if rates is None else rates
         return {
             "method": self.method,
             "seed": self.seed,
             "final_eval_return": self.final("final_eval_return", "eval_return"),
-            "final_eval_delivery_rate": self.final(
-                "final_eval_delivery_rate", "eval_delivery_rate"
-            ),
-            "final_eval_coin_rate": self.final("final_eval_coin_rate", "eval_coin_rate"),
+            **{f"final_eval_{r}": self.final(f"final_eval_{r}", f"eval_{r}") for r in rates},
             "dims": self.final("dims", "dims"),
             "iterations": self.final("iterations", "iteration"),
             "env_steps": self.final("env_steps", "env_steps"),
             "wall_seconds": _number(s.get("wall_seconds")),
         }
+
+
+def detect_rates(runs: Sequence[Run]) -> list[str]:
+    """Every success rate (``eval_<name>_rate``) recorded by any of ``runs``, sorted."""
+    return sort_rates({r for run in runs for r in run.rates})
 
 
 def _number(value) -> float:
@@ -425,17 +482,39 @@ def load_run(run_dir: Path, root: Path) -> Run:
 
 @dataclass
 class MethodStats:
-    """Final-score statistics of one method over its finished runs."""
+    """Final-score statistics of one method over its finished runs.
+
+    ``rates`` maps each success rate to its (mean, std, n); ``success`` is the primary rate,
+    with the IQM and bootstrap CI of its final values in ``success_iqm`` / ``success_ci``.
+    """
 
     method: str
     finished: int
     expected: int | None
     final_return: tuple[float, float, int]
-    delivery_rate: tuple[float, float, int]
-    coin_rate: tuple[float, float, int]
+    rates: dict[str, tuple[float, float, int]]
     dims: tuple[float, float, int]
     iqm: float
     ci: tuple[float, float]
+    success: str | None = None
+    success_iqm: float = math.nan
+    success_ci: tuple[float, float] = (math.nan, math.nan)
+
+    @property
+    def delivery_rate(self) -> tuple[float, float, int]:
+        return self.rates.get("delivery_rate", (math.nan, math.nan, 0))
+
+    @property
+    def coin_rate(self) -> tuple[float, float, int]:
+        return self.rates.get("coin_rate", (math.nan, math.nan, 0))
+
+
+def _iqm_ci(values: np.ndarray, reps: int, seed: int) -> tuple[float, tuple[float, float]]:
+    """IQM and its stratified bootstrap CI over the finite ``values`` (NaN when none)."""
+    values = values[np.isfinite(values)]
+    if not values.size:
+        return math.nan, (math.nan, math.nan)
+    return iqm(values), stratified_bootstrap_ci(values, iqm, reps=reps, seed=seed)
 
 
 def method_stats(
@@ -444,26 +523,86 @@ def method_stats(
     expected: int | None = None,
     reps: int = DEFAULT_REPS,
     seed: int = DEFAULT_BOOTSTRAP_SEED,
+    rates: Sequence[str] | None = None,
+    success: str | None = None,
 ) -> MethodStats:
-    finals = [r.final_scores() for r in runs if r.finished]
-    col = {k: np.array([f[k] for f in finals], dtype=float) for k in FINAL_SCORE_COLUMNS[2:]}
-    returns = col["final_eval_return"]
-    returns = returns[np.isfinite(returns)]
-    if returns.size:
-        score, ci = iqm(returns), stratified_bootstrap_ci(returns, iqm, reps=reps, seed=seed)
+    """Statistics over ``runs``' finished runs; ``rates`` defaults to the ones they recorded,
+    ``success`` to ``primary_rate(rates)``."""
+    rates = detect_rates(runs) if rates is None else list(rates)
+    success = primary_rate(rates) if success is None else success
+    finals = [r.final_scores(rates) for r in runs if r.finished]
+    columns = final_score_columns(rates)[2:]
+    col = {k: np.array([f[k] for f in finals], dtype=float) for k in columns}
+    score, ci = _iqm_ci(col["final_eval_return"], reps, seed)
+    if success is not None:
+        values = np.array(
+            [r.final(f"final_eval_{success}", f"eval_{success}") for r in runs if r.finished],
+            dtype=float,
+        )
+        success_iqm, success_ci = _iqm_ci(values, reps, seed)
     else:
-        score, ci = math.nan, (math.nan, math.nan)
+        success_iqm, success_ci = math.nan, (math.nan, math.nan)
     return MethodStats(
         method=method,
         finished=len(finals),
         expected=expected,
         final_return=mean_std(col["final_eval_return"]),
-        delivery_rate=mean_std(col["final_eval_delivery_rate"]),
-        coin_rate=mean_std(col["final_eval_coin_rate"]),
+        rates={r: mean_std(col[f"final_eval_{r}"]) for r in rates},
         dims=mean_std(col["dims"]),
         iqm=score,
         ci=ci,
+        success=success,
+        success_iqm=success_iqm,
+        success_ci=success_ci,
     )
+
+
+@dataclass
+class Unstable:
+    """Runs with unstable turns, per column (eval_/train_unstable_rate): counted, never hidden.
+
+    ``runs``: how many runs recorded any unstable column; ``affected``: the (method, seed,
+    name) of the runs where any of them is > 0 (summary.json's final rate included); ``worst``:
+    column -> (max rate, method, seed, iteration), for the columns recorded.
+    """
+
+    runs: int
+    affected: list[tuple[str, int | None, str]]
+    worst: dict[str, tuple[float, str, int | None, int | None]]
+
+
+def unstable_turns(runs: Sequence[Run]) -> Unstable | None:
+    """Count the runs with unstable turns; None when no run records an unstable rate."""
+    recorded = [
+        r
+        for r in runs
+        if any(c in r.metrics for c in UNSTABLE_COLUMNS)
+        or "final_eval_unstable_rate" in (r.summary or {})
+    ]
+    if not recorded:
+        return None
+    affected = []
+    worst: dict[str, tuple[float, str, int | None, int | None]] = {}
+    for run in recorded:
+        hit = _number((run.summary or {}).get("final_eval_unstable_rate")) > 0
+        for column in UNSTABLE_COLUMNS:
+            if column not in run.metrics:
+                continue
+            values = run.metrics[column]
+            finite = np.isfinite(values)
+            if not finite.any():
+                worst.setdefault(column, (math.nan, run.method, run.seed, None))
+                continue
+            i = int(np.nanargmax(values))
+            it = run.metrics.get("iteration")
+            at = int(it[i]) if it is not None and np.isfinite(it[i]) else None
+            best = worst.get(column)
+            if best is None or not math.isfinite(best[0]) or values[i] > best[0]:
+                worst[column] = (float(values[i]), run.method, run.seed, at)
+            hit = hit or bool(values[i] > 0)
+        if hit:
+            affected.append((run.method, run.seed, run.name or str(run.path)))
+    return Unstable(len(recorded), affected, worst)
 
 
 def problems(
@@ -516,38 +655,60 @@ def _num(value: float, digits: int) -> str:
     return "n/a" if not math.isfinite(value) else f"{value:.{digits}f}"
 
 
+def _iqm_cell(value: float, ci: tuple[float, float], digits: int) -> str:
+    if not math.isfinite(value):
+        return "n/a"
+    return f"{value:.{digits}f} [{_num(ci[0], digits)}, {_num(ci[1], digits)}]"
+
+
 def markdown_table(
     stats: Sequence[MethodStats],
     issues: Sequence[tuple[str, int | None, str]],
     title: str | None = None,
     reps: int = DEFAULT_REPS,
     seed: int = DEFAULT_BOOTSTRAP_SEED,
+    rates: Sequence[str] | None = None,
+    success: str | None = None,
+    unstable: Unstable | None = None,
 ) -> str:
+    """The table: return, its IQM, one column per success rate, dims, then the IQM of the
+    primary success rate. ``rates`` / ``success`` default to the first stats' own."""
+    rates = list(stats[0].rates) if rates is None and stats else list(rates or ())
+    if success is None and stats:
+        success = stats[0].success
     lines = []
     if title:
         lines += [f"### {title}", ""]
-    lines += [
-        "| method | finished runs | final return | IQM final return [95% CI] "
-        "| final delivery rate | final coin rate | final dims |",
-        "|---|---:|---:|---:|---:|---:|---:|",
-    ]
+    header = ["method", "finished runs", "final return", "IQM final return [95% CI]"]
+    header += [f"final {rate_label(r)}" for r in rates] + ["final dims"]
+    if success is not None:
+        header.append(f"IQM final {rate_label(success)} [95% CI]")
+    lines += ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
     for s in stats:
         runs = f"{s.finished}" if s.expected is None else f"{s.finished}/{s.expected}"
-        iqm_cell = (
-            "n/a"
-            if not math.isfinite(s.iqm)
-            else f"{s.iqm:.1f} [{_num(s.ci[0], 1)}, {_num(s.ci[1], 1)}]"
-        )
-        lines.append(
-            f"| {s.method} | {runs} | {_pm(s.final_return, 1)} | {iqm_cell} "
-            f"| {_pm(s.delivery_rate, 3)} | {_pm(s.coin_rate, 3)} | {_pm(s.dims, 1)} |"
-        )
+        cells = [s.method, runs, _pm(s.final_return, 1), _iqm_cell(s.iqm, s.ci, 1)]
+        cells += [_pm(s.rates.get(r, (math.nan, math.nan, 0)), 3) for r in rates]
+        cells.append(_pm(s.dims, 1))
+        if success is not None:
+            same = s.success == success
+            cells.append(_iqm_cell(s.success_iqm, s.success_ci, 3) if same else "n/a")
+        lines.append("| " + " | ".join(cells) + " |")
     lines += [
         "",
         "Final = the last noise-free evaluation of each finished run; mean ± std over seeds "
         "(numpy std, ddof=0). IQM = mean of the middle 50% of the final returns "
         f"(trim 25% each side); 95% CI by percentile stratified bootstrap over seeds ({reps} "
         f"resamples, seed {seed}), as in rliable.",
+    ]
+    if success is not None:
+        lines += [
+            "",
+            f"IQM final {rate_label(success)} (the primary success rate, `--success`): the "
+            f"same IQM and bootstrap over the final {rate_label(success)}s.",
+        ]
+    if unstable is not None:
+        lines += ["", *_unstable_lines(unstable)]
+    lines += [
         "",
         "Failed, incomplete and missing runs:",
         "",
@@ -561,13 +722,46 @@ def markdown_table(
     return "\n".join(lines) + "\n"
 
 
-def write_final_scores(path: Path, runs: Sequence[Run]) -> None:
+def _unstable_lines(u: Unstable) -> list[str]:
+    """Notes on unstable turns (left out of fits and returns by the trainer, counted here)."""
+    by_method: dict[str, int] = {}
+    for method, _, _ in u.affected:
+        by_method[method] = by_method.get(method, 0) + 1
+    split = ", ".join(f"{m} {by_method[m]}" for m in sort_methods(by_method))
+    lines = [
+        "Unstable turns (counted, left out of the fits and returns by the trainer): "
+        f"{len(u.affected)} of {u.runs} runs (finished or not) had any"
+        + (f" ({split})." if split else ".")
+    ]
+    for column in UNSTABLE_COLUMNS:
+        if column not in u.worst:
+            continue
+        rate, method, seed_, at = u.worst[column]
+        if not math.isfinite(rate):
+            lines.append(f"- max {column}: n/a (never recorded)")
+            continue
+        if rate <= 0:
+            lines.append(f"- max {column}: {rate:.3f}")
+            continue
+        where = f"{method} seed {seed_}" if seed_ is not None else method
+        where += f", iteration {at}" if at is not None else ""
+        lines.append(f"- max {column}: {rate:.3f} ({where})")
+    for method, seed_, name in u.affected:
+        who = f"{method} seed {seed_}" if seed_ is not None else method
+        lines.append(f"- unstable turns in {who}: `{name}`")
+    return lines
+
+
+def write_final_scores(path: Path, runs: Sequence[Run], rates: Sequence[str] | None = None) -> None:
+    """One row per finished run; ``rates`` (default: every rate the runs recorded) give the
+    ``final_eval_<rate>`` columns."""
+    rates = detect_rates(runs) if rates is None else list(rates)
     with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, FINAL_SCORE_COLUMNS)
+        writer = csv.DictWriter(f, final_score_columns(rates))
         writer.writeheader()
         for run in runs:
             if run.finished:
-                row = run.final_scores()
+                row = run.final_scores(rates)
                 writer.writerow({k: _csv_value(v) for k, v in row.items()})
 
 
@@ -581,17 +775,34 @@ def _csv_value(value):
     return value
 
 
+def figure_panels(
+    groups: dict[str, Sequence[Run]], success: str | None = None
+) -> list[tuple[str, str]]:
+    """(metrics column, axis label) of each panel: return, dims and, when some run recorded
+    it, the primary success rate (``success``, default ``primary_rate`` of the runs' rates)."""
+    runs = [r for g in groups.values() for r in g]
+    if success is None:
+        success = primary_rate(detect_rates(runs))
+    panels = [("eval_return", "noise-free return"), ("dims", "reduced dimension")]
+    column = f"eval_{success}"
+    if success and any(np.isfinite(r.column(column)).any() for r in runs):
+        panels.append((column, f"noise-free {rate_label(success)}"))
+    return panels
+
+
 def plot_curves(
-    groups: dict[str, Sequence[Run]], out: Path, title: str | None = None
+    groups: dict[str, Sequence[Run]],
+    out: Path,
+    title: str | None = None,
+    success: str | None = None,
 ) -> list[Path]:
-    """Fig. 4: noise-free return and reduced dimension (and delivery rate when recorded)
-    against iteration, mean ± std over runs, one line per method. Writes PNG and PDF."""
+    """Fig. 4/5: noise-free return, reduced dimension and the primary success rate (when
+    recorded; ``success``, default ``primary_rate`` of the runs' rates) against iteration,
+    mean ± std over runs, one line per method. Writes PNG and PDF."""
     from matplotlib.figure import Figure  # no pyplot: no global backend state (Agg by default)
     from matplotlib.ticker import MaxNLocator
 
-    panels = [("eval_return", "noise-free return"), ("dims", "reduced dimension")]
-    if any(np.isfinite(r.column("eval_delivery_rate")).any() for g in groups.values() for r in g):
-        panels.append(("eval_delivery_rate", "noise-free delivery rate"))
+    panels = figure_panels(groups, success)
     fig = Figure(figsize=(5.0 * len(panels), 3.8), layout="constrained")
     axes = fig.subplots(1, len(panels), squeeze=False, sharex=True)[0]
     colors = method_colors(groups)
@@ -647,8 +858,12 @@ def build_report(
     reps: int = DEFAULT_REPS,
     bootstrap_seed: int = DEFAULT_BOOTSTRAP_SEED,
     include_incomplete: bool = False,
+    success: str | None = None,
 ) -> list[Path]:
-    """Read ``sweep`` and write the figure, table.md and final_scores.csv into ``out``."""
+    """Read ``sweep`` and write the figure, table.md and final_scores.csv into ``out``.
+
+    ``success`` picks the primary success rate (``return_rate``, ``eval_return_rate`` or
+    ``return``); default ``primary_rate`` of the rates the runs recorded."""
     sweep = Path(sweep)
     if not sweep.exists():
         raise ReportError(f"sweep folder {sweep} does not exist")
@@ -659,12 +874,32 @@ def build_report(
         raise ReportError(
             f"no runs under {sweep} (no folder with metrics.csv, summary.json or .hydra/)"
         )
+    rates = detect_rates(runs)
+    if success is not None:
+        wanted = normalise_rate(success)
+        if wanted not in rates:
+            found = ", ".join(rates) or "none"
+            raise ReportError(
+                f"--success {success}: no eval_{wanted} column in the runs (rates found: {found})"
+            )
+        success = wanted
+    else:
+        success = primary_rate(rates)
     out = Path(out) if out is not None else sweep
     out.mkdir(parents=True, exist_ok=True)
     names = sort_methods({r.method for r in runs} | set(methods or ()))
     by_method = {m: [r for r in runs if r.method == m] for m in names}
     stats = [
-        method_stats(m, by_method[m], expected_seeds, reps=reps, seed=bootstrap_seed) for m in names
+        method_stats(
+            m,
+            by_method[m],
+            expected_seeds,
+            reps=reps,
+            seed=bootstrap_seed,
+            rates=rates,
+            success=success,
+        )
+        for m in names
     ]
     issues = problems(runs, names, expected_seeds)
     plotted = {
@@ -672,12 +907,32 @@ def build_report(
         for m, rs in by_method.items()
         if any(r.finished or include_incomplete for r in rs)
     }
-    paths = plot_curves(plotted, out, title)
+    paths = plot_curves(plotted, out, title, success=success)
     table = out / "table.md"
-    table.write_text(markdown_table(stats, issues, title, reps=reps, seed=bootstrap_seed))
+    text = markdown_table(
+        stats,
+        issues,
+        title,
+        reps=reps,
+        seed=bootstrap_seed,
+        rates=rates,
+        success=success,
+        unstable=unstable_turns(runs),
+    )
+    table.write_text(text)
     scores = out / "final_scores.csv"
-    write_final_scores(scores, [r for m in names for r in sorted(by_method[m], key=_seed_key)])
+    ordered = [r for m in names for r in sorted(by_method[m], key=_seed_key)]
+    write_final_scores(scores, ordered, rates)
     return [*paths, table, scores]
+
+
+def normalise_rate(name: str) -> str:
+    """``return``, ``return_rate``, ``eval_return_rate``, ``final_eval_return_rate`` ->
+    ``return_rate``."""
+    name = name.strip()
+    for prefix in ("final_", "eval_"):
+        name = name.removeprefix(prefix)
+    return name if name.endswith("_rate") else f"{name}_rate"
 
 
 def _seed_key(run: Run):
@@ -705,6 +960,14 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also plot the curves of runs without summary.json",
     )
+    p.add_argument(
+        "--success",
+        type=str,
+        default=None,
+        metavar="NAME",
+        help="primary success rate for the figure and the IQM column, e.g. return_rate "
+        "(default: the first found of delivery_rate, return_rate, any other)",
+    )
     return p
 
 
@@ -725,6 +988,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             reps=args.bootstrap_reps,
             bootstrap_seed=args.bootstrap_seed,
             include_incomplete=args.include_incomplete,
+            success=args.success,
         )
     except ReportError as error:
         print(f"rwdr.report: error: {error}", file=sys.stderr)

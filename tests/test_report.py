@@ -338,3 +338,227 @@ def test_report_stands_apart_from_torch_and_the_trainer(sweep, tmp_path):
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
+
+
+# --------------------------------------------------------------------------- tetherball (Fig. 5)
+
+TB_COLUMNS = (
+    "iteration,env_steps,episodes,train_return,eval_return,dims,eta,kl,seconds,"
+    "train_return_rate,train_hit_rate,train_unstable_rate,eval_return_rate,eval_hit_rate,"
+    "eval_unstable_rate,sample_kl,ess,skipped,eval_return_std"
+).split(",")  # the header rwdr.train writes for task=tetherball
+TB_RATES = ["return_rate", "hit_rate", "unstable_rate"]
+TB_ITERATIONS = 4
+TB_EVALUATED = (2, 4)
+# Planted finals per method and seed: (return, return rate, hit rate, unstable rate, dims).
+TB_FINALS = {
+    "none": {0: (0.2, 0.30, 0.60, 0.0, 20), 1: (0.4, 0.50, 0.70, 0.0, 20)},
+    "pca": {
+        0: (1.0, 0.60, 0.90, 0.0, 6),
+        1: (0.8, 0.55, 0.80, 0.0, 5),
+        2: (1.3, 0.75, 0.95, 0.0, 7),
+    },
+    "rwpca": {
+        0: (1.5, 0.80, 1.00, 0.0, 4),
+        1: (1.2, 0.70, 0.90, 0.1, 3),  # an unstable turn in the final evaluation
+        2: (1.6, 0.90, 1.00, 0.0, 4),
+        3: (0.9, 0.40, 0.85, 0.0, 5),
+    },
+}
+TB_TRAIN_UNSTABLE = ("pca", 2, 3, 0.25)  # method, seed, iteration, train_unstable_rate
+
+
+def write_tetherball_run(folder: Path, method: str, seed: int, final):
+    ret, returned, hit, unstable, dims = final
+    (folder / ".hydra").mkdir(parents=True)
+    (folder / ".hydra" / "config.yaml").write_text(
+        f"task:\n  name: tetherball\nreducer:\n  name: {method}\nseed: {seed}\nmethod: {method}\n"
+    )
+    with open(folder / "metrics.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(TB_COLUMNS)
+        for it in range(1, TB_ITERATIONS + 1):
+            row = dict.fromkeys(TB_COLUMNS, "")
+            row.update(iteration=it, env_steps=50 * it, episodes=50 * it, dims=dims)
+            row.update(train_return=ret - 0.1, eta=0.2, kl=1.0, seconds=1.0, skipped=0)
+            row.update(train_return_rate=returned / 2, train_hit_rate=hit / 2)
+            train_unstable = 0.0
+            if (method, seed, it) == TB_TRAIN_UNSTABLE[:3]:
+                train_unstable = TB_TRAIN_UNSTABLE[3]
+            row.update(train_unstable_rate=train_unstable, sample_kl=0.9, ess=20)
+            if it in TB_EVALUATED:
+                last = it == TB_ITERATIONS
+                row.update(eval_return=ret if last else ret - 1.0, eval_return_std=0.5)
+                row.update(
+                    eval_return_rate=returned if last else returned / 2,
+                    eval_hit_rate=hit if last else hit / 2,
+                    eval_unstable_rate=unstable if last else 0.0,
+                )
+            writer.writerow([row[c] for c in TB_COLUMNS])
+    summary = {
+        "final_eval_return": ret,
+        "dims": dims,
+        "iterations": TB_ITERATIONS,
+        "env_steps": 50 * TB_ITERATIONS,
+        "wall_seconds": 5.0,
+        "final_eval_return_rate": returned,
+        "final_eval_hit_rate": hit,
+        "final_eval_unstable_rate": unstable,
+        "config": {"method": method, "seed": seed, "reducer": {"name": method}},
+    }
+    (folder / "summary.json").write_text(json.dumps(summary))
+
+
+@pytest.fixture
+def tetherball(tmp_path) -> Path:
+    root = tmp_path / "tetherball"
+    for method, seeds in TB_FINALS.items():
+        for seed, final in seeds.items():
+            write_tetherball_run(root / method / f"seed={seed}", method, seed, final)
+    return root
+
+
+def tb_rows(text: str) -> tuple[list[str], dict[str, list[str]]]:
+    lines = [line for line in text.splitlines() if line.startswith("|")]
+    header = [c.strip() for c in lines[0].strip().strip("|").split("|")]
+    rows = {}
+    for line in lines[2:]:
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        rows[cells[0]] = cells
+    return header, rows
+
+
+def test_rates_are_detected_in_a_stable_order(tetherball, sweep):
+    assert report.detect_rates(report.discover_runs(tetherball)) == TB_RATES
+    assert report.detect_rates(report.discover_runs(sweep)) == ["delivery_rate", "coin_rate"]
+    assert report.sort_rates(["zz_rate", "hit_rate", "aa_rate", "coin_rate"]) == [
+        "coin_rate",
+        "hit_rate",
+        "aa_rate",
+        "zz_rate",
+    ]
+    assert report.primary_rate(["coin_rate", "delivery_rate"]) == "delivery_rate"
+    assert report.primary_rate(TB_RATES) == "return_rate"
+    assert report.primary_rate(["hit_rate", "aa_rate"]) == "hit_rate"
+    assert report.primary_rate([]) is None
+    for name in ("return", "return_rate", "eval_return_rate", "final_eval_return_rate"):
+        assert report.normalise_rate(name) == "return_rate"
+
+
+def test_tetherball_report_table_figure_and_scores(tetherball, tmp_path):
+    out = tmp_path / "tb"
+    argv = [str(tetherball), "--out", str(out), "--expected-seeds", "4", "--title", "Fig. 5"]
+    assert report.main(argv) == 0
+    text = (out / "table.md").read_text()
+    header, rows = tb_rows(text)
+    assert header == [
+        "method",
+        "finished runs",
+        "final return",
+        "IQM final return [95% CI]",
+        "final return rate",
+        "final hit rate",
+        "final unstable rate",
+        "final dims",
+        "IQM final return rate [95% CI]",
+    ]
+    assert list(rows) == ["none", "pca", "rwpca"]
+    for method, seeds in TB_FINALS.items():
+        ret, returned, hit, unstable, dims = (
+            np.array(v, dtype=float) for v in zip(*seeds.values(), strict=True)
+        )
+        cells = rows[method]
+        assert cells[1] == f"{len(seeds)}/4"
+        assert cells[2] == f"{np.mean(ret):.1f} ± {np.std(ret):.1f}"
+        assert cells[3].startswith(f"{stats.trim_mean(ret, 0.25):.1f} [")
+        assert cells[4] == f"{np.mean(returned):.3f} ± {np.std(returned):.3f}"
+        assert cells[5] == f"{np.mean(hit):.3f} ± {np.std(hit):.3f}"
+        assert cells[6] == f"{np.mean(unstable):.3f} ± {np.std(unstable):.3f}"
+        assert cells[7] == f"{np.mean(dims):.1f} ± {np.std(dims):.1f}"
+        assert cells[8].startswith(f"{stats.trim_mean(returned, 0.25):.3f} [")
+        runs = [r for r in report.discover_runs(tetherball) if r.method == method]
+        s = report.method_stats(method, runs, 4)
+        assert s.success == "return_rate" and list(s.rates) == TB_RATES
+        assert s.success_iqm == pytest.approx(stats.trim_mean(returned, 0.25))
+        assert s.success_ci[0] <= s.success_iqm <= s.success_ci[1]
+        assert s.rates["hit_rate"][:2] == pytest.approx((np.mean(hit), np.std(hit)))
+    # hand-computed: rwpca's final return rates 0.8, 0.7, 0.9, 0.4 -> mean 0.7, IQM 0.75
+    assert rows["rwpca"][4].startswith("0.700 ± ")
+    assert rows["rwpca"][8].startswith("0.750 [")
+
+    # unstable turns are counted under the table, with the largest rate and where it was
+    notes = text.split("Failed, incomplete and missing runs:")[0]
+    assert (
+        "Unstable turns" in notes
+        and "2 of 9 runs (finished or not) had any (pca 1, rwpca 1)." in notes
+    )
+    assert "- max eval_unstable_rate: 0.100 (rwpca seed 1, iteration 4)" in notes
+    assert "- max train_unstable_rate: 0.250 (pca seed 2, iteration 3)" in notes
+    assert "- unstable turns in pca seed 2: `pca/seed=2`" in notes
+    assert "- unstable turns in rwpca seed 1: `rwpca/seed=1`" in notes
+    u = report.unstable_turns(report.discover_runs(tetherball))
+    assert u.runs == 9 and [(m, s) for m, s, _ in u.affected] == [("pca", 2), ("rwpca", 1)]
+
+    png, pdf = out / "fig_return.png", out / "fig_return.pdf"
+    assert png.read_bytes().startswith(b"\x89PNG\r\n\x1a\n") and png.stat().st_size > 10_000
+    assert pdf.read_bytes().startswith(b"%PDF")
+    groups = {m: [r for r in report.discover_runs(tetherball) if r.method == m] for m in TB_FINALS}
+    assert [c for c, _ in report.figure_panels(groups)] == [
+        "eval_return",
+        "dims",
+        "eval_return_rate",
+    ]
+    curve = report.aggregate_curves(
+        [(r.column("iteration"), r.column("eval_return_rate")) for r in groups["rwpca"]]
+    )
+    np.testing.assert_array_equal(curve.x, TB_EVALUATED)
+    assert curve.mean == pytest.approx([0.35, 0.7])
+
+    with open(out / "final_scores.csv", newline="") as f:
+        got = list(csv.DictReader(f))
+    assert list(got[0]) == list(report.final_score_columns(TB_RATES))
+    assert "final_eval_delivery_rate" not in got[0]
+    want = [(m, s, v) for m, seeds in TB_FINALS.items() for s, v in seeds.items()]
+    assert [(r["method"], int(r["seed"])) for r in got] == [(m, s) for m, s, _ in want]
+    for row, (_, _, (ret, returned, hit, unstable, dims)) in zip(got, want, strict=True):
+        assert float(row["final_eval_return"]) == ret
+        assert float(row["final_eval_return_rate"]) == returned
+        assert float(row["final_eval_hit_rate"]) == hit
+        assert float(row["final_eval_unstable_rate"]) == unstable
+        assert int(row["dims"]) == dims
+
+
+def test_success_option_picks_the_primary_rate(tetherball, tmp_path, capsys):
+    out = tmp_path / "hit"
+    assert report.main([str(tetherball), "--out", str(out), "--success", "hit_rate"]) == 0
+    header, rows = tb_rows((out / "table.md").read_text())
+    assert header[-1] == "IQM final hit rate [95% CI]"
+    assert header[4:7] == ["final return rate", "final hit rate", "final unstable rate"]
+    for method, seeds in TB_FINALS.items():
+        hit = np.array([v[2] for v in seeds.values()])
+        assert rows[method][8].startswith(f"{stats.trim_mean(hit, 0.25):.3f} [")
+    assert (out / "fig_return.png").stat().st_size > 0
+    groups = {"all": report.discover_runs(tetherball)}
+    assert report.figure_panels(groups, "hit_rate")[-1] == ("eval_hit_rate", "noise-free hit rate")
+    # the same with the metrics column's name
+    assert report.main([str(tetherball), "--out", str(out), "--success", "eval_hit_rate"]) == 0
+    assert tb_rows((out / "table.md").read_text())[0][-1] == "IQM final hit rate [95% CI]"
+    capsys.readouterr()
+    assert report.main([str(tetherball), "--out", str(out), "--success", "delivery_rate"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no eval_delivery_rate column" in err
+    assert "return_rate, hit_rate, unstable_rate" in err
+
+
+def test_pixelworld_defaults_to_delivery_rate_and_lists_no_unstable_turns(sweep, tmp_path):
+    out = tmp_path / "px"
+    assert report.main([str(sweep), "--out", str(out), "--bootstrap-reps", "200"]) == 0
+    text = (out / "table.md").read_text()
+    header = text.splitlines()[0]
+    assert header.endswith("| final dims | IQM final delivery rate [95% CI] |")
+    assert "Unstable turns" not in text
+    assert report.unstable_turns(report.discover_runs(sweep)) is None
+    groups = {"all": report.discover_runs(sweep)}
+    assert report.figure_panels(groups)[-1] == ("eval_delivery_rate", "noise-free delivery rate")
+    rwpca = np.array([v[1] for v in FINALS["rwpca"].values()])
+    assert table_rows(text)["rwpca"][7].startswith(f"{stats.trim_mean(rwpca, 0.25):.3f} [")
