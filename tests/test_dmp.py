@@ -2,11 +2,6 @@
 
 from __future__ import annotations
 
-import importlib
-import os
-import sys
-import types
-
 import numpy as np
 import pytest
 
@@ -16,35 +11,10 @@ from envs.tetherball.imitation import fit_demonstrations, regress_policy
 J, NB = 4, 6
 
 
-def _load_oracle_dmp():
-    """``movement_primitives.dmp.DMP`` (dev dependency), or skip.
-
-    ``movement_primitives.dmp/__init__`` also imports the Cartesian DMPs, which need
-    ``pytransform3d`` (only in the package's "all" extra). If that import fails, load the
-    ``_dmp`` submodule alone through a temporary stand-in for the ``dmp`` package.
-    """
-    mp = pytest.importorskip("movement_primitives")
-    try:
-        from movement_primitives.dmp import DMP as oracle
-    except ImportError:
-        name = "movement_primitives.dmp"
-        stub = types.ModuleType(name)
-        stub.__path__ = [os.path.join(os.path.dirname(mp.__file__), "dmp")]
-        previous = sys.modules.get(name)
-        sys.modules[name] = stub
-        try:
-            oracle = importlib.import_module(name + "._dmp").DMP
-        finally:
-            if previous is None:
-                sys.modules.pop(name, None)
-            else:
-                sys.modules[name] = previous
-    return oracle
-
-
 @pytest.fixture(scope="module")
 def oracle_cls():
-    return _load_oracle_dmp()
+    """``movement_primitives.dmp.DMP``: the oracle (dev dependency, with pytransform3d)."""
+    return pytest.importorskip("movement_primitives.dmp").DMP
 
 
 def _oracle(oracle_cls, dmp: DMP, weights, start, goal):
