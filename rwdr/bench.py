@@ -389,9 +389,10 @@ def item_collection(sizes: Sizes, repeats: int) -> Section:
             ],
         ),
         "",
-        "Where a collected step's time goes (microseconds per call, B = "
-        f"{rows}; the Collector's own bookkeeping is the rest of its time per step, "
-        f"{median(times['collector']) / steps * 1e6:.0f} us):",
+        f"Where a collected step's time goes (microseconds per call, B = {rows}). The TorchRL "
+        "env step includes the dynamics and the policy module the controller; the Collector "
+        f"spends {median(times['collector']) / steps * 1e6:.0f} us per step in all, its own "
+        "bookkeeping being what the env step and the policy module leave:",
         "",
         *table(
             ["piece", "us per step"],
@@ -681,6 +682,33 @@ def item_dual(samples, cfg, sizes: Sizes, repeats: int) -> tuple[Section, torch.
 
 
 # --------------------------------------------------------------------------------- 4. rwPCA
+def covariance_products(phi: torch.Tensor, repeats: int) -> dict[str, list[float]]:
+    """Seconds of X^T X for the centred float64 pixels: torch's BLAS against numpy's."""
+    from threadpoolctl import threadpool_limits
+
+    centred = phi.double() - phi.double().mean(0)
+    array = centred.numpy()
+    with threadpool_limits(1):
+        return side_by_side(
+            {
+                f"torch `X.T @ X` ({torch_blas()})": lambda: centred.T @ centred,
+                f"numpy `X.T @ X` ({numpy_blas()})": lambda: array.T @ array,
+            },
+            repeats,
+        )
+
+
+def torch_blas() -> str:
+    return "MKL" if torch.backends.mkl.is_available() else "torch's BLAS"
+
+
+def numpy_blas() -> str:
+    from threadpoolctl import threadpool_info
+
+    apis = {info["internal_api"] for info in threadpool_info() if info["user_api"] == "blas"}
+    return "OpenBLAS" if "openblas" in apis else "/".join(sorted(apis)) or "numpy's BLAS"
+
+
 def item_rwpca(samples, weights: torch.Tensor, repeats: int) -> Section:
     from sklearn.decomposition import PCA as SklearnPCA
     from threadpoolctl import threadpool_limits
@@ -727,6 +755,7 @@ def item_rwpca(samples, weights: torch.Tensor, repeats: int) -> Section:
             ]
         )
     auto_solver = getattr(fitted["auto"], "_fit_svd_solver", "?")
+    products = covariance_products(phi, repeats)
     body = [
         f"`ReturnWeightedPCA(explained_variance=0.99).fit(phi, d)` on the {phi.shape[0]:,} x "
         f"{phi.shape[1]} float32 pixels of a batch with the REPS weights d of item 3 (float64 "
@@ -737,6 +766,15 @@ def item_rwpca(samples, weights: torch.Tensor, repeats: int) -> Section:
         f"{reference.n_components_}); largest explained-variance-ratio gap {ratio_gap:.1e}.",
         "",
         *table(["item", "measured", "baseline", "ratio", "target", "met?"], rows),
+        "",
+        "Where the gap comes from: the fit is mostly the float64 product Phi_c^T Phi_c of the "
+        "centred rows, and the two libraries' BLAS differ. The product alone, same matrix, one "
+        f"thread, median of {repeats}:",
+        "",
+        *table(
+            [f"X^T X, X = {phi.shape[0]:,} x {phi.shape[1]} float64", "s (median)"],
+            [[name, f"{median(t):.3f}"] for name, t in products.items()],
+        ),
     ]
     ratio = median(times["ours"]) / min(median(times["auto"]), median(times["covariance_eigh"]))
     return Section(
@@ -823,28 +861,45 @@ def measure_trial(sizes: Sizes, method: str, folder: Path) -> TrialCost:
     )
 
 
-def recorded_trials(iterations: int) -> dict[str, tuple[float, int, int]]:
-    """Mean wall seconds of finished sweep runs on this machine, if any (not in git).
+@dataclass
+class RecordedTrials:
+    """Finished sweep runs of one method under ``outputs/reproduce/pixelworld`` (not in git)."""
 
-    ``{method: (mean seconds scaled to ``iterations``, runs, iterations they ran)}``.
-    """
-    found: dict[str, list[tuple[float, int]]] = {}
-    for path in sorted((ROOT / "outputs" / "reproduce").glob("pixelworld*/*/seed=*/summary.json")):
+    seconds: float  # mean wall seconds, scaled linearly to the protocol's iterations
+    runs: int
+    iterations: int  # what they ran
+    early: float  # median seconds of iterations 2-3 (as measured here)
+    late: float  # median seconds of the iterations in the second half, evaluations aside
+
+
+def recorded_trials(iterations: int, eval_every: int) -> dict[str, RecordedTrials]:
+    found: dict[str, list[tuple[float, int, list[float]]]] = {}
+    for path in sorted((ROOT / "outputs" / "reproduce").glob("pixelworld/*/seed=*/summary.json")):
         try:
             summary = json.loads(path.read_text())
-        except (OSError, ValueError):
+            with open(path.parent / "metrics.csv") as file:
+                seconds = [float(row["seconds"]) for row in csv.DictReader(file)]
+        except (OSError, ValueError, KeyError):
             continue
         method = path.parent.parent.name
         if method in METHODS and summary.get("iterations") and summary.get("wall_seconds"):
-            found.setdefault(method, []).append((summary["wall_seconds"], summary["iterations"]))
-    return {
-        method: (
-            statistics.mean(s * iterations / it for s, it in runs),
-            len(runs),
-            max(it for _, it in runs),
+            found.setdefault(method, []).append(
+                (summary["wall_seconds"], summary["iterations"], seconds)
+            )
+    recorded = {}
+    for method, runs in found.items():
+        plain = [  # iterations without an evaluation: (iteration, seconds)
+            (i, t) for _, _, seconds in runs for i, t in enumerate(seconds, 1) if i % eval_every
+        ]
+        half = max(it for _, it, _ in runs) // 2
+        recorded[method] = RecordedTrials(
+            seconds=statistics.mean(s * iterations / it for s, it, _ in runs),
+            runs=len(runs),
+            iterations=max(it for _, it, _ in runs),
+            early=median([t for i, t in plain if i in (2, 3)] or [math.nan]),
+            late=median([t for i, t in plain if i > half] or [math.nan]),
         )
-        for method, runs in found.items()
-    }
+    return recorded
 
 
 def item_sweep(sizes: Sizes) -> Section:
@@ -859,7 +914,7 @@ def item_sweep(sizes: Sizes) -> Section:
                 f"typical {cost.typical:.2f} s, evaluation {cost.evaluation:.2f} s",
                 flush=True,
             )
-    recorded = recorded_trials(iterations)
+    recorded = recorded_trials(iterations, every)
     rows = []
     for method, cost in costs.items():
         seen = recorded.get(method)
@@ -871,11 +926,16 @@ def item_sweep(sizes: Sizes) -> Section:
                 f"{cost.typical:.2f}",
                 f"{cost.evaluation:.2f}",
                 f"{cost.projected(iterations, every):.0f}",
-                f"{seen[0]:.0f} ({seen[1]} runs of {seen[2]} it.)" if seen else "-",
+                f"{seen.seconds:.0f} ({seen.runs} runs of {seen.iterations} it.)" if seen else "-",
+                f"{seen.early:.1f} / {seen.late:.1f}" if seen else "-",
             ]
         )
     per_seed = sum(cost.projected(iterations, every) for cost in costs.values())
     sweep_hours = per_seed * sizes.sweep_seeds / sizes.sweep_jobs / 3600
+    recorded_hours = None
+    if set(recorded) == set(METHODS):  # the recorded runs already shared the cores
+        recorded_seed = sum(trial.seconds for trial in recorded.values())
+        recorded_hours = recorded_seed * sizes.sweep_seeds / sizes.sweep_jobs / 3600
     body = [
         f"Each method ran {sizes.trial_iterations} iterations of the default config "
         f"({sizes.episodes} episodes x {sizes.horizon} steps; evaluation of "
@@ -886,8 +946,10 @@ def item_sweep(sizes: Sizes) -> Section:
         "the iterations between the first and the last, evaluation = the last iteration minus "
         f"a typical one. A {iterations}-iteration trial with evaluation every {every} iterations "
         f"= setup + iteration 1 + {iterations - 1} typical + {iterations // every} evaluations. "
-        "The typical iteration is taken early, when rwPCA/PCA keep more dimensions than later "
-        "in a run, so the projection leans high for them. The sweep = 6 methods x "
+        "**This is a lower bound for the REPS methods on raw or selected features**: their "
+        "dual gets harder as the weights concentrate (compare the recorded iterations 2-3 "
+        "with the second half of the recorded runs below), while rwPCA/PCA iterations get "
+        "cheaper as the dimension falls. The sweep = 6 methods x "
         f"{sizes.sweep_seeds} seeds at {sizes.sweep_jobs} jobs in parallel (one per core, "
         "as `make reproduce-pixelworld` runs), assuming each job as fast as it is alone.",
         "",
@@ -898,8 +960,9 @@ def item_sweep(sizes: Sizes) -> Section:
                 "iteration 1 (s)",
                 "typical iteration (s)",
                 "evaluation (s)",
-                f"projected trial, {iterations} it. (s)",
+                f"projected trial, {iterations} it. (s, lower bound)",
                 f"recorded sweep runs, scaled to {iterations} it. (s)",
+                "recorded: iterations 2-3 / second half (s)",
             ],
             rows,
         ),
@@ -914,7 +977,12 @@ def item_sweep(sizes: Sizes) -> Section:
                 [
                     f"whole Fig. 4 sweep (6 methods x {sizes.sweep_seeds} seeds x {iterations} "
                     f"it., {sizes.sweep_jobs} cores)",
-                    f"{sweep_hours:.2f} h (projected)",
+                    f"{sweep_hours:.2f} h (projected lower bound)"
+                    + (
+                        f"; {recorded_hours:.1f} h from the recorded runs"
+                        if recorded_hours is not None
+                        else ""
+                    ),
                     "-",
                     "-",
                     "<= 1 h",
@@ -1044,10 +1112,25 @@ def machine_lines(args, sizes: Sizes) -> list[str]:
         f"{torch.get_num_threads()} torch thread (one per sweep job), device cpu.",
         "- The machine is shared: other jobs may run beside the bench. Each comparison runs "
         "its sides in turn in this one process and reports medians; read the ratios, not "
-        "single times.",
+        f"single times. Load average (1 min) at the start: {args.load[0]:.2f}, at the end: "
+        f"{os.getloadavg()[0]:.2f}; training and sweep-worker processes beside it at the start: "
+        f"{args.load[1]}.",
         "- **GPU: the `device=cuda` path is unverified on a GPU machine** (none was available "
         "here); every figure below is CPU.",
     ]
+
+
+def other_training_processes() -> int:
+    """How many ``rwdr.train`` processes and sweep workers (joblib) run beside the bench."""
+    count = 0
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        with contextlib.suppress(OSError):
+            text = cmdline.read_bytes()
+            if (b"rwdr.train" in text or b"loky" in text) and cmdline.parent.name != str(
+                os.getpid()
+            ):
+                count += 1
+    return count
 
 
 def summary_table(sections: list[Section]) -> list[str]:
@@ -1084,6 +1167,7 @@ def main(argv=None) -> str:
     sizes = QUICK if args.quick else FULL
     args.repeats = args.repeats or (1 if args.quick else 5)
     items = {int(i) for i in args.items.split(",")}
+    args.load = (os.getloadavg()[0], other_training_processes())
     torch.set_num_threads(1)
     start = time.perf_counter()
     cfg = pixelworld_config(sizes)

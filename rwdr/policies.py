@@ -413,9 +413,9 @@ class LinearGaussianPolicy(TensorDictModuleBase):
     What a ``ProbabilisticTensorDictSequential`` of the three steps computes, with the same
     distribution (:class:`torchrl.modules.IndependentNormal` for diag,
     :class:`torch.distributions.MultivariateNormal` for full) and the same draws, in a single
-    ``forward``: the sequence spent ~0.5 ms per call in TensorDict plumbing (three module
-    dispatches, and a ``TensorDict.from_any`` per output that searches ``sys.path`` for pandas),
-    five times the controller's own arithmetic, on each of the 25,000 steps of a batch.
+    ``forward``: at B = 25 the sequence added ~0.4 ms of TensorDict plumbing per call (three
+    module dispatches, and a ``TensorDict.from_any`` per output that searches ``sys.path`` for
+    pandas) to the controller's ~0.1 ms of arithmetic, on each of the 1000 steps of a batch.
 
     * Under ``ExplorationType.RANDOM`` (also when none is set) the action is ``dist.rsample()``;
       under any other interaction type it is ``dist.mean`` (= ``loc``: a Gaussian's mean, mode

@@ -1,0 +1,73 @@
+"""``make bench`` cannot rot: its quickest mode runs every item and writes every table."""
+
+import re
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from envs.pixelworld import PixelWorldDynamics
+from rwdr import bench
+from rwdr.policies import LinearGaussianHead, make_policy
+from rwdr.reducers import make_reducer
+
+ITEMS = [
+    "1. Collection",
+    "2. One pixelworld iteration",
+    "3. The REPS dual",
+    "4. rwPCA fit",
+    "5. Batched pixelworld",
+    "6. One trial per method",
+    "7. Peak memory",
+]
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    output = tmp_path_factory.mktemp("bench") / "benchmarks.md"
+    text = bench.main(["--quick", "--output", str(output)])
+    assert output.read_text() == text
+    return text
+
+
+def test_quick_bench_writes_every_item_with_a_verdict(report):
+    for item in ITEMS:
+        assert f"## {item}" in report, item
+    sections = re.split(r"^## ", report, flags=re.M)[1:]
+    assert len(sections) == len(ITEMS)
+    for section in sections:
+        assert "| target | met? |" in section, section.splitlines()[0]
+        assert re.search(r"\*\*(not )?met\*\*", section), section.splitlines()[0]
+
+
+def test_report_header_names_the_machine_the_command_and_the_gpu_gap(report):
+    assert "torch " + torch.__version__ in report
+    assert "python -m rwdr.bench --quick" in report
+    assert "unverified on a GPU machine" in report
+
+
+def test_raw_loop_stores_what_the_collector_stores():
+    reducer = make_reducer("none", 441)
+    head = LinearGaussianHead(441, 2)
+    out = bench.raw_rollout(PixelWorldDynamics(), 0, reducer, head, rows=3, steps=5)
+    assert out["observation"].shape == (3, 5, 441)
+    torch.testing.assert_close(out["observation"][:, 1:], out["next_observation"][:, :-1])
+    assert (out["next_step_count"] == out["step_count"] + 1).all()
+
+
+def test_sequential_policy_draws_what_the_lean_policy_draws():
+    reducer = make_reducer("rwpca", 6).fit(torch.randn(50, 6))
+    head = LinearGaussianHead(reducer.n_components, 2)
+    observation = torch.randn(9, 6)
+    outputs = []
+    for policy in (bench.sequential_policy(reducer, head), make_policy(reducer, head)):
+        torch.manual_seed(0)
+        outputs.append(policy(TensorDict(observation=observation, batch_size=[9])))
+    for key in ("loc", "scale", "action", "action_log_prob"):
+        assert torch.equal(outputs[0][key], outputs[1][key]), key
+
+
+def test_trial_projection_counts_the_final_evaluation():
+    cost = bench.TrialCost(setup=1.0, first=2.0, typical=1.0, evaluation=3.0)
+    assert cost.projected(50, 5) == 1.0 + 2.0 + 49 * 1.0 + 10 * 3.0
+    assert cost.projected(7, 5) == 1.0 + 2.0 + 6 * 1.0 + 2 * 3.0
