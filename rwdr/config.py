@@ -228,6 +228,12 @@ def validate(cfg: DictConfig) -> DictConfig:
             _positive(cfg, key, integer=True)
         _positive(cfg, "task.exploration")
         _require(cfg.task.horizon == 1, "task.horizon", "1 (one step per turn)", cfg.task.horizon)
+        _require(
+            cfg.baseline.name == "none",
+            "baseline",
+            "none with task=tetherball (DDPG explores per step; a turn is one episodic action)",
+            cfg.baseline.name,
+        )
     if cfg.reducer.k is not None:
         _positive(cfg, "reducer.k", integer=True)
     if cfg.reducer.max_components is not None:

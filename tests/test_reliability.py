@@ -256,6 +256,7 @@ CATALOGUE = [
     (["task=gym", "task.id=NoSuchEnv-v0"], "task.id"),  # an unknown Gymnasium id
     (["task=gym", "task.id=CartPole-v1"], "Discrete"),  # a non-Box task
     (["hydra.run.dir=/dev/null/run"], "/dev/null/run"),  # an unwritable output folder
+    (["task=tetherball", "baseline=ddpg"], "baseline"),  # DDPG does not apply to tetherball
 ]
 if not torch.cuda.is_available():
     CATALOGUE.append((["device=cuda"], "device"))
