@@ -73,18 +73,11 @@ class ContextualRefitStepper(RefitStepper):
         returns = batch.get(("next", "reward")).reshape(-1)
         self.window.add(batch.get("observation"), batch.get("action"), returns)
         contexts, actions, kept = self.window.contexts, self.window.actions, self.window.returns
+        reduced = self.reducer(contexts)  # V's features, and the old controller's in the KL
         with torch.enable_grad():  # the dual is minimised by L-BFGS with autograd
-            result = self.algorithm.solve(kept, features=self.reducer(contexts))
-        self.last = {
-            "train_return": returns.mean().item(),
-            "n_episodes": returns.numel(),
-            "samples": len(self.window),
-            "eta": float(result["eta"]),
-            "sample_kl": float(result["kl"]),
-            "ess": float(result["ess"]),
-            **rates,
-        }
-        return self._refit_controller(result, contexts, actions, kept)
+            result = self.algorithm.solve(kept, features=reduced)
+        self._record(result, returns, len(self.window), rates)
+        return self._refit_controller(result, contexts, actions, kept, reduced)
 
     def state_dict(self) -> dict:
         return {**super().state_dict(), "window": self.window.state_dict()}

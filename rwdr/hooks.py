@@ -133,17 +133,22 @@ class RefitStepper(OptimizationStepper):
         )
         with torch.enable_grad():  # the dual is minimised by L-BFGS with autograd
             result = self.algorithm(dual_input)
+        rates = {f"train_{k}": v for k, v in episodes.successes.items()}
+        self._record(result, episodes.episode_returns, samples.numel(), rates)
+        returns = samples.get("return_to_go").squeeze(-1)
+        return self._refit_controller(result, phi, samples.get("action"), returns, reduced)
+
+    def _record(self, result, episode_returns, n_samples: int, rates: dict) -> None:
+        """The iteration's training diagnostics (the metrics row's train and dual columns)."""
         self.last = {
-            "train_return": episodes.episode_returns.mean().item(),
-            "n_episodes": episodes.episode_returns.numel(),
-            "samples": samples.numel(),
+            "train_return": episode_returns.mean().item(),
+            "n_episodes": episode_returns.numel(),
+            "samples": n_samples,
             "eta": float(result["eta"]),
             "sample_kl": float(result["kl"]),
             "ess": float(result["ess"]),
-            **{f"train_{k}": v for k, v in episodes.successes.items()},
+            **rates,
         }
-        returns = samples.get("return_to_go").squeeze(-1)
-        return self._refit_controller(result, phi, samples.get("action"), returns, reduced)
 
     def _refit_controller(self, result, phi, actions, returns, reduced=None) -> TensorDictBase:
         """Algorithm 1, steps 5-6: the reducer on the weighted samples, then the controller.

@@ -213,9 +213,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         )
     if task.demonstrations is not None and checkpoint is None:
         imitation_start(cfg, task, reducer, head)
+    done = checkpoint["iteration"] if checkpoint is not None else 0
     trainer = Trainer(
         collector=collector,
-        total_frames=cfg.iterations * frames,
+        total_frames=max(cfg.iterations - done, 0) * frames,
         frame_skip=1,
         optim_steps_per_batch=1,
         loss_module=algorithm,
@@ -262,7 +263,6 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                     "random state: the resumed run is not bit-identical to an uninterrupted one",
                     file=sys.stderr,
                 )
-            trainer.total_frames = max(cfg.iterations - log.iteration, 0) * frames
         if log.iteration < cfg.iterations and not log.converged:
             trainer.train()
     finally:
