@@ -124,11 +124,13 @@ class LinearGaussianHead(nn.Module):
             )
         features = features.to(self.K.dtype)
         loc = self.k + features @ self.K.T
+        return loc, self.scale_for(loc)
+
+    def scale_for(self, loc: torch.Tensor) -> torch.Tensor:
+        """The state-independent scale, one per row of ``loc`` [..., a]: stds (diag) or L."""
         if self.is_diagonal:
-            scale = self.scale_tril.diagonal().expand_as(loc).clone()
-        else:
-            scale = self.scale_tril.expand(*loc.shape, self.n_actions).clone()
-        return loc, scale
+            return self.scale_tril.diagonal().expand_as(loc).clone()
+        return self.scale_tril.expand(*loc.shape, self.n_actions).clone()
 
     # ------------------------------------------------------------------------------------ fit
     @torch.no_grad()
@@ -424,6 +426,13 @@ class LinearGaussianPolicy(TensorDictModuleBase):
       ``return_log_prob``, ``f"{action_key}_log_prob"`` into the input tensordict and returns
       it. The reduced features are never written: their width changes whenever the reducer's
       does, and a TorchRL ``Collector`` preallocates its buffers from the first batch.
+    * When the reducer is affine (``reducer.affine_map()``: PCA, rwPCA, pre-PCA, CMI, none), the
+      mean is computed as ``phi @ M + c`` with ``M = A K^T`` and ``c = b K^T + k`` composed in
+      float64 and cached until a buffer of the reducer or the head is replaced or changed in
+      place: one [m, a] product per step instead of the [m, n] projection (a pixelworld batch
+      spent ~0.15 s of ~1 s in the projection and its float32 cast of the components). The
+      result equals ``head(reducer(phi))`` up to float rounding. Other reducers (kernel rwPCA)
+      take the two modules in turn. ``get_dist`` always does.
     """
 
     def __init__(
@@ -444,6 +453,60 @@ class LinearGaussianPolicy(TensorDictModuleBase):
         self.out_keys = ["loc", head.scale_key, action_key]
         if return_log_prob:
             self.out_keys.append(self.log_prob_key)
+        self._mean_map_cache: tuple | None = None
+
+    def _mean_map_inputs(self) -> tuple[tuple[torch.Tensor, ...], tuple]:
+        reducer = self.reducer
+        if reducer._modules:  # nested: walk it (slower)
+            owned = (*reducer.buffers(), *reducer.parameters())
+        else:  # the reducers here are flat; their dicts are cheap to read every step
+            owned = (*reducer._buffers.values(), *reducer._parameters.values())
+        tensors = (*(t for t in owned if t is not None), self.head.k, self.head.K)
+        try:
+            versions = tuple(t._version for t in tensors)
+        except RuntimeError:  # inference tensors keep no version counter: never cache
+            versions = None
+        sizes = (getattr(reducer, "n_features", None), getattr(reducer, "n_components", None))
+        return tensors, (sizes, versions)
+
+    def _mean_map(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(M [m, a], c [a])`` with ``loc = phi @ M + c``, or ``None`` (reducer not affine)."""
+        tensors, signature = self._mean_map_inputs()
+        cached = self._mean_map_cache
+        if (
+            cached is not None
+            and signature[1] is not None
+            and cached[1] == signature
+            and all(a is b for a, b in zip(cached[0], tensors, strict=True))
+        ):
+            return cached[2]
+        affine = getattr(self.reducer, "affine_map", None)
+        mapping = affine() if affine is not None else None
+        if mapping is not None:
+            A, b = mapping
+            K, k = self.head.K, self.head.k
+            K64 = K.to(torch.float64)
+            M = (A.to(device=K.device, dtype=torch.float64) @ K64.T).to(K.dtype)
+            c = b.to(device=K.device, dtype=torch.float64) @ K64.T + k.to(torch.float64)
+            mapping = (M, c.to(k.dtype))
+        self._mean_map_cache = (tensors, signature, mapping)
+        return mapping
+
+    def _loc_and_scale(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mapping = self._mean_map()
+        if (
+            mapping is None
+            or not observation.is_floating_point()
+            or observation.shape[-1] != mapping[0].shape[0]
+        ):  # the modules in turn (their errors name a wrong width)
+            return self.head(self.reducer(observation))
+        M, c = mapping
+        loc = (
+            torch.addmm(c, observation.to(M.dtype), M)
+            if observation.ndim == 2
+            else (observation.to(M.dtype) @ M + c)
+        )
+        return loc, self.head.scale_for(loc)
 
     def _distribution(self, loc: torch.Tensor, scale: torch.Tensor):
         if self.head.is_diagonal:
@@ -455,14 +518,22 @@ class LinearGaussianPolicy(TensorDictModuleBase):
         return self._distribution(*self.head(self.reducer(tensordict.get(self.observation_key))))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        loc, scale = self.head(self.reducer(tensordict.get(self.observation_key)))
-        dist = self._distribution(loc, scale)
+        loc, scale = self._loc_and_scale(tensordict.get(self.observation_key))
         random = interaction_type() in (None, InteractionType.RANDOM)
-        action = dist.rsample() if random else dist.mean
+        dist = None
+        if not random:
+            action = loc  # the mean of either distribution
+        elif self.head.is_diagonal:
+            # Normal.rsample's own draw, without building the distribution every step
+            action = loc + torch.empty_like(loc).normal_() * scale
+        else:
+            dist = self._distribution(loc, scale)
+            action = dist.rsample()
         tensordict.set("loc", loc)
         tensordict.set(self.head.scale_key, scale)
         tensordict.set(self.action_key, action)
         if self.log_prob_key is not None:
+            dist = dist or self._distribution(loc, scale)
             tensordict.set(self.log_prob_key, dist.log_prob(action))
         return tensordict
 

@@ -213,6 +213,15 @@ class _Reducer(nn.Module):
                 )
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
+    def affine_map(self) -> tuple[Tensor, Tensor] | None:
+        """``(A [m, n], b [n])`` with ``self(phi) == phi @ A + b`` up to rounding, or ``None``
+        when the reduction is not affine or its input width is not known yet.
+
+        The controller composes it with its own linear map, so that acting costs one [m, a]
+        product per step instead of the [m, n] projection (see ``LinearGaussianPolicy``).
+        """
+        return None
+
     def _as_floating(self, features: Tensor, reference: Tensor) -> Tensor:
         """Integer inputs (e.g. raw pixels) become the buffers' dtype; floats keep theirs."""
         return features if features.is_floating_point() else features.to(reference.dtype)
@@ -255,6 +264,11 @@ class Identity(_Reducer):
     def forward(self, features: Tensor) -> Tensor:
         self._check_input_width(features)
         return features
+
+    def affine_map(self) -> tuple[Tensor, Tensor] | None:
+        if self.n_features is None:
+            return None
+        return torch.eye(self.n_features), torch.zeros(self.n_features)
 
 
 class _EigenReducer(_Reducer):
@@ -349,6 +363,11 @@ class _EigenReducer(_Reducer):
         lifted = self._lift(features)
         mean = self.mean.to(lifted.dtype)
         return (lifted - mean) @ self.components.to(lifted.dtype)
+
+    def affine_map(self) -> tuple[Tensor, Tensor] | None:
+        if self.n_features is None or type(self)._lift is not _EigenReducer._lift:
+            return None  # unsized, or a non-linear lift (kernel rwPCA)
+        return self.components, -(self.mean @ self.components)
 
     def extra_repr(self) -> str:
         return (
@@ -908,6 +927,13 @@ class CMISelector(_Reducer):
         features = self._as_floating(features, self.mean)
         chosen = features[..., self.selected]
         return chosen - self.mean.to(chosen.dtype) if self.center else chosen
+
+    def affine_map(self) -> tuple[Tensor, Tensor] | None:
+        if self.n_features is None:
+            return None
+        selection = torch.eye(self.n_features, dtype=self.mean.dtype, device=self.mean.device)
+        selection = selection[:, self.selected]
+        return selection, -self.mean if self.center else torch.zeros_like(self.mean)
 
     def extra_repr(self) -> str:
         return f"n_features={self.n_features}, k={self.n_components}, bins={self.bins}"

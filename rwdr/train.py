@@ -105,7 +105,7 @@ def initial_controller_observations(cfg: DictConfig, task: Task, n_samples: int)
         return task.initial_observations(n_samples, cfg.seed + PRETRAIN_SEED_OFFSET)
     env = task.make_env(task.episodes, cfg.seed + PRETRAIN_SEED_OFFSET)
     head = make_head(cfg, task.n_features, task.n_actions)
-    policy = make_policy(Identity(task.n_features), head)
+    policy = make_policy(Identity(task.n_features), head, return_log_prob=False)
     collector = make_collector(env, policy, task.episodes * task.horizon)
     chunks, total = [], 0
     for batch in collector:
@@ -190,7 +190,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     checkpoint = resume_point(cfg, run_dir)
     reducer = build_reducer(cfg, task, pretrain=checkpoint is None).to(device)
     head = make_head(cfg, reducer.n_components, task.n_actions).to(device)
-    policy = make_policy(reducer, head)
+    policy = make_policy(reducer, head, return_log_prob=False)  # the refit needs no log-prob
     algorithm = make_algorithm(cfg.algo.name, **algorithm_options(cfg))
 
     train_env = task.make_env(task.episodes, cfg.seed)

@@ -63,8 +63,10 @@ def test_sequential_policy_draws_what_the_lean_policy_draws():
     for policy in (bench.sequential_policy(reducer, head), make_policy(reducer, head)):
         torch.manual_seed(0)
         outputs.append(policy(TensorDict(observation=observation, batch_size=[9])))
+    # the lean policy composes reducer and head into one map: equal up to float32 rounding
     for key in ("loc", "scale", "action", "action_log_prob"):
-        assert torch.equal(outputs[0][key], outputs[1][key]), key
+        torch.testing.assert_close(outputs[0][key], outputs[1][key], rtol=1e-5, atol=1e-6)
+    assert torch.equal(outputs[0]["scale"], outputs[1]["scale"])
 
 
 def test_trial_projection_counts_the_final_evaluation():

@@ -580,3 +580,100 @@ def test_cuda_policy_and_fit_stay_on_the_device():
 def test_docstring_examples_run():
     result = doctest.testmod(rwdr.policies, optionflags=doctest.ELLIPSIS)
     assert result.attempted > 0 and result.failed == 0
+
+
+# ------------------------------------------------------------- the composed mean (affine reducers)
+AFFINE_REDUCERS = ["none", "pca", "rwpca", "pre_pca", "cmi"]
+
+
+def oracle_loc(reducer, head, observation):
+    """k + K phi~(x), the reducer and the head in turn, all in float64."""
+    return head.k.double() + reducer(observation.double()).double() @ head.K.double().T
+
+
+def fitted_reducer(name: str, phi: torch.Tensor, weights: torch.Tensor):
+    from rwdr.reducers import make_reducer
+
+    reducer = make_reducer(name, phi.shape[1], strict=False, k=4, explained_variance=0.95)
+    return reducer.fit(phi, weights, returns=weights)
+
+
+@pytest.mark.parametrize("name", AFFINE_REDUCERS)
+def test_policy_mean_through_the_composed_map_equals_reducer_then_head(name):
+    torch.manual_seed(0)
+    phi = torch.randn(300, 3) @ torch.randn(3, 12) + 0.3 * torch.randn(300, 12)
+    weights = torch.rand(300, dtype=torch.float64)
+    reducer = fitted_reducer(name, phi, weights)
+    assert reducer.affine_map() is not None
+    head = LinearGaussianHead(reducer.n_components, 2)
+    head.K.normal_()
+    head.k.normal_()
+    policy = make_policy(reducer, head)
+    observation = torch.randn(40, 12)
+    td = policy(TensorDict(observation=observation, batch_size=[40]))
+    expected = oracle_loc(reducer, head, observation)
+    torch.testing.assert_close(td["loc"].double(), expected, rtol=1e-5, atol=1e-5)
+    assert policy._mean_map_cache[2] is not None  # it did take the composed path
+
+
+def test_policy_composed_map_follows_every_change_of_reducer_and_head():
+    torch.manual_seed(1)
+    phi = torch.randn(200, 8)
+    reducer = make_reducer_rwpca(phi)
+    head = LinearGaussianHead(reducer.n_components, 2)
+    policy = make_policy(reducer, head)
+    observation = torch.randn(10, 8)
+
+    def assert_current():
+        td = policy(TensorDict(observation=observation, batch_size=[10]))
+        expected = oracle_loc(reducer, head, observation)
+        torch.testing.assert_close(td["loc"].double(), expected, rtol=1e-5, atol=1e-5)
+
+    assert_current()
+    head.K.add_(1.0)  # in place
+    assert_current()
+    head.fit(reducer(phi), torch.randn(200, 2), torch.rand(200))  # buffers replaced
+    assert_current()
+    reducer.fit(phi[:50] * 3, torch.rand(50))  # new components, maybe a new width
+    head.fit(reducer(phi), torch.randn(200, 2), torch.rand(200))
+    assert_current()
+    reducer.load_state_dict(make_reducer_rwpca(torch.randn(200, 8)).state_dict())
+    head.fit(reducer(phi), torch.randn(200, 2), torch.rand(200))
+    assert_current()
+
+
+def make_reducer_rwpca(phi):
+    from rwdr.reducers import ReturnWeightedPCA
+
+    return ReturnWeightedPCA(phi.shape[1], explained_variance=0.9).fit(phi, torch.rand(len(phi)))
+
+
+def test_policy_with_a_non_affine_reducer_takes_the_modules_in_turn():
+    from rwdr.reducers import make_reducer
+
+    torch.manual_seed(2)
+    phi = torch.randn(100, 5)
+    reducer = make_reducer("kpca", 5, landmarks=20).fit(phi, torch.rand(100))
+    assert reducer.affine_map() is None
+    head = LinearGaussianHead(reducer.n_components, 2)
+    head.K.normal_()
+    td = make_policy(reducer, head)(TensorDict(observation=phi[:7], batch_size=[7]))
+    assert torch.equal(td["loc"], head(reducer(phi[:7]))[0])
+
+
+def test_policy_composed_path_keeps_the_wrong_width_error():
+    reducer = make_reducer_rwpca(torch.randn(50, 6))
+    policy = make_policy(reducer, LinearGaussianHead(reducer.n_components, 2))
+    with pytest.raises(ValueError, match="n_features=6"):
+        policy(TensorDict(observation=torch.randn(3, 7), batch_size=[3]))
+
+
+def test_policy_diagonal_draw_is_the_normal_distributions_draw():
+    head = head_with_known_parameters("diag")
+    policy = make_policy(nn.Identity(), head, return_log_prob=False)
+    observation = torch.randn(64, 2)
+    torch.manual_seed(5)
+    action = policy(TensorDict(observation=observation, batch_size=[64]))["action"]
+    loc, scale = head(observation)
+    torch.manual_seed(5)
+    assert torch.equal(action, Independent(Normal(loc, scale), 1).rsample())
