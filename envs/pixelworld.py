@@ -236,7 +236,9 @@ class PixelWorldDynamics:
         moved = agent + move
         out_of_bounds = ((moved <= 0) | (moved >= 1)).any(-1)
         y, new_y, x = agent[:, 1], moved[:, 1], agent[:, 0]
-        crossing = ((y < p.wall_y) & (new_y > p.wall_y)) | ((y > p.wall_y) & (new_y < p.wall_y))
+        # strictly opposite sides of the wall line: exact, as the product of two nonzero
+        # float32 differences of coordinates in [0, 1] cannot underflow to 0 (wall_y > 1e-19)
+        crossing = (y - p.wall_y) * (new_y - p.wall_y) < 0
         half = p.hole_width / 2
         in_hole = (x > state.hole - half) & (x < state.hole + half)
         blocked = crossing & ~in_hole
@@ -252,7 +254,7 @@ class PixelWorldDynamics:
         bonus = torch.where(state.has_coin, p.delivery_reward, p.pickup_reward)
         reward = torch.where(reached, bonus, distance_penalty)
         bumped = out_of_bounds | blocked
-        reward = reward - p.penalty * bumped.to(reward.dtype)
+        reward = torch.where(bumped, reward - p.penalty, reward)
 
         step = state.step + 1
         new_state = PixelWorldState(new_agent, new_hole, state.has_coin | collected, step)
@@ -425,7 +427,7 @@ class PixelWorldEnv(EnvBase):
         terminated = zeros if terminated is None else terminated[:, None]
         truncated = zeros.clone() if truncated is None else truncated[:, None]
         events = events or {}
-        out = TensorDict(
+        entries = dict(
             observation=self.dynamics.observe(state, self._noise),
             state=state.as_vector(),
             step_count=state.step[:, None].clone(),
@@ -436,12 +438,13 @@ class PixelWorldEnv(EnvBase):
             done=terminated | truncated,
             terminated=terminated,
             truncated=truncated,
-            batch_size=self.batch_size,
-            device=self.device,
         )
         if reward is not None:
-            out["reward"] = reward[:, None]
-        return out
+            entries["reward"] = reward[:, None]
+        # Every entry is made here with the env's batch shape and device, so TensorDict's
+        # per-entry validation is skipped (~60 us of a ~450 us step at B = 25; the specs are
+        # checked by check_env_specs in the tests).
+        return TensorDict._new_unsafe(entries, batch_size=self.batch_size, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         b = self.batch_size[0]

@@ -22,6 +22,7 @@ import contextlib
 import inspect
 import math
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -110,6 +111,24 @@ def _check_weights(weights: Tensor | None, n_samples: int, device) -> Tensor | N
 # --------------------------------------------------------------------------------------------
 
 
+def gram_matrix(rows: Tensor) -> Tensor:
+    """``rows^T rows`` for rows [N, m].
+
+    On the CPU through numpy (memory shared, no copy): its BLAS call for ``A^T A`` is a
+    symmetric rank-k update that computes one triangle, where torch computes the full product.
+    Measured at 25,000 x 441 float64 on one thread: 0.11 s against 0.21 s (docs/benchmarks.md,
+    item 4). The BLAS thread count is numpy's (``rwdr.train`` sets it to ``threads``).
+    """
+    if rows.device.type == "cpu" and not rows.requires_grad and rows.dtype in _NUMPY_GRAM_DTYPES:
+        array = rows.numpy()
+        with np.errstate(invalid="ignore", over="ignore"):  # NaN/inf propagate to the check
+            return torch.from_numpy(array.T @ array)
+    return rows.T @ rows
+
+
+_NUMPY_GRAM_DTYPES = (torch.float32, torch.float64)
+
+
 def sample_covariance(rows: Tensor, overwrite: bool = False) -> Tensor:
     """Unbiased covariance of the rows of ``rows`` [N, m]; zero for a single sample.
 
@@ -118,7 +137,38 @@ def sample_covariance(rows: Tensor, overwrite: bool = False) -> Tensor:
     """
     mean = rows.mean(dim=0)
     centred = rows.sub_(mean) if overwrite else rows - mean
-    return centred.T @ centred / max(rows.shape[0] - 1, 1)
+    return gram_matrix(centred) / max(rows.shape[0] - 1, 1)
+
+
+def streamed_covariance(chunks, n_features: int | None = None) -> tuple[Tensor, Tensor, int]:
+    """(unbiased covariance, mean, N) of the rows of an iterable of [n_i, m] chunks, in float64.
+
+    For samples too many to hold in float64 at once (pre-PCA: 500,000 x 441 pixels would take
+    1.8 GB, and their centred copy as much again). Each chunk is centred on the first chunk's
+    mean ``c`` before its product is accumulated, and the exact correction
+    ``Cov = (sum (x - c)(x - c)^T - N (mu - c)(mu - c)^T) / (N - 1)`` removes the shift; with
+    ``c`` near ``mu`` the subtraction loses nothing that matters (the identity is exact, the
+    correction term small).
+    """
+    shift = total = products = None
+    count = 0
+    for chunk in chunks:
+        rows = _check_features(chunk, n_features, check_finite=False)
+        n_features = rows.shape[1]
+        if shift is None:
+            shift = rows.mean(dim=0)
+            total = torch.zeros_like(shift)
+            products = torch.zeros(n_features, n_features, dtype=rows.dtype, device=rows.device)
+        # centre in place only a private float64 copy, never the caller's tensor
+        centred = rows - shift if rows.data_ptr() == chunk.data_ptr() else rows.sub_(shift)
+        total += centred.sum(dim=0)
+        products += gram_matrix(centred)
+        count += rows.shape[0]
+    if count == 0:
+        raise ValueError("streamed_covariance got no samples")
+    offset = total / count
+    covariance = (products - count * torch.outer(offset, offset)) / max(count - 1, 1)
+    return covariance, shift + offset, count
 
 
 def row_weighted_covariance(features: Tensor, weights: Tensor | None) -> Tensor:
@@ -139,7 +189,7 @@ def weighted_covariance(features: Tensor, weights: Tensor | None, mean: Tensor) 
     if weights is None:
         weights = torch.ones(features.shape[0], dtype=features.dtype, device=features.device)
     scaled = (features - mean) * torch.sqrt(weights / weights.sum())[:, None]
-    return scaled.T @ scaled
+    return gram_matrix(scaled)
 
 
 # --------------------------------------------------------------------------------------------
@@ -322,7 +372,12 @@ class _EigenReducer(_Reducer):
         weights = _check_weights(weights, features.shape[0], features.device)
         rows, weights, lift_state = self._lift_for_fit(features, weights)
         covariance, mean = self._covariance_and_mean(rows, weights)
+        return self._fit_moments(covariance, mean, lift_state)
+
+    def _fit_moments(self, covariance: Tensor, mean: Tensor, lift_state: dict | None = None):
+        """Eigen-decompose ``covariance`` and store the leading components and ``mean``."""
         _require_finite(covariance, mean)
+        lift_state = lift_state or {}
         eigenvalues, eigenvectors = sorted_eigh(covariance)
         n = self._choose_n(eigenvalues)
         for name, value in lift_state.items():
@@ -479,6 +534,14 @@ class PrePCA(PCA):
     def pretrain(self, features: Tensor) -> PrePCA:
         """Fit on ``features`` now (even when already fitted) and freeze."""
         return super().fit(features)
+
+    @torch.no_grad()
+    def pretrain_streamed(self, chunks) -> PrePCA:
+        """:meth:`pretrain` on the rows of an iterable of [n_i, m] chunks, never holding them
+        all (see :func:`streamed_covariance`); equal to :meth:`pretrain` on their concatenation
+        up to float rounding."""
+        covariance, mean, _ = streamed_covariance(chunks, self.n_features)
+        return self._fit_moments(covariance, mean)
 
     def fit(self, features: Tensor, weights: Tensor | None = None, returns: Tensor | None = None):
         if bool(self.fitted):

@@ -24,8 +24,10 @@ import torch  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from hydra.types import RunMode  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
 from torchrl.trainers import Trainer  # noqa: E402
+from tqdm.auto import tqdm  # noqa: E402
 
 from rwdr.checkpoint import (  # noqa: E402
     Checkpointer,
@@ -45,7 +47,12 @@ from rwdr.errors import (  # noqa: E402
     report_config_errors,
 )
 from rwdr.evaluate import evaluate  # noqa: E402
-from rwdr.hooks import IterationLog, NonFiniteBatchError, RefitStepper, episode_batch  # noqa: E402
+from rwdr.hooks import (  # noqa: E402
+    IterationLog,
+    NonFiniteBatchError,
+    RefitStepper,
+    first_episode_mask,
+)
 from rwdr.objectives import make_algorithm  # noqa: E402
 from rwdr.policies import LinearGaussianHead, make_policy  # noqa: E402
 from rwdr.recorder import TensorBoard, open_run_outputs, write_summary  # noqa: E402
@@ -99,23 +106,37 @@ def make_collector(env, policy, frames_per_batch: int) -> Collector:
     )
 
 
-def initial_controller_observations(cfg: DictConfig, task: Task, n_samples: int) -> torch.Tensor:
-    """Observations of the initial controller (zero mean, identity covariance): [n, m]."""
+def initial_controller_observations(cfg: DictConfig, task: Task, n_samples: int):
+    """Observations of the initial controller (zero mean, identity covariance), ``n_samples``
+    rows in all, as an iterator of [n_i, m] chunks (one per collected batch: pre-PCA's 500,000
+    pixel rows are never held at once)."""
     if task.initial_observations is not None:  # contexts: drawn without simulating
-        return task.initial_observations(n_samples, cfg.seed + PRETRAIN_SEED_OFFSET)
+        yield task.initial_observations(n_samples, cfg.seed + PRETRAIN_SEED_OFFSET)
+        return
     env = task.make_env(task.episodes, cfg.seed + PRETRAIN_SEED_OFFSET)
     head = make_head(cfg, task.n_features, task.n_actions)
     policy = make_policy(Identity(task.n_features), head, return_log_prob=False)
     collector = make_collector(env, policy, task.episodes * task.horizon)
-    chunks, total = [], 0
-    for batch in collector:
-        observations = episode_batch(batch, {}).samples.get("observation")
-        chunks.append(observations)
-        total += observations.shape[0]
-        if total >= n_samples:
-            break
-    collector.shutdown()
-    return torch.cat(chunks)[:n_samples]
+    bar = tqdm(
+        total=n_samples,
+        desc="pre_pca samples",
+        unit="obs",
+        disable=not cfg.log.progress,
+        file=sys.stderr,
+    )
+    remaining = n_samples
+    try:
+        for batch in collector:
+            valid = first_episode_mask(batch.get(("next", "done")).squeeze(-1))
+            observations = batch.get("observation")[valid][:remaining]  # a copy
+            remaining -= observations.shape[0]
+            bar.update(observations.shape[0])
+            yield observations
+            if remaining <= 0:
+                break
+    finally:
+        bar.close()
+        collector.shutdown()
 
 
 def build_reducer(cfg: DictConfig, task: Task, pretrain: bool = True) -> torch.nn.Module:
@@ -129,7 +150,7 @@ def build_reducer(cfg: DictConfig, task: Task, pretrain: bool = True) -> torch.n
     reducer = make_reducer(name, task.n_features, strict=False, seed=cfg.seed, **options)
     if name == "pre_pca" and pretrain:
         samples = pretrain_samples or task.episodes * task.horizon
-        reducer.pretrain(initial_controller_observations(cfg, task, samples))
+        reducer.pretrain_streamed(initial_controller_observations(cfg, task, samples))
     return reducer
 
 
@@ -177,6 +198,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     validate(cfg)
     start = time.perf_counter()
     torch.set_num_threads(cfg.threads)
+    threadpool_limits(cfg.threads)  # numpy's BLAS too (the reducers' Gram matrix runs there)
     seed_everything(cfg.seed)
     device = torch.device(cfg.device)
     task = make_task(cfg.task, device)

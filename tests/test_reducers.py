@@ -692,3 +692,54 @@ def test_fit_argument_errors(name):
 def test_docstring_examples_run():
     results = doctest.testmod(reducers, optionflags=doctest.ELLIPSIS)
     assert results.attempted > 5 and results.failed == 0
+
+
+# ---------------------------------------------------------------- Gram matrix, streamed moments
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_gram_matrix_is_the_full_product(dtype):
+    x = torch.randn(500, 13, dtype=dtype)
+    gram = reducers.gram_matrix(x)
+    assert gram.dtype == dtype and gram.shape == (13, 13)
+    expected = x.double().T @ x.double()
+    tolerance = 1e-12 if dtype == torch.float64 else 1e-4
+    torch.testing.assert_close(gram.double(), expected, rtol=tolerance, atol=tolerance)
+    assert torch.equal(gram, gram.T)  # both triangles filled
+
+
+def test_gram_matrix_keeps_autograd():
+    x = torch.randn(20, 3, dtype=torch.float64, requires_grad=True)
+    reducers.gram_matrix(x).sum().backward()
+    torch.testing.assert_close(x.grad, 2 * x.detach() @ torch.ones(3, 3, dtype=torch.float64))
+
+
+def test_streamed_covariance_equals_numpy_on_the_concatenation():
+    torch.manual_seed(0)
+    # a large offset: the shifted accumulation must not lose the small variances
+    data = 1e3 + torch.randn(1030, 7, dtype=torch.float64) * torch.tensor([1e-2, 1, 2, 3, 4, 5, 6])
+    chunks = list(data.split(250))
+    originals = [chunk.clone() for chunk in chunks]
+    covariance, mean, n = reducers.streamed_covariance(iter(chunks))
+    assert n == 1030
+    np.testing.assert_allclose(covariance.numpy(), np.cov(data.numpy(), rowvar=False), rtol=1e-9)
+    np.testing.assert_allclose(mean.numpy(), data.numpy().mean(0), rtol=1e-13)
+    assert all(torch.equal(a, b) for a, b in zip(chunks, originals, strict=True))  # untouched
+
+
+def test_streamed_covariance_rejects_no_samples_and_mixed_widths():
+    with pytest.raises(ValueError, match="no samples"):
+        reducers.streamed_covariance(iter([]))
+    with pytest.raises(ValueError, match="n_features=3"):
+        reducers.streamed_covariance(iter([torch.randn(5, 3), torch.randn(5, 4)]))
+
+
+def test_pre_pca_streamed_pretraining_equals_pretraining_on_all_rows():
+    torch.manual_seed(1)
+    data = torch.randn(2000, 3) @ torch.randn(3, 10) + 0.05 * torch.randn(2000, 10)
+    whole = PrePCA(10, explained_variance=0.99).pretrain(data)
+    streamed = PrePCA(10, explained_variance=0.99).pretrain_streamed(iter(data.split(300)))
+    assert streamed.n_components == whole.n_components and bool(streamed.fitted)
+    torch.testing.assert_close(streamed.mean, whole.mean)
+    torch.testing.assert_close(streamed.explained_variance, whole.explained_variance)
+    torch.testing.assert_close(streamed.components, whole.components, rtol=1e-6, atol=1e-8)
+    oracle = SklearnPCA(n_components=0.99, svd_solver="full").fit(data.double().numpy())
+    assert streamed.n_components == oracle.n_components_
