@@ -1031,18 +1031,35 @@ def peak_rss_of_run(sizes: Sizes, method: str, folder: Path) -> float:
     return int(out.stdout.split()[-1]) / 1024**2  # ru_maxrss is in KiB on Linux
 
 
-def ddpg_buffer_gb(sizes: Sizes) -> float:
-    """Bytes the DDPG replay storage fills over the protocol (min(buffer, all transitions))."""
-    from rwdr.baselines.ddpg import TRANSITION_KEYS
+def ddpg_transition_bytes(sizes: Sizes) -> int:
+    """Bytes one transition takes in the storage of the run's own DDPG replay buffer, in the
+    dtypes it holds: the buffer of ``run_ddpg`` (its ``compact_observations`` decision) extended
+    with a short real pixelworld rollout."""
+    from rwdr.baselines.ddpg import (
+        TRANSITION_KEYS,
+        bytes_per_transition,
+        compacts_observations,
+        make_replay_buffer,
+    )
 
     cfg = pixelworld_config(sizes, "+method=ddpg")
-    env = PixelWorldEnv(1, seed=0)
-    row = env.fake_tensordict().select(*TRANSITION_KEYS)
-    per_row = sum(t.element_size() * t.numel() for t in row.values(True, True))
+    cpu = torch.device("cpu")
+    env = make_task(cfg.task, cpu).make_env(1, 0)
+    transitions = env.rollout(8).reshape(-1).select(*TRANSITION_KEYS)
+    compact = compacts_observations(cfg.baseline, cfg.task, env.observation_spec["observation"])
+    buffer = make_replay_buffer(cfg.baseline, transitions.numel(), cpu, 0, compact)
+    buffer.extend(transitions)
+    return bytes_per_transition(buffer)
+
+
+def ddpg_buffer_gb(sizes: Sizes) -> float:
+    """Bytes the DDPG replay storage fills over the protocol (min(buffer, all transitions)), from
+    :func:`ddpg_transition_bytes` (GiB)."""
+    cfg = pixelworld_config(sizes, "+method=ddpg")
     capacity = min(
         cfg.baseline.buffer_size, sizes.sweep_iterations * sizes.episodes * sizes.horizon
     )
-    return capacity * per_row / 1024**3
+    return capacity * ddpg_transition_bytes(sizes) / 1024**3
 
 
 def item_memory(sizes: Sizes) -> Section:
@@ -1063,10 +1080,11 @@ def item_memory(sizes: Sizes) -> Section:
                 ]
             )
     buffer = ddpg_buffer_gb(sizes)
+    per_transition = ddpg_transition_bytes(sizes)
     rows.append(
         [
-            f"DDPG replay storage after {sizes.sweep_iterations} iterations (computed, not "
-            "measured)",
+            f"DDPG replay storage after {sizes.sweep_iterations} iterations ({per_transition} "
+            "bytes a transition; computed, not measured)",
             f"{buffer:.2f} GB",
             "-",
             "-",
@@ -1081,7 +1099,11 @@ def item_memory(sizes: Sizes) -> Section:
         "last); pre_pca holds its pretraining samples (`reducer.pretrain_samples`, 500,000 x "
         "441 float32, plus a float64 copy for the fit) once at the start. DDPG's replay "
         "storage (1e6 transitions, Lillicrap et al.) fills as the run goes, so a short run "
-        "does not show it: its size is computed from the transition layout.",
+        "does not show it: its size is the bytes a transition takes in a real buffer (the "
+        "run's own, extended with a short rollout) times the transitions it ends up holding. "
+        "Without pixel noise the storage keeps observation and next observation as int8 "
+        "image codes (`baseline.compact_observations=auto`, every write checked to round-trip "
+        "exactly; sampling casts back to the same float32), 441 bytes each instead of 1,764.",
         "",
         *table(["item", "measured", "baseline", "ratio", "target", "met?"], rows),
     ]

@@ -105,7 +105,9 @@ class AlgoConf:
     standardize: bool = True  # psi standardised and returns scaled inside the dual (SPEC §5)
     time_features: bool = True  # t/T, (t/T)^2, (t/T)^3 in psi (SPEC §5)
     beta: float = 10.0  # RWR temperature
-    max_iter: int = 500  # L-BFGS iterations of the dual
+    max_iter: int = 100  # L-BFGS iterations per round of the dual (conf/algo/reps.yaml)
+    max_restarts: int = 5  # further rounds while the dual still falls
+    recondition: bool = True  # each further round whitened with the current Hessian
 
 
 @dataclass
@@ -147,6 +149,7 @@ class BaselineConf:
     ou_sigma: float = 0.2
     updates_per_step: float = 1.0  # update-to-data ratio (Lillicrap et al.: 1)
     warmup_steps: int = 0  # steps collected before the first update
+    compact_observations: str = "auto"  # auto, true or false: int8 observations in the replay
 
 
 @dataclass
@@ -208,6 +211,13 @@ def validate(cfg: DictConfig) -> DictConfig:
     _choice(cfg, "reducer.weighting", ("rows", "cov"))
     _choice(cfg, "algo.advantage", ("return_to_go", "bellman"))
     _choice(cfg, "policy.covariance", ("diag", "full"))
+    compact = cfg.baseline.compact_observations  # a bool override arrives as "True" / "False"
+    _require(
+        str(compact).lower() in ("auto", "true", "false"),
+        "baseline.compact_observations",
+        "auto, true or false",
+        compact,
+    )
     for key in (
         "task.episodes",
         "task.horizon",
@@ -223,6 +233,12 @@ def validate(cfg: DictConfig) -> DictConfig:
     _require(0 < ev <= 1, "reducer.explained_variance", "a fraction in (0, 1]", ev)
     _require(cfg.algo.ridge >= 0, "algo.ridge", "a number >= 0", cfg.algo.ridge)
     _require(cfg.algo.max_iter > 0, "algo.max_iter", "a positive integer", cfg.algo.max_iter)
+    _require(
+        cfg.algo.max_restarts >= 0,
+        "algo.max_restarts",
+        "a non-negative integer",
+        cfg.algo.max_restarts,
+    )
     if cfg.task.name == "tetherball":
         for key in ("task.keep_episodes", "task.demonstrations", "task.nthread"):
             _positive(cfg, key, integer=True)

@@ -52,9 +52,10 @@ SPEC section 5 are handled as follows:
   sees the ratio ``v/eta`` through rounding noise. If it does not converge (no finite
   minimiser, e.g. ``bellman`` with terminal steps) or its KL exceeds ``eps``, the joint solver
   runs as for any other batch.
-* **Solver**: L-BFGS on ``(x, u)`` with ``v = P u``, ``P`` a fixed whitening preconditioner
+* **Solver**: L-BFGS on ``(x, u)`` with ``v = P u``, ``P`` a whitening preconditioner
   (same minimiser, far fewer iterations with correlated features), alternated with an exact
-  1-D minimisation over eta, restarted until the gradient is below ``tolerance_grad``.
+  1-D minimisation over eta, restarted until the gradient is below ``tolerance_grad``; each
+  restart re-whitens with the Hessian at the current weights (``recondition``).
 * **Guard**: if ``eta``, ``v``, the dual or any weight is not finite, or the sample KL exceeds
   ``epsilon * (1 + max_kl_violation)`` (default 0.1, mips' ``validKL``), the result has
   ``skipped=True`` and its weights are NaN; the caller keeps its previous controller (and counts
@@ -78,6 +79,8 @@ from dataclasses import dataclass
 import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
+
+from rwdr.linalg import gram_matrix
 
 __all__ = [
     "AffineAdvantage",
@@ -474,12 +477,24 @@ def _exact_log_eta(
 
 
 def _preconditioner(
-    A: torch.Tensor, eta: torch.Tensor, ridge: float, ridge_constant: float
-) -> torch.Tensor:
-    """``H^(-1/2)`` for ``H = Cov(A)/eta + 2 diag(ridge_constant, ridge, ..., ridge)``."""
+    A: torch.Tensor,
+    eta: torch.Tensor,
+    ridge: float,
+    ridge_constant: float,
+    weights: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(H^(-1/2), H^(1/2))`` for the dual's Hessian in v,
+    ``H = Cov_p(A)/eta + 2 diag(ridge_constant, ridge, ..., ridge)``, with ``Cov_p`` the
+    covariance of the rows of A under the normalised sample weights ``p`` (uniform when
+    ``weights`` is None: the Hessian at v = 0)."""
     n, q = A.shape
-    mean = A.mean(0)
-    H = (A.T @ A / n - torch.outer(mean, mean)) / eta
+    if weights is None:
+        mean = A.mean(0)
+        H = (gram_matrix(A) / n - torch.outer(mean, mean)) / eta
+    else:
+        p = weights / weights.sum()
+        mean = p @ A
+        H = (gram_matrix(A * p.sqrt()[:, None]) - torch.outer(mean, mean)) / eta
     H.diagonal().add_(2.0 * ridge)
     H[0, 0] += 2.0 * (ridge_constant - ridge)
     lam, U = torch.linalg.eigh(0.5 * (H + H.T))
@@ -488,7 +503,7 @@ def _preconditioner(
     # 1/sqrt(floor) let rounding noise drive v along them and spoil the L-BFGS memory
     lam_max = max(lam.max().item(), 1e-300)
     lam = torch.where(lam > 1e-10 * lam_max, lam, lam_max)
-    return (U * lam.rsqrt()) @ U.T
+    return (U * lam.rsqrt()) @ U.T, (U * lam.sqrt()) @ U.T
 
 
 def _information_projection(
@@ -551,7 +566,7 @@ def solve_reps_dual(
     ridge: float = 1e-3,
     ridge_constant: float | None = None,
     scale_returns: bool = True,
-    max_iter: int = 1000,
+    max_iter: int = 100,
     max_restarts: int = 5,
     tolerance_grad: float = 1e-9,
     tolerance_change: float = 1e-14,
@@ -559,6 +574,7 @@ def solve_reps_dual(
     eta_min: float = 1e-10,
     eta_max: float = 1e10,
     precondition: bool = True,
+    recondition: bool = True,
     convergence_tol: float = 1e-6,
     max_kl_violation: float = 0.1,
 ) -> dict:
@@ -577,7 +593,11 @@ def solve_reps_dual(
     ``tolerance_change``. After each run eta is set to its exact minimiser for the current v
     (bisection of ``KL(eta) = eps``; kept only if the dual does not rise), then L-BFGS is
     restarted with a fresh history, up to ``max_restarts`` times, while the gradient is above
-    ``tolerance_grad`` and the last round still lowered the dual.
+    ``tolerance_grad`` and the last round still lowered the dual. With ``recondition`` each
+    restart first re-whitens v with the Hessian at the current weights (see ``precondition``):
+    on pixelworld batches of the unreduced 441 pixels, whose weights had concentrated, the
+    uniform-weight whitening left L-BFGS crawling (~2000 iterations, 20-40 s, unconverged);
+    re-whitened 100-iteration rounds converged in ~130 iterations (conf/algo/reps.yaml).
 
     ``precondition``: L-BFGS runs on ``u`` with ``v = P u``, ``P = H^(-1/2)`` for the dual's
     Hessian in v at uniform weights and the initial eta, ``H = Cov(A)/eta_0 + 2 diag(ridge)``
@@ -635,7 +655,7 @@ def solve_reps_dual(
     theta.requires_grad_(True)
     P = None
     if precondition and inputs_finite and n > 1 and q > 1:
-        P = _preconditioner(A, eta_of(theta[0].detach()), ridge, ridge_constant)
+        P, _ = _preconditioner(A, eta_of(theta[0].detach()), ridge, ridge_constant)
 
     def v_of(u: torch.Tensor) -> torch.Tensor:
         return u if P is None else P @ u
@@ -671,7 +691,15 @@ def solve_reps_dual(
             theta[1:] = eta_of(theta[0]) * projection
     elif inputs_finite and n > 0:
         previous = math.inf
-        for _ in range(max_restarts + 1):
+        for round_index in range(max_restarts + 1):
+            if recondition and P is not None and round_index > 0:
+                # a restart after max_iter iterations: the Hessian at uniform weights no
+                # longer fits once the weights concentrate; whiten with the current one
+                with torch.no_grad():
+                    v_now, eta_now = v_of(theta[1:]), eta_of(theta[0])
+                    weights_now = reps_weights(problem.delta(v_now), eta_now)
+                    P, P_inv = _preconditioner(A, eta_now, ridge, ridge_constant, weights_now)
+                    theta[1:] = P_inv @ v_now
             opt = torch.optim.LBFGS(
                 [theta],
                 lr=1.0,
@@ -833,7 +861,7 @@ class REPS(LossModule):
         *,
         ridge_constant: float | None = None,
         feature_tol: float = 1e-8,
-        max_iter: int = 1000,
+        max_iter: int = 100,
         max_restarts: int = 5,
         tolerance_grad: float = 1e-9,
         tolerance_change: float = 1e-14,
@@ -841,6 +869,7 @@ class REPS(LossModule):
         eta_min: float = 1e-10,
         eta_max: float = 1e10,
         precondition: bool = True,
+        recondition: bool = True,
         convergence_tol: float = 1e-6,
         max_kl_violation: float = 0.1,
     ) -> None:
@@ -866,6 +895,7 @@ class REPS(LossModule):
             eta_min=eta_min,
             eta_max=eta_max,
             precondition=precondition,
+            recondition=recondition,
             convergence_tol=convergence_tol,
             max_kl_violation=max_kl_violation,
         )

@@ -22,9 +22,10 @@ import contextlib
 import inspect
 import math
 
-import numpy as np
 import torch
 from torch import Tensor, nn
+
+from rwdr.linalg import gram_matrix
 
 WEIGHTINGS = ("rows", "cov")
 DIMS_RULES = ("threshold", "monotone")
@@ -109,24 +110,6 @@ def _check_weights(weights: Tensor | None, n_samples: int, device) -> Tensor | N
 # --------------------------------------------------------------------------------------------
 # Covariances (float64). Sample covariance divides by N - 1 like scikit-learn.
 # --------------------------------------------------------------------------------------------
-
-
-def gram_matrix(rows: Tensor) -> Tensor:
-    """``rows^T rows`` for rows [N, m].
-
-    On the CPU through numpy (memory shared, no copy): its BLAS call for ``A^T A`` is a
-    symmetric rank-k update that computes one triangle, where torch computes the full product.
-    Measured at 25,000 x 441 float64 on one thread: 0.11 s against 0.21 s (docs/benchmarks.md,
-    item 4). The BLAS thread count is numpy's (``rwdr.train`` sets it to ``threads``).
-    """
-    if rows.device.type == "cpu" and not rows.requires_grad and rows.dtype in _NUMPY_GRAM_DTYPES:
-        array = rows.numpy()
-        with np.errstate(invalid="ignore", over="ignore"):  # NaN/inf propagate to the check
-            return torch.from_numpy(array.T @ array)
-    return rows.T @ rows
-
-
-_NUMPY_GRAM_DTYPES = (torch.float32, torch.float64)
 
 
 def sample_covariance(rows: Tensor, overwrite: bool = False) -> Tensor:

@@ -319,6 +319,8 @@ def algorithm_options(cfg: DictConfig) -> dict:
         ridge=a.ridge,
         standardize=a.standardize,
         max_iter=a.max_iter,
+        max_restarts=a.max_restarts,
+        recondition=a.recondition,
     )
 
 

@@ -18,11 +18,14 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rwdr.baselines.ddpg import (
     FINAL_LAYER_INIT,
+    TRANSITION_KEYS,
+    bytes_per_transition,
+    compacts_observations,
     discounted_returns_to_go,
     make_agent,
     make_replay_buffer,
 )
-from rwdr.config import register_configs
+from rwdr.config import ConfigError, register_configs
 from rwdr.recorder import BASE_COLUMNS
 from rwdr.tasks import make_task
 
@@ -331,3 +334,113 @@ def test_learns_a_contextual_bandit():
     td_after, regret_after = scores()
     assert td_after < 0.2 * td_before, (td_before, td_after)
     assert regret_after < 0.2 * regret_before, (regret_before, regret_after)
+
+
+# -- replay storage ----------------------------------------------------------------------------
+OBSERVATIONS = ("observation", ("next", "observation"))
+
+
+def pixelworld_transitions(*overrides, steps: int = 40):
+    """The config, the run's compaction decision and ``steps`` real flat pixelworld transitions."""
+    cfg = ddpg_config(*overrides)
+    env = make_task(cfg.task, CPU).make_env(2, 0)
+    transitions = env.rollout(steps // 2).reshape(-1).select(*TRANSITION_KEYS)
+    compact = compacts_observations(cfg.baseline, cfg.task, env.observation_spec["observation"])
+    return cfg, compact, transitions
+
+
+def test_compact_storage_holds_int8_and_samples_the_float_originals():
+    cfg, compact, transitions = pixelworld_transitions()
+    assert cfg.baseline.compact_observations == "auto" and compact  # pixel_noise 0: image codes
+    buffer = make_replay_buffer(cfg.baseline, transitions.numel(), CPU, seed=0, compact=True)
+    buffer.extend(transitions)
+    assert transitions["observation"].dtype == torch.float32  # the caller's batch is untouched
+    stored = buffer.storage[:]
+    for key in OBSERVATIONS:
+        assert stored[key].dtype == torch.int8, key
+        torch.testing.assert_close(stored[key].float(), transitions[key], rtol=0, atol=0)
+    assert stored["observation"].unique().tolist() == [-10, -5, 0, 10, 20]  # the image codes
+    batch = buffer.sample()
+    for key in OBSERVATIONS:
+        original = transitions[key][batch["index"]]
+        assert batch[key].dtype == torch.float32
+        assert torch.equal(batch[key].view(torch.int32), original.view(torch.int32)), key
+
+    # the very batches (indices and values) of a float32 buffer with the same seed
+    plain = make_replay_buffer(cfg.baseline, transitions.numel(), CPU, seed=0, compact=False)
+    plain.extend(transitions)
+    twin = make_replay_buffer(cfg.baseline, transitions.numel(), CPU, seed=0, compact=True)
+    twin.extend(transitions)
+    for _ in range(3):
+        a, b = plain.sample(), twin.sample()
+        assert sorted(a.keys(True, True), key=str) == sorted(b.keys(True, True), key=str)
+        for key, value in a.items(True, True):
+            assert value.dtype == b[key].dtype and torch.equal(value, b[key]), key
+
+
+@pytest.mark.parametrize("bad", [0.5, float("nan"), -0.0, 200.0])
+def test_forced_compaction_of_non_integer_observations_raises_one_line(bad):
+    cfg = ddpg_config("baseline.compact_observations=true")
+    assert compacts_observations(cfg.baseline, cfg.task, None)
+    spec = Bounded(-1.0, 1.0, shape=(2,))
+    data = random_transitions(8, 441, spec)
+    for key in OBSERVATIONS:
+        data[key] = torch.randint(-128, 128, (8, 441), generator=torch.Generator().manual_seed(0))
+        data[key] = data[key].float()
+    make_replay_buffer(cfg.baseline, 8, CPU, seed=0, compact=True).extend(data)  # exact: stored
+    data["next", "observation"][3, 7] = bad  # one value int8 cannot hold exactly
+    buffer = make_replay_buffer(cfg.baseline, 8, CPU, seed=0, compact=True)
+    with pytest.raises(ConfigError) as error:
+        buffer.extend(data)
+    message = str(error.value)
+    assert "\n" not in message
+    assert message.startswith("baseline.compact_observations:")
+    assert "set baseline.compact_observations=false" in message
+    assert f"(e.g. {bad:g})" in message  # the offending value
+    assert len(buffer) == 0  # nothing was stored
+
+
+@pytest.mark.parametrize(
+    "overrides, expected",
+    [
+        (("task.pixel_noise=0.1",), False),  # arbitrary floats
+        (("task.goal_value=10.5",), False),  # a non-integer code
+        (("task.coin_value=200",), False),  # outside int8
+        (("baseline.compact_observations=false",), False),
+        ((), True),
+    ],
+)
+def test_auto_compacts_integer_codes_only(overrides, expected):
+    cfg, compact, transitions = pixelworld_transitions(*overrides, steps=4)
+    assert compact is expected
+    buffer = make_replay_buffer(cfg.baseline, transitions.numel(), CPU, seed=0, compact=compact)
+    buffer.extend(transitions)
+    dtype = torch.int8 if expected else torch.float32
+    for key in OBSERVATIONS:
+        assert buffer.storage[:][key].dtype == dtype, key
+    if not expected:
+        torch.testing.assert_close(buffer.storage[:]["observation"], transitions["observation"])
+
+
+def test_auto_keeps_float32_off_pixelworld():
+    cfg = ddpg_config("task=lqr")
+    env = make_task(cfg.task, CPU).make_env(1, 0)
+    assert not compacts_observations(cfg.baseline, cfg.task, env.observation_spec["observation"])
+
+
+def test_bytes_per_transition_fit_a_million_in_under_a_gigabyte():
+    from rwdr import bench
+
+    cfg, _, transitions = pixelworld_transitions(steps=4)
+    sizes = {}
+    for on in (True, False):
+        buffer = make_replay_buffer(cfg.baseline, transitions.numel(), CPU, seed=0, compact=on)
+        buffer.extend(transitions)
+        sizes[on] = bytes_per_transition(buffer)
+    # 2 x 441 int8 pixels, 2 float32 actions, float32 reward, 2 bool flags, the writer's int64 index
+    assert sizes[True] == 2 * 441 + 2 * 4 + 4 + 2 + 8 == 904
+    assert sizes[False] == sizes[True] + 2 * 441 * 3
+    assert cfg.baseline.buffer_size * sizes[True] < 1.0e9 < cfg.baseline.buffer_size * sizes[False]
+    # the bench computes the full protocol's storage from the same buffer
+    assert bench.ddpg_buffer_gb(bench.FULL) == pytest.approx(1e6 * 904 / 1024**3)
+    assert bench.ddpg_buffer_gb(bench.FULL) <= bench.FULL.memory_limit_gb

@@ -237,18 +237,31 @@ def _scipy_solve(b, A, c, eps, ridge_vec):
     return s * eta_s, s * v_s, w
 
 
+SOLVER_ROUNDS = {
+    "default": {},
+    # 3-iteration rounds: many restarts, each re-whitened at the current weights (or not)
+    "short_rounds_recondition": dict(max_iter=3, max_restarts=200, recondition=True),
+    "short_rounds_fixed": dict(max_iter=3, max_restarts=200, recondition=False),
+}
+
+
 @pytest.mark.parametrize("form", ["return_to_go", "bellman", "episodic"])
 @pytest.mark.parametrize("epsilon", [0.3, 1.0])
-@pytest.mark.parametrize("precondition", [True, False])
-def test_same_optimum_as_scipy(form, epsilon, precondition):
+@pytest.mark.parametrize(
+    "precondition, rounds",
+    [(True, "default"), (False, "default")]
+    + [(True, name) for name in SOLVER_ROUNDS if name != "default"],  # recondition needs P
+)
+def test_same_optimum_as_scipy(form, epsilon, precondition, rounds):
     ridge = 1e-3
+    options = dict(ridge=ridge, precondition=precondition, **SOLVER_ROUNDS[rounds])
     if form == "episodic":
         j, s = contexts(4, n=200, m=4)
         (z,), mu, sd = _standardise_np(s.double().numpy())
         psi = np.hstack([np.ones((len(z), 1)), z])
         b, A, c = j.double().numpy(), -psi, psi.mean(0)
         ridge_vec = np.r_[0.0, np.full(z.shape[1], ridge)]  # constant cancels: no ridge needed
-        out = REPS(epsilon=epsilon, ridge=ridge, precondition=precondition).solve(j, s)
+        out = REPS(epsilon=epsilon, **options).solve(j, s)
     else:
         td = episodes_batch(4, n_episodes=25, p=5)
         (z, zn), mu, sd = _standardise_np(
@@ -264,9 +277,11 @@ def test_same_optimum_as_scipy(form, epsilon, precondition):
             alive = 1.0 - td["next", "terminated"].double().numpy()
             b, A = td["next", "reward"].double().numpy()[:, 0], alive * psin - psi
             ridge_vec = np.full(psi.shape[1], ridge)  # ridge_constant defaults to ridge
-        out = REPS(epsilon=epsilon, ridge=ridge, advantage=form, precondition=precondition)(td)
+        out = REPS(epsilon=epsilon, advantage=form, **options)(td)
     eta_sp, v_sp, w_sp = _scipy_solve(b, A, c, epsilon, ridge_vec)
     assert not out["skipped"]
+    if rounds != "default":
+        assert out["num_iter"] > 3  # it did restart
     assert out["eta"].item() == pytest.approx(eta_sp, rel=1e-4)
     assert_weights_close(out["weights"], w_sp, rtol=1e-4)
     # v in the original feature units: v_k = v_z,k / sd_k
@@ -660,3 +675,34 @@ def test_timing_pixelworld_sized_dual_torch_vs_scipy(data, capsys):
     for out in outs.values():
         assert out["eta"].item() == pytest.approx(eta_sp, rel=1e-4)
         assert_weights_close(out["weights"], w_sp, rtol=1e-4)
+
+
+# --------------------------------------------------------------------------------------------
+# The preconditioner whitens the dual's Hessian in v (autograd Hessian as the oracle)
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("weighted", [False, True])
+def test_preconditioner_whitens_the_dual_hessian(weighted):
+    g = torch.Generator().manual_seed(3)
+    n, q, ridge, epsilon = 400, 6, 1e-3, 0.7
+    A = (
+        torch.randn(n, q, generator=g, dtype=torch.float64)
+        @ torch.randn(q, q, generator=g).double()
+    )
+    # unweighted: the Hessian at uniform weights, i.e. where delta = b + A v is constant
+    b = torch.randn(n, generator=g, dtype=torch.float64) if weighted else torch.zeros(n).double()
+    problem = obj.AffineAdvantage(b, A, None)
+    eta = torch.tensor(0.8, dtype=torch.float64)
+    v = (
+        torch.randn(q, generator=g, dtype=torch.float64) * 0.3
+        if weighted
+        else torch.zeros(q).double()
+    )
+    weights = obj.reps_weights(problem.delta(v), eta) if weighted else None
+    P, P_inv = obj._preconditioner(A, eta, ridge, ridge, weights)
+    hessian = torch.autograd.functional.hessian(
+        lambda x: obj.reps_dual(eta, x, problem, epsilon, ridge, ridge), v
+    )
+    torch.testing.assert_close(
+        P @ hessian @ P, torch.eye(q, dtype=torch.float64), atol=1e-8, rtol=0
+    )
+    torch.testing.assert_close(P_inv @ P, torch.eye(q, dtype=torch.float64), atol=1e-10, rtol=0)

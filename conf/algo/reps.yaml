@@ -9,4 +9,12 @@ advantage: return_to_go    # return_to_go (mips sREPS, default: SPEC §5) | bell
 ridge: 1.0e-3              # on v, standardised features (SPEC §5)
 standardize: true
 time_features: true
-max_iter: 500
+# L-BFGS rounds of the dual: up to max_iter iterations each, then a restart (fresh history,
+# exact eta, whitened with the Hessian at the current weights when recondition) while the
+# dual still falls, up to max_restarts times. Measured on two reducer=none pixelworld batches
+# whose dual took 19 s and 28 s (2065 and 1997 iterations, never converged) with 500 x 6
+# rounds and the uniform-weight whitening only: 1.8 s and 2.5 s (137 and 126 iterations,
+# gradient 1e-8, the same dual to 1e-9 relative) with 100-iteration rounds and recondition.
+max_iter: 100
+max_restarts: 5
+recondition: true

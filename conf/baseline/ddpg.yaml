@@ -25,3 +25,9 @@ warmup_steps: 0             # updates start as soon as the buffer holds one mini
 # iteration, within the ~10 s budget chosen for the 20-trial sweeps. Two torch threads on the
 # shared cores made each update 75-570 ms: run DDPG with one thread (OMP_NUM_THREADS=1).
 updates_per_step: 0.03
+# Replay storage of observation and ("next", "observation"): auto stores them as int8 when the
+# task declares integer observations in the int8 range (pixelworld with pixel_noise 0: its image
+# codes) and float32 otherwise; true / false force it. int8 makes a 10^6-transition pixelworld
+# buffer 0.84 GiB instead of 3.3 GiB (the 2 GB memory target); every write is checked to
+# round-trip exactly, so a value int8 cannot hold stops the run with an error, never rounded.
+compact_observations: auto

@@ -10,7 +10,12 @@ after an early delivery, like the REPS refit) goes to the replay buffer. After e
 ``max(batch_size, warmup_steps)`` transitions. Evaluation and outputs are those of the REPS runs;
 ``env_steps`` counts every collected frame, as there. The storage holds
 ``min(buffer_size, iterations * episodes * horizon)`` transitions (a full pixelworld run: 10^6,
-about 3.5 GB of float32 pixels, allocated lazily). On shared CPUs run it with one torch thread.
+allocated lazily). Pixelworld's pixels are integer image codes without pixel noise, so the
+storage keeps ``observation`` and ``("next", "observation")`` as int8
+(``baseline.compact_observations``, :class:`CompactObservations`): 904 bytes a transition
+instead of 3,550 (the writer's int64 ``index`` included), 0.84 GiB instead of 3.3 GiB for 10^6;
+sampling casts them back to the very same float32 values. On shared CPUs run it with one torch
+thread.
 
 Networks (Lillicrap et al., Sec. 7, low-dimensional case): ``hidden`` = [400, 300], ReLU.
 
@@ -43,11 +48,12 @@ from omegaconf import DictConfig
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torch import nn
-from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import InitTracker, TransformedEnv
+from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer, TensorSpec
+from torchrl.envs import DTypeCastTransform, InitTracker, TransformedEnv
 from torchrl.modules import Actor, OrnsteinUhlenbeckProcessModule, ValueOperator
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
+from rwdr.config import ConfigError
 from rwdr.evaluate import evaluate
 from rwdr.hooks import episode_batch, first_episode_mask
 from rwdr.recorder import namespaced_scalars, open_run_outputs, write_summary
@@ -65,6 +71,10 @@ TRANSITION_KEYS = (
     ("next", "done"),
     ("next", "terminated"),
 )
+OBSERVATION_KEYS = ("observation", ("next", "observation"))
+# Pixelworld's image codes (conf/task/pixelworld.yaml): integers in the int8 range make its
+# noise-free observations exactly representable in one byte a pixel.
+PIXELWORLD_CODES = ("background_value", "wall_value", "agent_value", "goal_value", "coin_value")
 
 
 # -- networks ----------------------------------------------------------------------------------
@@ -205,16 +215,76 @@ def make_agent(
     )
 
 
+# -- replay ------------------------------------------------------------------------------------
+class CompactObservations(DTypeCastTransform):
+    """Replay-buffer transform: ``observation`` and ``("next", "observation")`` are stored as int8
+    (``inv``, on ``extend``) and read back as float32 (forward, on ``sample``).
+
+    Every write is checked to round-trip bit for bit (float32 -> int8 -> float32, so NaN, -0.0,
+    fractions and values outside [-128, 127] all fail): data that would lose anything raises a
+    one-line :class:`~rwdr.config.ConfigError` instead of being stored.
+    """
+
+    def __init__(self):
+        keys = list(OBSERVATION_KEYS)
+        super().__init__(torch.int8, torch.float32, in_keys=keys, in_keys_inv=keys)
+
+    def _inv_apply_transform(self, observation: torch.Tensor) -> torch.Tensor:
+        compact = observation.to(self.dtype_in)
+        if observation.dtype == self.dtype_out:
+            lost = compact.to(self.dtype_out).view(torch.int32) != observation.view(torch.int32)
+            if not lost.any():
+                return compact
+            example = f"{observation[lost][0].item():g}"
+        else:
+            example = f"dtype {observation.dtype}"
+        raise ConfigError(
+            "baseline.compact_observations: the observations are not exact int8 codes "
+            f"(e.g. {example}); set baseline.compact_observations=false to store them as float32"
+        )
+
+
+def integer_image_codes(task: DictConfig) -> bool:
+    """Whether the task declares integer observations: pixelworld without pixel noise, every
+    image code an integer (its observations are then those codes and nothing else)."""
+    if task.name != "pixelworld" or task.pixel_noise != 0:
+        return False
+    return all(float(task[key]).is_integer() for key in PIXELWORLD_CODES)
+
+
+def compacts_observations(
+    baseline: DictConfig, task: DictConfig, observation_spec: TensorSpec
+) -> bool:
+    """``baseline.compact_observations``: ``true`` / ``false`` as set; ``auto`` compacts when the
+    task declares integer observations (:func:`integer_image_codes`) and the env's observation
+    spec is bounded within the int8 range. Either way each write is checked exactly."""
+    setting = str(baseline.compact_observations).lower()
+    if setting != "auto":
+        return setting == "true"
+    if not integer_image_codes(task) or not isinstance(observation_spec, Bounded):
+        return False
+    int8 = torch.iinfo(torch.int8)
+    low, high = observation_spec.space.low, observation_spec.space.high
+    return bool(low.min() >= int8.min and high.max() <= int8.max)
+
+
 def make_replay_buffer(
-    baseline: DictConfig, capacity: int, device: torch.device, seed: int
+    baseline: DictConfig, capacity: int, device: torch.device, seed: int, compact: bool = False
 ) -> TensorDictReplayBuffer:
     """Uniform replay of flat transitions; ``capacity`` = min(buffer_size, transitions a run can
-    add), which changes nothing but the memory the storage reserves."""
+    add), which changes nothing but the memory the storage reserves. ``compact``: store the
+    observations as int8 (:class:`CompactObservations`; see :func:`compacts_observations`)."""
     return TensorDictReplayBuffer(
         storage=LazyTensorStorage(capacity, device=device),
         batch_size=baseline.batch_size,
         generator=torch.Generator().manual_seed(seed),
+        transform=CompactObservations() if compact else None,
     )
+
+
+def bytes_per_transition(buffer: TensorDictReplayBuffer) -> int:
+    """Bytes one stored transition takes, in the dtypes the storage holds (not yet empty)."""
+    return buffer.storage[0].bytes()
 
 
 # -- diagnostics -------------------------------------------------------------------------------
@@ -285,7 +355,9 @@ def run_ddpg(cfg: DictConfig, task: Task, run_dir: Path) -> dict:
     agent = make_agent(b, task.n_features, train_env.action_spec_unbatched, device)
     frames = task.episodes * task.horizon
     collector = make_collector(train_env, agent.exploration, frames)
-    buffer = make_replay_buffer(b, min(b.buffer_size, cfg.iterations * frames), device, cfg.seed)
+    capacity = min(b.buffer_size, cfg.iterations * frames)
+    compact = compacts_observations(b, cfg.task, train_env.observation_spec["observation"])
+    buffer = make_replay_buffer(b, capacity, device, cfg.seed, compact)
     warmup = max(b.batch_size, b.warmup_steps)
     success_names = list(task.success_keys)
 
