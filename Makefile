@@ -43,12 +43,13 @@ bench-env: $(STAMP)
 	$(PY) -m envs.bench
 
 # Fig. 4: six methods x SEEDS seeds, one job per core, resumable (finished runs are skipped).
+# Seeds are the outer loop, so an interrupted sweep has the same seeds for every method.
 SWEEP_DIR ?= outputs/reproduce/pixelworld
 SEEDS ?= 20
 METHODS ?= none,pre_pca,cmi,pca,rwpca,ddpg
 REPRO_ARGS ?= iterations=50 eval.every=5
 reproduce-pixelworld: $(STAMP)
-	$(PY) -m rwdr.train -m hydra/launcher=parallel +method=$(METHODS) 'seed=range(0,$(SEEDS))' \
+	$(PY) -m rwdr.train -m hydra/launcher=parallel 'seed=range(0,$(SEEDS))' +method=$(METHODS) \
 		skip_finished=true resume=true log.progress=false $(REPRO_ARGS) \
 		hydra.sweep.dir=$(SWEEP_DIR) 'hydra.sweep.subdir="$${method}/seed=$${seed}"'
 	$(PY) -m rwdr.report $(SWEEP_DIR) --expected-seeds $(SEEDS)

@@ -721,8 +721,10 @@ def item_rwpca(samples, weights: torch.Tensor, repeats: int) -> Section:
 
     def sklearn(solver):
         def fit():
-            w = weights / weights.mean()
-            rows = (phi.double() * w[:, None]).numpy()  # D Phi, as the paper's Cov(D Phi)
+            w = (weights / weights.mean()).numpy()
+            # D Phi (the paper's Cov(D Phi)) in numpy, the baseline's own library: forming it
+            # with torch's float32 -> float64 cast took 3-5x longer on this machine
+            rows = np.multiply(phi.numpy(), w[:, None])
             fitted[solver] = SklearnPCA(n_components=0.99, svd_solver=solver).fit(rows)
 
         return fit
@@ -872,9 +874,28 @@ class RecordedTrials:
     late: float  # median seconds of the iterations in the second half, evaluations aside
 
 
-def recorded_trials(iterations: int, eval_every: int) -> dict[str, RecordedTrials]:
+# Sweeps whose finished runs item 6 reports, newest code first: the full-protocol sweep of
+# docs/results/commands/run_fig4_full.sh (this code), then the reduced one of the code before.
+RECORDED_SWEEPS = {
+    "outputs/reproduce/pixelworld_full": "this code (issue 6 speed-ups)",
+    "outputs/reproduce/pixelworld": "the code before the issue 6 speed-ups",
+}
+
+
+def recorded_sweep() -> tuple[Path, str] | None:
+    """The first sweep folder of :data:`RECORDED_SWEEPS` with a finished run, and its label."""
+    for folder, label in RECORDED_SWEEPS.items():
+        if any((ROOT / folder).glob("*/seed=*/summary.json")):
+            return ROOT / folder, label
+    return None
+
+
+def recorded_trials(
+    iterations: int, eval_every: int, folder: Path | None
+) -> dict[str, RecordedTrials]:
     found: dict[str, list[tuple[float, int, list[float]]]] = {}
-    for path in sorted((ROOT / "outputs" / "reproduce").glob("pixelworld/*/seed=*/summary.json")):
+    paths = sorted(folder.glob("*/seed=*/summary.json")) if folder is not None else []
+    for path in paths:
         try:
             summary = json.loads(path.read_text())
             with open(path.parent / "metrics.csv") as file:
@@ -914,7 +935,8 @@ def item_sweep(sizes: Sizes) -> Section:
                 f"typical {cost.typical:.2f} s, evaluation {cost.evaluation:.2f} s",
                 flush=True,
             )
-    recorded = recorded_trials(iterations, every)
+    sweep = recorded_sweep()
+    recorded = recorded_trials(iterations, every, sweep[0] if sweep else None)
     rows = []
     for method, cost in costs.items():
         seen = recorded.get(method)
@@ -967,9 +989,13 @@ def item_sweep(sizes: Sizes) -> Section:
             rows,
         ),
         "",
-        "Recorded = mean `wall_seconds` of the finished runs under `outputs/reproduce/` on this "
-        "machine, scaled linearly to the protocol's iterations; those ran with the code of "
-        "their day (before these speed-ups) and two jobs sharing the cores.",
+        (
+            f"Recorded = mean `wall_seconds` of the finished runs under "
+            f"`{sweep[0].relative_to(ROOT)}` on this machine, scaled linearly to the "
+            f"protocol's iterations; they ran with {sweep[1]}, two jobs sharing the cores."
+            if sweep
+            else "Recorded: no finished sweep runs on this machine."
+        ),
         "",
         *table(
             ["item", "measured", "baseline", "ratio", "target", "met?"],

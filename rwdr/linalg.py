@@ -23,3 +23,46 @@ def gram_matrix(rows: Tensor) -> Tensor:
         with np.errstate(invalid="ignore", over="ignore"):  # NaN/inf propagate to the checks
             return torch.from_numpy(array.T @ array)
     return rows.T @ rows
+
+
+def _numpy_ok(tensor: Tensor) -> bool:
+    return tensor.device.type == "cpu" and not tensor.requires_grad
+
+
+def as_float64(tensor: Tensor) -> Tensor:
+    """``tensor`` in float64 (itself when it already is).
+
+    On the CPU through numpy's cast: measured 5-7x faster than torch's ``.to`` for a float32
+    25,000 x 441 batch on this machine (numpy asks the kernel for huge pages for large arrays,
+    torch's fresh 88 MB allocation page-faults 4 KB at a time).
+    """
+    if tensor.dtype == torch.float64:
+        return tensor
+    if _numpy_ok(tensor) and tensor.dtype in _NUMPY_GRAM_DTYPES:
+        return torch.from_numpy(tensor.numpy().astype(np.float64))
+    return tensor.to(torch.float64)
+
+
+def scaled_rows(rows: Tensor, scale: Tensor) -> Tensor:
+    """``scale[:, None] * rows`` in float64 (rows [N, m], scale [N]); through numpy on the CPU,
+    where torch's mixed float32 x float64 product is 5x slower (see :func:`as_float64`)."""
+    if _numpy_ok(rows) and _numpy_ok(scale) and rows.dtype in _NUMPY_GRAM_DTYPES:
+        array = np.multiply(rows.numpy(), scale.to(torch.float64).numpy()[:, None])
+        return torch.from_numpy(array)
+    return rows.to(torch.float64) * scale.to(torch.float64)[:, None]
+
+
+def column_means(rows: Tensor) -> Tensor:
+    """Column means of rows [N, m], accumulated and returned in float64."""
+    if _numpy_ok(rows) and rows.dtype in _NUMPY_GRAM_DTYPES:
+        return torch.from_numpy(rows.numpy().mean(axis=0, dtype=np.float64))
+    return rows.to(torch.float64).mean(dim=0)
+
+
+def symmetric_eigh(matrix: Tensor) -> tuple[Tensor, Tensor]:
+    """``torch.linalg.eigh`` (ascending eigenvalues, eigenvectors as columns); on the CPU
+    through numpy's LAPACK (441 x 441 float64, one thread: 19 ms against torch's 23-27 ms)."""
+    if _numpy_ok(matrix) and matrix.dtype in _NUMPY_GRAM_DTYPES:
+        values, vectors = np.linalg.eigh(matrix.numpy())
+        return torch.from_numpy(values), torch.from_numpy(vectors)
+    return torch.linalg.eigh(matrix)

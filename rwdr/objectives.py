@@ -54,8 +54,9 @@ SPEC section 5 are handled as follows:
   runs as for any other batch.
 * **Solver**: L-BFGS on ``(x, u)`` with ``v = P u``, ``P`` a whitening preconditioner
   (same minimiser, far fewer iterations with correlated features), alternated with an exact
-  1-D minimisation over eta, restarted until the gradient is below ``tolerance_grad``; each
-  restart re-whitens with the Hessian at the current weights (``recondition``).
+  1-D minimisation over eta, restarted until the gradient is below ``tolerance_grad``; a
+  restart after a round that ran out of iterations re-whitens with the Hessian at the current
+  weights (``recondition``).
 * **Guard**: if ``eta``, ``v``, the dual or any weight is not finite, or the sample KL exceeds
   ``epsilon * (1 + max_kl_violation)`` (default 0.1, mips' ``validKL``), the result has
   ``skipped=True`` and its weights are NaN; the caller keeps its previous controller (and counts
@@ -80,7 +81,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 
-from rwdr.linalg import gram_matrix
+from rwdr.linalg import gram_matrix, symmetric_eigh
 
 __all__ = [
     "AffineAdvantage",
@@ -497,7 +498,7 @@ def _preconditioner(
         H = (gram_matrix(A * p.sqrt()[:, None]) - torch.outer(mean, mean)) / eta
     H.diagonal().add_(2.0 * ridge)
     H[0, 0] += 2.0 * (ridge_constant - ridge)
-    lam, U = torch.linalg.eigh(0.5 * (H + H.T))
+    lam, U = symmetric_eigh(0.5 * (H + H.T))
     # (numerically) singular directions get the smallest gain, not the largest: H is zero
     # there (ridge 0, duplicated features), the dual flat up to rounding, and a gain of
     # 1/sqrt(floor) let rounding noise drive v along them and spoil the L-BFGS memory
@@ -593,8 +594,9 @@ def solve_reps_dual(
     ``tolerance_change``. After each run eta is set to its exact minimiser for the current v
     (bisection of ``KL(eta) = eps``; kept only if the dual does not rise), then L-BFGS is
     restarted with a fresh history, up to ``max_restarts`` times, while the gradient is above
-    ``tolerance_grad`` and the last round still lowered the dual. With ``recondition`` each
-    restart first re-whitens v with the Hessian at the current weights (see ``precondition``):
+    ``tolerance_grad`` and the last round still lowered the dual. With ``recondition`` a
+    restart after a round that used all its ``max_iter`` iterations first re-whitens v with the
+    Hessian at the current weights (see ``precondition``):
     on pixelworld batches of the unreduced 441 pixels, whose weights had concentrated, the
     uniform-weight whitening left L-BFGS crawling (~2000 iterations, 20-40 s, unconverged);
     re-whitened 100-iteration rounds converged in ~130 iterations (conf/algo/reps.yaml).
@@ -691,10 +693,11 @@ def solve_reps_dual(
             theta[1:] = eta_of(theta[0]) * projection
     elif inputs_finite and n > 0:
         previous = math.inf
-        for round_index in range(max_restarts + 1):
-            if recondition and P is not None and round_index > 0:
-                # a restart after max_iter iterations: the Hessian at uniform weights no
-                # longer fits once the weights concentrate; whiten with the current one
+        crawled = False  # the last round used all its max_iter iterations
+        for _ in range(max_restarts + 1):
+            if recondition and P is not None and crawled:
+                # the whitening no longer fits the Hessian (the weights have concentrated
+                # since it was computed): whiten with the one at the current weights
                 with torch.no_grad():
                     v_now, eta_now = v_of(theta[1:]), eta_of(theta[0])
                     weights_now = reps_weights(problem.delta(v_now), eta_now)
@@ -711,7 +714,9 @@ def solve_reps_dual(
                 line_search_fn="strong_wolfe",
             )
             opt.step(closure)
-            num_iter += opt.state[theta].get("n_iter", 0)
+            round_iterations = opt.state[theta].get("n_iter", 0)
+            crawled = round_iterations >= max_iter
+            num_iter += round_iterations
             value = closure().item()
             if math.isfinite(value) and torch.isfinite(theta).all():
                 # exact minimisation over eta for the current v: escapes eta ~ eta_min, where

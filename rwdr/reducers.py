@@ -25,7 +25,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from rwdr.linalg import gram_matrix
+from rwdr.linalg import as_float64, column_means, gram_matrix, scaled_rows, symmetric_eigh
 
 WEIGHTINGS = ("rows", "cov")
 DIMS_RULES = ("threshold", "monotone")
@@ -57,11 +57,15 @@ def _check_positive_int(name: str, value: int | None, allow_none: bool = True) -
     return value
 
 
-def _check_features(features: Tensor, n_features: int | None, check_finite: bool = True) -> Tensor:
+def _check_features(
+    features: Tensor, n_features: int | None, check_finite: bool = True, float64: bool = True
+) -> Tensor:
     """An [N, m] batch (N >= 1) whose m matches the reducer's, as float64.
 
     ``check_finite=False`` leaves the NaN/inf check to the caller (the eigen reducers check
-    their covariance instead, which is far smaller and inherits any NaN or inf)."""
+    their covariance instead, which is far smaller and inherits any NaN or inf).
+    ``float64=False`` keeps floating inputs in their dtype (integers still become float64), for
+    callers whose first step makes a new float64 array anyway (rwPCA's D Phi)."""
     if not isinstance(features, Tensor) or features.dim() != 2:
         shape = tuple(features.shape) if isinstance(features, Tensor) else type(features)
         raise ValueError(f"features must be a 2-D tensor [N, m]; got {shape}")
@@ -71,7 +75,9 @@ def _check_features(features: Tensor, n_features: int | None, check_finite: bool
         raise ValueError(
             f"features must have n_features={n_features} columns; got {tuple(features.shape)}"
         )
-    features = features.detach().to(torch.float64)
+    features = features.detach()
+    if float64 or not features.is_floating_point():
+        features = as_float64(features)
     if check_finite:
         _require_finite(features)
     return features
@@ -155,10 +161,10 @@ def streamed_covariance(chunks, n_features: int | None = None) -> tuple[Tensor, 
 
 
 def row_weighted_covariance(features: Tensor, weights: Tensor | None) -> Tensor:
-    """The paper's Cov(D Phi): the covariance of the rows d_i * phi_i."""
+    """The paper's Cov(D Phi): the covariance of the rows d_i * phi_i, in float64."""
     if weights is None:
-        return sample_covariance(features)
-    return sample_covariance(features * weights[:, None], overwrite=True)
+        return sample_covariance(as_float64(features))
+    return sample_covariance(scaled_rows(features, weights), overwrite=True)
 
 
 def weighted_mean(features: Tensor, weights: Tensor | None) -> Tensor:
@@ -190,7 +196,7 @@ def fix_signs(vectors: Tensor) -> Tensor:
 def sorted_eigh(covariance: Tensor) -> tuple[Tensor, Tensor]:
     """Eigenvalues (descending, clamped at 0) and sign-fixed eigenvectors of a symmetric matrix."""
     symmetric = (covariance + covariance.T) / 2  # round-off can break exact symmetry
-    eigenvalues, eigenvectors = torch.linalg.eigh(symmetric)
+    eigenvalues, eigenvectors = symmetric_eigh(symmetric)
     eigenvalues = eigenvalues.flip(0).clamp(min=0.0)
     return eigenvalues, fix_signs(eigenvectors.flip(1))
 
@@ -351,7 +357,9 @@ class _EigenReducer(_Reducer):
 
     @torch.no_grad()
     def fit(self, features: Tensor, weights: Tensor | None = None, returns: Tensor | None = None):
-        features = _check_features(features, self.n_features, check_finite=False)
+        features = _check_features(
+            features, self.n_features, check_finite=False, float64=self._fit_needs_float64
+        )
         weights = _check_weights(weights, features.shape[0], features.device)
         rows, weights, lift_state = self._lift_for_fit(features, weights)
         covariance, mean = self._covariance_and_mean(rows, weights)
@@ -382,6 +390,9 @@ class _EigenReducer(_Reducer):
         if self.max_components is not None:
             n = min(n, self.max_components)
         return max(1, min(n, eigenvalues.shape[0]))
+
+    # whether fit hands _lift_for_fit float64 features; False: floats keep their dtype
+    _fit_needs_float64 = True
 
     def _lift_for_fit(self, features: Tensor, weights: Tensor | None):
         """(rows of the eigenproblem, their weights, extra buffers to store with the fit)."""
@@ -489,9 +500,13 @@ class ReturnWeightedPCA(_EigenReducer):
         )
         self.weighting = _check_choice("weighting", weighting, WEIGHTINGS)
 
+    @property
+    def _fit_needs_float64(self) -> bool:  # D Phi is made in float64 from any float dtype
+        return self.weighting != "rows" or type(self)._lift is not _EigenReducer._lift
+
     def _covariance_and_mean(self, rows: Tensor, weights: Tensor | None):
         if self.weighting == "rows":
-            return row_weighted_covariance(rows, weights), rows.mean(dim=0)
+            return row_weighted_covariance(rows, weights), column_means(rows)
         mean = weighted_mean(rows, weights)
         return weighted_covariance(rows, weights, mean), mean
 
