@@ -17,9 +17,9 @@ import time
 import torch
 
 import rwdr
-from rwdr.bench import pixelworld_config, FULL
-from rwdr.train import make_task, build_reducer, make_head, make_policy, make_collector
+from rwdr.bench import FULL, pixelworld_config
 from rwdr.evaluate import evaluate
+from rwdr.train import build_reducer, make_collector, make_head, make_policy, make_task
 
 torch.set_num_threads(1)
 cfg = pixelworld_config(FULL, "reducer=rwpca")
@@ -30,26 +30,22 @@ reducer = build_reducer(cfg, task).fit(phi, torch.rand(3000))
 head = make_head(cfg, reducer.n_components, task.n_actions)
 try:
     policy = make_policy(reducer, head, return_log_prob=False)
-except TypeError:
+except TypeError:  # older code
     policy = make_policy(reducer, head)
-col = make_collector(task.make_env(25, 0), policy, 25000)
-it = iter(col)
-next(it)
-ts = []
+collector = make_collector(task.make_env(25, 0), policy, 25000)
+batches = iter(collector)
+next(batches)
+times = []
 for _ in range(int(sys.argv[1]) if len(sys.argv) > 1 else 3):
-    t = time.perf_counter()
-    next(it)
-    ts.append(time.perf_counter() - t)
-ev = task.make_env(1000, 1)
-t = time.perf_counter()
-evaluate(ev, policy, 1000, task.success_keys)
-te = time.perf_counter() - t
+    start = time.perf_counter()
+    next(batches)
+    times.append(time.perf_counter() - start)
+eval_env = task.make_env(1000, 1)
+start = time.perf_counter()
+evaluate(eval_env, policy, 1000, task.success_keys)
+evaluation = time.perf_counter() - start
 print(
     rwdr.__file__.split("/")[1:3],
-    "dims",
-    reducer.n_components,
-    "collect",
-    sorted(ts)[len(ts) // 2],
-    "eval",
-    te,
+    f"dims {reducer.n_components} collect {sorted(times)[len(times) // 2]:.3f} s",
+    f"eval {evaluation:.3f} s",
 )
