@@ -595,8 +595,9 @@ def solve_reps_dual(
     (bisection of ``KL(eta) = eps``; kept only if the dual does not rise), then L-BFGS is
     restarted with a fresh history, up to ``max_restarts`` times, while the gradient is above
     ``tolerance_grad`` and the last round still lowered the dual. With ``recondition`` a
-    restart after a round that used all its ``max_iter`` iterations first re-whitens v with the
-    Hessian at the current weights (see ``precondition``):
+    restart after a round that ran out of its budget (``max_iter`` iterations or
+    ``1.25 * max_iter`` evaluations) first re-whitens v with the Hessian at the current weights
+    (see ``precondition``):
     on pixelworld batches of the unreduced 441 pixels, whose weights had concentrated, the
     uniform-weight whitening left L-BFGS crawling (~2000 iterations, 20-40 s, unconverged);
     re-whitened 100-iteration rounds converged in ~130 iterations (conf/algo/reps.yaml).
@@ -715,7 +716,11 @@ def solve_reps_dual(
             )
             opt.step(closure)
             round_iterations = opt.state[theta].get("n_iter", 0)
-            crawled = round_iterations >= max_iter
+            # the round ended on its budget (iterations or function evaluations), not on a
+            # tolerance: L-BFGS was still making progress, slowly
+            crawled = round_iterations >= max_iter or opt.state[theta].get("func_evals", 0) >= int(
+                max_iter * 1.25
+            )
             num_iter += round_iterations
             value = closure().item()
             if math.isfinite(value) and torch.isfinite(theta).all():
