@@ -1078,14 +1078,16 @@ def ddpg_transition_bytes(sizes: Sizes) -> int:
     return bytes_per_transition(buffer)
 
 
-def ddpg_buffer_gb(sizes: Sizes) -> float:
+def ddpg_buffer_gb(sizes: Sizes, transition_bytes: int | None = None) -> float:
     """Bytes the DDPG replay storage fills over the protocol (min(buffer, all transitions)), from
-    :func:`ddpg_transition_bytes` (GiB)."""
+    ``transition_bytes`` (default: :func:`ddpg_transition_bytes`), in GiB."""
+    if transition_bytes is None:
+        transition_bytes = ddpg_transition_bytes(sizes)
     cfg = pixelworld_config(sizes, "+method=ddpg")
     capacity = min(
         cfg.baseline.buffer_size, sizes.sweep_iterations * sizes.episodes * sizes.horizon
     )
-    return capacity * ddpg_transition_bytes(sizes) / 1024**3
+    return capacity * transition_bytes / 1024**3
 
 
 def item_memory(sizes: Sizes) -> Section:
@@ -1105,8 +1107,8 @@ def item_memory(sizes: Sizes) -> Section:
                     yes_no(peaks[method] <= sizes.memory_limit_gb),
                 ]
             )
-    buffer = ddpg_buffer_gb(sizes)
     per_transition = ddpg_transition_bytes(sizes)
+    buffer = ddpg_buffer_gb(sizes, per_transition)
     rows.append(
         [
             f"DDPG replay storage after {sizes.sweep_iterations} iterations ({per_transition} "
@@ -1122,8 +1124,8 @@ def item_memory(sizes: Sizes) -> Section:
         "Peak resident set size of whole training processes (`ru_maxrss` of the child), "
         f"{sizes.episodes} x {sizes.horizon} batches and a {sizes.eval_episodes}-episode "
         "evaluation. rwPCA's peak does not grow with the iterations (each batch replaces the "
-        "last); pre_pca holds its pretraining samples (`reducer.pretrain_samples`, 500,000 x "
-        "441 float32, plus a float64 copy for the fit) once at the start. DDPG's replay "
+        "last); pre_pca streams its pretraining samples (`reducer.pretrain_samples`, 500,000 x "
+        "441) into one covariance, a collected batch at a time, at the start. DDPG's replay "
         "storage (1e6 transitions, Lillicrap et al.) fills as the run goes, so a short run "
         "does not show it: its size is the bytes a transition takes in a real buffer (the "
         "run's own, extended with a short rollout) times the transitions it ends up holding. "

@@ -107,7 +107,7 @@ class AlgoConf:
     beta: float = 10.0  # RWR temperature
     max_iter: int = 100  # L-BFGS iterations per round of the dual (conf/algo/reps.yaml)
     max_restarts: int = 5  # further rounds while the dual still falls
-    recondition: bool = True  # each further round whitened with the current Hessian
+    recondition: bool = True  # a round after one that ran out re-whitened (current Hessian)
 
 
 @dataclass

@@ -6,7 +6,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-_NUMPY_GRAM_DTYPES = (torch.float32, torch.float64)
+_NUMPY_DTYPES = (torch.float32, torch.float64)
+
+
+def _numpy_ok(tensor: Tensor) -> bool:
+    """Whether ``tensor.numpy()`` shares its memory and numpy's kernels can take it."""
+    return (
+        tensor.device.type == "cpu" and not tensor.requires_grad and tensor.dtype in _NUMPY_DTYPES
+    )
 
 
 def gram_matrix(rows: Tensor) -> Tensor:
@@ -18,15 +25,11 @@ def gram_matrix(rows: Tensor) -> Tensor:
     item 4). The BLAS thread count is numpy's (``rwdr.train`` sets it to ``threads``). Tensors
     that need autograd, and other devices, take torch's product.
     """
-    if rows.device.type == "cpu" and not rows.requires_grad and rows.dtype in _NUMPY_GRAM_DTYPES:
+    if _numpy_ok(rows):
         array = rows.numpy()
         with np.errstate(invalid="ignore", over="ignore"):  # NaN/inf propagate to the checks
             return torch.from_numpy(array.T @ array)
     return rows.T @ rows
-
-
-def _numpy_ok(tensor: Tensor) -> bool:
-    return tensor.device.type == "cpu" and not tensor.requires_grad
 
 
 def as_float64(tensor: Tensor) -> Tensor:
@@ -38,7 +41,7 @@ def as_float64(tensor: Tensor) -> Tensor:
     """
     if tensor.dtype == torch.float64:
         return tensor
-    if _numpy_ok(tensor) and tensor.dtype in _NUMPY_GRAM_DTYPES:
+    if _numpy_ok(tensor):
         return torch.from_numpy(tensor.numpy().astype(np.float64))
     return tensor.to(torch.float64)
 
@@ -46,7 +49,7 @@ def as_float64(tensor: Tensor) -> Tensor:
 def scaled_rows(rows: Tensor, scale: Tensor) -> Tensor:
     """``scale[:, None] * rows`` in float64 (rows [N, m], scale [N]); through numpy on the CPU,
     where torch's mixed float32 x float64 product is 5x slower (see :func:`as_float64`)."""
-    if _numpy_ok(rows) and _numpy_ok(scale) and rows.dtype in _NUMPY_GRAM_DTYPES:
+    if _numpy_ok(rows) and _numpy_ok(scale):
         array = np.multiply(rows.numpy(), scale.to(torch.float64).numpy()[:, None])
         return torch.from_numpy(array)
     return rows.to(torch.float64) * scale.to(torch.float64)[:, None]
@@ -54,7 +57,7 @@ def scaled_rows(rows: Tensor, scale: Tensor) -> Tensor:
 
 def column_means(rows: Tensor) -> Tensor:
     """Column means of rows [N, m], accumulated and returned in float64."""
-    if _numpy_ok(rows) and rows.dtype in _NUMPY_GRAM_DTYPES:
+    if _numpy_ok(rows):
         return torch.from_numpy(rows.numpy().mean(axis=0, dtype=np.float64))
     return rows.to(torch.float64).mean(dim=0)
 
@@ -62,7 +65,7 @@ def column_means(rows: Tensor) -> Tensor:
 def symmetric_eigh(matrix: Tensor) -> tuple[Tensor, Tensor]:
     """``torch.linalg.eigh`` (ascending eigenvalues, eigenvectors as columns); on the CPU
     through numpy's LAPACK (441 x 441 float64, one thread: 19 ms against torch's 23-27 ms)."""
-    if _numpy_ok(matrix) and matrix.dtype in _NUMPY_GRAM_DTYPES:
+    if _numpy_ok(matrix):
         values, vectors = np.linalg.eigh(matrix.numpy())
         return torch.from_numpy(values), torch.from_numpy(vectors)
     return torch.linalg.eigh(matrix)

@@ -55,7 +55,7 @@ SPEC section 5 are handled as follows:
 * **Solver**: L-BFGS on ``(x, u)`` with ``v = P u``, ``P`` a whitening preconditioner
   (same minimiser, far fewer iterations with correlated features), alternated with an exact
   1-D minimisation over eta, restarted until the gradient is below ``tolerance_grad``; a
-  restart after a round that ran out of iterations re-whitens with the Hessian at the current
+  restart after a round that ran out of its budget re-whitens with the Hessian at the current
   weights (``recondition``).
 * **Guard**: if ``eta``, ``v``, the dual or any weight is not finite, or the sample KL exceeds
   ``epsilon * (1 + max_kl_violation)`` (default 0.1, mips' ``validKL``), the result has
@@ -596,8 +596,8 @@ def solve_reps_dual(
     restarted with a fresh history, up to ``max_restarts`` times, while the gradient is above
     ``tolerance_grad`` and the last round still lowered the dual. With ``recondition`` a
     restart after a round that ran out of its budget (``max_iter`` iterations or
-    ``1.25 * max_iter`` evaluations) first re-whitens v with the Hessian at the current weights
-    (see ``precondition``):
+    ``int(1.25 * max_iter) + 1`` evaluations) first re-whitens v with the Hessian at the
+    current weights (see ``precondition``):
     on pixelworld batches of the unreduced 441 pixels, whose weights had concentrated, the
     uniform-weight whitening left L-BFGS crawling (~2000 iterations, 20-40 s, unconverged);
     re-whitened 100-iteration rounds converged in ~130 iterations (conf/algo/reps.yaml).
@@ -674,6 +674,7 @@ def solve_reps_dual(
         return g
 
     num_iter, grad_max = 0, zero + float("nan")
+    max_eval = int(max_iter * 1.25) + 1  # function evaluations per L-BFGS round
     projection = None
     if constant and inputs_finite and n > 1:
         projection, num_iter = _information_projection(
@@ -683,7 +684,7 @@ def solve_reps_dual(
             epsilon,
             convergence_tol,
             max_iter=max_iter,
-            max_eval=int(max_iter * 1.25) + 1,
+            max_eval=max_eval,
             tolerance_grad=tolerance_grad,
             tolerance_change=tolerance_change,
             history_size=history_size,
@@ -694,7 +695,7 @@ def solve_reps_dual(
             theta[1:] = eta_of(theta[0]) * projection
     elif inputs_finite and n > 0:
         previous = math.inf
-        crawled = False  # the last round used all its max_iter iterations
+        crawled = False  # the last round ended on its budget of iterations or evaluations
         for _ in range(max_restarts + 1):
             if recondition and P is not None and crawled:
                 # the whitening no longer fits the Hessian (the weights have concentrated
@@ -708,7 +709,7 @@ def solve_reps_dual(
                 [theta],
                 lr=1.0,
                 max_iter=max_iter,
-                max_eval=int(max_iter * 1.25) + 1,
+                max_eval=max_eval,
                 tolerance_grad=tolerance_grad,
                 tolerance_change=tolerance_change,
                 history_size=history_size,
@@ -718,9 +719,8 @@ def solve_reps_dual(
             round_iterations = opt.state[theta].get("n_iter", 0)
             # the round ended on its budget (iterations or function evaluations), not on a
             # tolerance: L-BFGS was still making progress, slowly
-            crawled = round_iterations >= max_iter or opt.state[theta].get("func_evals", 0) >= int(
-                max_iter * 1.25
-            )
+            evaluations = opt.state[theta].get("func_evals", 0)
+            crawled = round_iterations >= max_iter or evaluations >= max_eval
             num_iter += round_iterations
             value = closure().item()
             if math.isfinite(value) and torch.isfinite(theta).all():

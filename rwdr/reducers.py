@@ -394,6 +394,11 @@ class _EigenReducer(_Reducer):
     # whether fit hands _lift_for_fit float64 features; False: floats keep their dtype
     _fit_needs_float64 = True
 
+    @property
+    def _has_nonlinear_lift(self) -> bool:
+        """Whether a subclass lifts the features before the projection (kernel rwPCA)."""
+        return type(self)._lift is not _EigenReducer._lift
+
     def _lift_for_fit(self, features: Tensor, weights: Tensor | None):
         """(rows of the eigenproblem, their weights, extra buffers to store with the fit)."""
         return features, weights, {}
@@ -414,7 +419,7 @@ class _EigenReducer(_Reducer):
         return (lifted - mean) @ self.components.to(lifted.dtype)
 
     def affine_map(self) -> tuple[Tensor, Tensor] | None:
-        if self.n_features is None or type(self)._lift is not _EigenReducer._lift:
+        if self.n_features is None or self._has_nonlinear_lift:
             return None  # unsized, or a non-linear lift (kernel rwPCA)
         return self.components, -(self.mean @ self.components)
 
@@ -502,7 +507,7 @@ class ReturnWeightedPCA(_EigenReducer):
 
     @property
     def _fit_needs_float64(self) -> bool:  # D Phi is made in float64 from any float dtype
-        return self.weighting != "rows" or type(self)._lift is not _EigenReducer._lift
+        return self.weighting != "rows" or self._has_nonlinear_lift
 
     def _covariance_and_mean(self, rows: Tensor, weights: Tensor | None):
         if self.weighting == "rows":
