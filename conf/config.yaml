@@ -29,6 +29,13 @@ policy:
   init_std: 1.0        # zero mean, identity covariance (paper)
   ridge: 1.0e-8        # weighted least squares, relative to the trace
   min_std: 1.0e-6
+  # Trust-region refit (docs/method.md): the weighted-ML refit is moved back towards the old
+  # controller until the mean KL(new || old) over the batch's states is at most kl_bound.
+  # false: the paper's plain refit (REPS bounds only its sample weights).
+  trust_region: true
+  kl_bound: ${algo.epsilon}
+  max_entropy_drop: null   # nats per iteration (MORE's entropy bound); null: off
+  projection_ridge: 1.0e-10  # old controller regressed on the new features, relative ridge
 
 eval:
   episodes: 1000       # noise-free controller (paper)

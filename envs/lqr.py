@@ -4,7 +4,9 @@
 State x in R^d, dynamics x' = x + dt * clip(u), reward -(|x|^2 + action_cost * |u|^2) with the
 clipped action. The controller does not see x: it sees ``[x, M x] + noise`` with a fixed random
 mixing matrix M (``redundant_features`` rows), so only a d-dimensional subspace of the features
-matters, which is what a goal-driven reducer should find.
+matters, which is what a goal-driven reducer should find. With ``irrelevant_dim`` > 0 the
+features also show an unrelated random walk z (``irrelevant_features`` mixtures ``N z``), which
+never enters the dynamics or the reward (``task=lqr_irrelevant``).
 
 ## Episode End
 Truncated after ``horizon`` steps; never terminated.
@@ -37,6 +39,12 @@ class LQRParams:
     dt: float = 0.1
     horizon: int = 50
     mixing_seed: int = 0
+    # an unrelated process seen in the features too: a random walk z in R^irrelevant_dim
+    # (z0 ~ U[-init_range, init_range], z' = z + walk_std * N(0, I)) through irrelevant_features
+    # random mixtures; it never enters the dynamics or the reward
+    irrelevant_dim: int = 0
+    irrelevant_features: int = 0
+    walk_std: float = 0.1
 
     @classmethod
     def from_mapping(cls, values) -> LQRParams:
@@ -45,7 +53,7 @@ class LQRParams:
 
     @property
     def n_features(self) -> int:
-        return self.state_dim + self.redundant_features
+        return self.state_dim + self.redundant_features + self.irrelevant_features
 
 
 class RedundantLQREnv(EnvBase):
@@ -66,6 +74,11 @@ class RedundantLQREnv(EnvBase):
         self.mixing = torch.randn(p.redundant_features, p.state_dim, generator=mixing).to(
             self.device
         )
+        if p.irrelevant_features and not p.irrelevant_dim:
+            raise ValueError("irrelevant_features needs irrelevant_dim > 0 (the walk they show)")
+        self.irrelevant_mixing = torch.randn(
+            p.irrelevant_features, p.irrelevant_dim, generator=mixing
+        ).to(self.device)
         bs = self.batch_size
         self.observation_spec = Composite(
             observation=Unbounded(shape=(*bs, p.n_features), device=self.device),
@@ -81,6 +94,7 @@ class RedundantLQREnv(EnvBase):
         self.done_spec = done_spec(bs, self.device)
         self._set_seed(seed)
         self._x = torch.zeros(*bs, p.state_dim, device=self.device)
+        self._z = torch.zeros(*bs, p.irrelevant_dim, device=self.device)
         self._t = torch.zeros(*bs, 1, dtype=torch.long, device=self.device)
 
     def _set_seed(self, seed):
@@ -97,7 +111,7 @@ class RedundantLQREnv(EnvBase):
 
     def _observe(self, x):
         p = self.params
-        clean = torch.cat([x, x @ self.mixing.T], -1)
+        clean = torch.cat([x, x @ self.mixing.T, self._z @ self.irrelevant_mixing.T], -1)
         noise = torch.randn(clean.shape, generator=self.rng).to(self.device)
         return clean + p.feature_noise * noise
 
@@ -126,6 +140,9 @@ class RedundantLQREnv(EnvBase):
             mask = torch.ones(*self.batch_size, 1, dtype=torch.bool, device=self.device)
         fresh = (torch.rand(self._x.shape, generator=self.rng) * 2 - 1) * p.init_range
         self._x = torch.where(mask, fresh.to(self.device), self._x)
+        if p.irrelevant_dim:
+            walk = (torch.rand(self._z.shape, generator=self.rng) * 2 - 1) * p.init_range
+            self._z = torch.where(mask, walk.to(self.device), self._z)
         self._t = torch.where(mask, 0, self._t)
         return self._output()
 
@@ -137,6 +154,9 @@ class RedundantLQREnv(EnvBase):
         u = action.clamp(-p.max_action, p.max_action)
         cost = self._x.pow(2).sum(-1, keepdim=True) + p.action_cost * u.pow(2).sum(-1, keepdim=True)
         self._x = self._x + p.dt * u
+        if p.irrelevant_dim:
+            steps = torch.randn(self._z.shape, generator=self.rng).to(self.device)
+            self._z = self._z + p.walk_std * steps
         self._t = self._t + 1
         return self._output(reward=-cost)
 

@@ -18,6 +18,7 @@ TASKS = ("pixelworld", "gym", "lqr", "tetherball")
 REDUCERS = ("none", "pca", "rwpca", "kpca", "pre_pca", "cmi")
 ALGORITHMS = ("reps", "rwr")
 BASELINES = ("none", "ddpg")
+DIMS_RULES = ("threshold", "monotone", "controller")  # rwdr.reducers.DIMS_RULES
 
 
 class ConfigError(ValueError):
@@ -71,6 +72,9 @@ class LQRTaskConf(TaskConf):
     max_action: float = MISSING
     dt: float = MISSING
     mixing_seed: int = MISSING
+    irrelevant_dim: int = 0  # an unrelated random walk seen in the features (envs/lqr.py)
+    irrelevant_features: int = 0
+    walk_std: float = 0.1
 
 
 @dataclass
@@ -86,7 +90,8 @@ class TetherballTaskConf(TaskConf):
 class ReducerConf:
     name: str = MISSING
     explained_variance: float = MISSING
-    dims_rule: str = MISSING  # threshold | monotone
+    dims_rule: str = MISSING  # threshold | monotone | controller
+    controller_kl_fraction: float = 0.1  # controller rule: kept subspace within this x kl_bound
     weighting: str = "rows"  # rwpca: rows (the paper's Cov(D Phi)) | cov
     max_components: int | None = None
     landmarks: int = 1000  # kpca
@@ -116,6 +121,10 @@ class PolicyConf:
     init_std: float = 1.0  # paper: identity covariance
     ridge: float = 1e-8  # weighted least squares, relative
     min_std: float = 1e-6
+    trust_region: bool = True  # project the refit onto KL(new || old) <= kl_bound
+    kl_bound: float = MISSING  # conf/config.yaml: ${algo.epsilon}
+    max_entropy_drop: float | None = None  # nats per iteration (MORE's entropy bound); None: off
+    projection_ridge: float = 1e-10  # old controller -> new features least squares, relative
 
 
 @dataclass
@@ -207,7 +216,14 @@ def validate(cfg: DictConfig) -> DictConfig:
     _choice(cfg, "reducer.name", REDUCERS)
     _choice(cfg, "algo.name", ALGORITHMS)
     _choice(cfg, "baseline.name", BASELINES)
-    _choice(cfg, "reducer.dims_rule", ("threshold", "monotone"))
+    _choice(cfg, "reducer.dims_rule", DIMS_RULES)
+    if cfg.reducer.dims_rule == "controller":
+        _require(
+            cfg.reducer.name != "kpca",
+            "reducer.dims_rule",
+            "threshold or monotone with reducer=kpca (its eigenproblem's rows are landmarks)",
+            "controller",
+        )
     _choice(cfg, "reducer.weighting", ("rows", "cov"))
     _choice(cfg, "algo.advantage", ("return_to_go", "bellman"))
     _choice(cfg, "policy.covariance", ("diag", "full"))
@@ -227,8 +243,17 @@ def validate(cfg: DictConfig) -> DictConfig:
         "threads",
     ):
         _positive(cfg, key, integer=True)
-    for key in ("algo.epsilon", "algo.beta", "policy.init_std", "kl_stop"):
+    for key in ("algo.epsilon", "algo.beta", "policy.init_std", "kl_stop", "policy.kl_bound"):
         _positive(cfg, key)
+    if cfg.policy.max_entropy_drop is not None:
+        _positive(cfg, "policy.max_entropy_drop")
+    _require(
+        cfg.policy.projection_ridge >= 0,
+        "policy.projection_ridge",
+        "a number >= 0",
+        cfg.policy.projection_ridge,
+    )
+    _positive(cfg, "reducer.controller_kl_fraction")
     ev = cfg.reducer.explained_variance
     _require(0 < ev <= 1, "reducer.explained_variance", "a fraction in (0, 1]", ev)
     _require(cfg.algo.ridge >= 0, "algo.ridge", "a number >= 0", cfg.algo.ridge)

@@ -51,8 +51,25 @@ class EpisodeWindow:
 class ContextualRefitStepper(RefitStepper):
     """Algorithm 1 for one-step episodes: weights over the kept episodes, reducer, policy."""
 
-    def __init__(self, algorithm, reducer, head, window: EpisodeWindow, success_keys, exclude_key):
-        super().__init__(algorithm, reducer, head, 1, success_keys, use_time_features=False)
+    def __init__(
+        self,
+        algorithm,
+        reducer,
+        head,
+        window: EpisodeWindow,
+        success_keys,
+        exclude_key,
+        trust_region=None,
+    ):
+        super().__init__(
+            algorithm,
+            reducer,
+            head,
+            1,
+            success_keys,
+            use_time_features=False,
+            trust_region=trust_region,
+        )
         self.window = window
         self.exclude_key = exclude_key  # flagged turns (unstable) stay out of the fit
 

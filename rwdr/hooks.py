@@ -18,6 +18,7 @@ from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
 
 from rwdr.policies import LinearGaussianHead, controller_kl
 from rwdr.recorder import namespaced_scalars
+from rwdr.trust_region import TrustRegion, whitened_means
 
 
 def first_episode_mask(done: torch.Tensor) -> torch.Tensor:
@@ -91,8 +92,10 @@ class RefitStepper(OptimizationStepper):
         horizon: int,
         success_keys: dict[str, str],
         use_time_features: bool,
+        trust_region: TrustRegion | None = None,
     ):
         self.algorithm = algorithm
+        self.trust_region = trust_region  # None: the paper's plain weighted-ML refit
         self.reducer = reducer
         self.head = head
         self.horizon = horizon
@@ -151,7 +154,8 @@ class RefitStepper(OptimizationStepper):
         }
 
     def _refit_controller(self, result, phi, actions, returns, reduced=None) -> TensorDictBase:
-        """Algorithm 1, steps 5-6: the reducer on the weighted samples, then the controller.
+        """Algorithm 1, steps 5-6: the reducer on the weighted samples, then the controller,
+        projected into the trust region KL(new || old) <= bound when one is set.
 
         ``reduced`` = phi~(phi) under the reducer before its refit, when already computed.
         """
@@ -162,20 +166,46 @@ class RefitStepper(OptimizationStepper):
         old_head = self.head.snapshot()
         old_features = self.reducer(phi) if reduced is None else reduced
         old_reducer_state = {k: v.clone() for k, v in self.reducer.state_dict().items()}
-        self.reducer.fit(phi, weights, returns=returns)
+        if getattr(self.reducer, "dims_rule", None) == "controller":
+            controller = whitened_means(old_head, old_features)
+            self.reducer.fit(phi, weights, returns=returns, controller_means=controller)
+        else:
+            self.reducer.fit(phi, weights, returns=returns)
         features = self.reducer(phi)
         fit = self.head.fit(features, actions, weights)
         if fit.get("skipped", False):
             self.reducer.load_state_dict(old_reducer_state)
             return self._skip()
-        kl = controller_kl(self.head, features, old_head, old_features)
-        self.last.update(kl=float(kl), dims=self.reducer.n_components, skipped=0)
-        return TensorDict(kl=torch.as_tensor(float(kl)), eta=torch.as_tensor(self.last["eta"]))
+        if self.trust_region is None:
+            kl = kl_fit = float(controller_kl(self.head, features, old_head, old_features))
+            step, infeasible = 1.0, 0
+        else:
+            projection = self.trust_region.apply(self.head, features, old_head, old_features)
+            kl, kl_fit = projection.kl, projection.kl_fit
+            step, infeasible = projection.alpha, int(not projection.feasible)
+        self.last.update(
+            kl=kl,
+            kl_fit=kl_fit,
+            tr_step=step,
+            tr_infeasible=infeasible,
+            log_det_sigma=self.head.log_det_covariance,
+            dims=self.reducer.n_components,
+            skipped=0,
+        )
+        return TensorDict(kl=torch.as_tensor(kl), eta=torch.as_tensor(self.last["eta"]))
 
     def _skip(self) -> TensorDictBase:
         """Non-finite weights or fit: keep the controller (SPEC §5 guard) and count it."""
         self.skipped_total += 1
-        self.last.update(kl=math.nan, dims=self.reducer.n_components, skipped=1)
+        self.last.update(
+            kl=math.nan,
+            kl_fit=math.nan,
+            tr_step=math.nan,
+            tr_infeasible=0,
+            log_det_sigma=self.head.log_det_covariance,
+            dims=self.reducer.n_components,
+            skipped=1,
+        )
         return TensorDict(kl=torch.as_tensor(math.nan), eta=torch.as_tensor(math.nan))
 
     def state_dict(self):
@@ -257,6 +287,7 @@ class IterationLog(TrainerHookBase):
     def _log_tensorboard(self, row: dict) -> None:
         step = row["env_steps"]
         train_keys = ["dims", "eta", "kl", "sample_kl", "ess", "skipped", "samples"]
+        train_keys += ["kl_fit", "tr_step", "tr_infeasible", "log_det_sigma"]
         train_keys += [k for k in row if k.startswith("train_")]
         scalars = namespaced_scalars(row, train_keys)
         self.tensorboard.scalars(scalars, step)

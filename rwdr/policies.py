@@ -105,6 +105,11 @@ class LinearGaussianHead(nn.Module):
         return "scale" if self.is_diagonal else "scale_tril"
 
     @property
+    def log_det_covariance(self) -> float:
+        """log det Sigma (the entropy up to constants: 0.5 log det Sigma + a/2 log(2 pi e))."""
+        return 2.0 * float(self.scale_tril.diagonal().to(torch.float64).log().sum())
+
+    @property
     def covariance_matrix(self) -> torch.Tensor:
         """Sigma = L L^T, [a, a]."""
         return self.scale_tril @ self.scale_tril.T
@@ -174,9 +179,9 @@ class LinearGaussianHead(nn.Module):
         if not bias_correction > 0:
             return {"skipped": True, "reason": "all weight on one sample (Z = 0)"}
 
-        inputs = _with_bias_column(features.to(torch.float64))
+        inputs = with_bias_column(features.to(torch.float64))
         targets = actions.to(torch.float64)
-        coefficients = _weighted_ridge_least_squares(inputs, targets, w, self.ridge)
+        coefficients = weighted_ridge_least_squares(inputs, targets, w, self.ridge)
         residuals = targets - inputs @ coefficients
         covariance = (w[:, None] * residuals).T @ residuals / bias_correction
         scale_tril = self._floored_scale_tril(covariance)
@@ -226,6 +231,13 @@ class LinearGaussianHead(nn.Module):
         if info.item() != 0:
             return torch.full_like(covariance, math.nan)
         return scale_tril
+
+    def set_parameters(self, k: torch.Tensor, K: torch.Tensor, covariance: torch.Tensor) -> None:
+        """Replace the mean map and Sigma (e.g. a trust-region step), Sigma floored as in ``fit``."""
+        scale_tril = self._floored_scale_tril(covariance.to(torch.float64))
+        if not torch.isfinite(scale_tril).all():
+            raise ValueError("covariance is not positive semi-definite")
+        self._replace_parameters(k, K, scale_tril)
 
     def set_covariance(self, covariance: torch.Tensor) -> None:
         """Replace Sigma (e.g. widen an imitation start for exploration), floored as in ``fit``."""
@@ -300,12 +312,12 @@ def _invalid_weights_reason(weights: torch.Tensor) -> str | None:
     return None
 
 
-def _with_bias_column(features: torch.Tensor) -> torch.Tensor:
+def with_bias_column(features: torch.Tensor) -> torch.Tensor:
     """[1, phi~] for features [N, n] -> [N, n + 1]."""
     return torch.cat([torch.ones_like(features[:, :1]), features], dim=1)
 
 
-def _weighted_ridge_least_squares(
+def weighted_ridge_least_squares(
     inputs: torch.Tensor, targets: torch.Tensor, weights: torch.Tensor, ridge: float
 ) -> torch.Tensor:
     """Solve (X^T W X + lam P) theta = X^T W U, P = identity without the bias entry (0, 0).

@@ -27,7 +27,16 @@ BASE_COLUMNS = (
     "kl",
     "seconds",
 )
-DIAGNOSTIC_COLUMNS = ("sample_kl", "ess", "skipped", "eval_return_std")
+DIAGNOSTIC_COLUMNS = (
+    "sample_kl",
+    "ess",
+    "skipped",
+    "eval_return_std",
+    "kl_fit",  # KL(new || old) of the plain weighted-ML refit, before the trust region
+    "tr_step",  # the trust region's step alpha (1: the plain refit)
+    "tr_infeasible",  # 1: even alpha = 0 broke the bound (the new basis lost the old map)
+    "log_det_sigma",  # log det Sigma of the controller after the refit (entropy up to constants)
+)
 
 
 def flatten(config: dict, prefix: str = "") -> dict[str, Any]:

@@ -28,7 +28,10 @@ from torch import Tensor, nn
 from rwdr.linalg import as_float64, column_means, gram_matrix, scaled_rows, symmetric_eigh
 
 WEIGHTINGS = ("rows", "cov")
-DIMS_RULES = ("threshold", "monotone")
+# relative diagonal loading of the components' Gram matrix in controller_dims: components with
+# no variance in the batch are zero columns, and the loading keeps the factor defined
+CONTROLLER_GRAM_JITTER = 1e-12
+DIMS_RULES = ("threshold", "monotone", "controller")
 
 
 # --------------------------------------------------------------------------------------------
@@ -223,6 +226,35 @@ def explained_variance_ratios(eigenvalues: Tensor) -> Tensor:
     return eigenvalues / total if total > 0 else torch.zeros_like(eigenvalues)
 
 
+def controller_dims(
+    rows: Tensor, components: Tensor, controller_means: Tensor, tolerance: float
+) -> int:
+    """Smallest n whose leading ``components`` [d, d] still carry the controller (the rule
+    ``dims_rule="controller"``, docs/method.md "Dimension rules").
+
+    ``controller_means`` [N, a] are the controller's means on the states of ``rows`` [N, d],
+    whitened by its Sigma. Regressed on ``[1, rows @ components[:, :n]]`` (what a controller on
+    the n reduced features can express), their residual r costs the KL
+    ``0.5 mean_i |r_i|^2``; the n returned is the smallest whose KL is within ``tolerance``
+    (``d`` if none is). All prefixes come from one Cholesky factor of the components' Gram
+    matrix: forward substitution is Gram-Schmidt in the components' order.
+    """
+    centred = as_float64(rows) - column_means(rows)  # the constant column takes the means
+    targets = controller_means.to(torch.float64)
+    targets = targets - targets.mean(0)
+    basis = components.to(torch.float64)
+    gram = basis.T @ gram_matrix(centred) @ basis
+    jitter = CONTROLLER_GRAM_JITTER * float(gram.diagonal().max().clamp_min(1e-300))
+    factor, _ = torch.linalg.cholesky_ex(gram + jitter * torch.eye(gram.shape[0]).to(gram))
+    coordinates = torch.linalg.solve_triangular(
+        factor, basis.T @ (centred.T @ targets), upper=False
+    )
+    explained = coordinates.pow(2).sum(-1).cumsum(0)
+    kl = 0.5 * (targets.pow(2).sum() - explained) / rows.shape[0]
+    within = (kl <= tolerance).nonzero()
+    return int(within[0]) + 1 if within.numel() else basis.shape[1]
+
+
 # --------------------------------------------------------------------------------------------
 # Base classes.
 # --------------------------------------------------------------------------------------------
@@ -326,8 +358,12 @@ class _EigenReducer(_Reducer):
         dims_rule: str = "threshold",
         max_components: int | None = None,
         eigenvalue_tolerance: float = 1e-10,
+        controller_kl: float = 0.1,
     ):
         super().__init__()
+        if not (isinstance(controller_kl, int | float) and controller_kl > 0):
+            raise ValueError(f"controller_kl must be a positive number; got {controller_kl!r}")
+        self.controller_kl = float(controller_kl)
         self.explained_variance_threshold = _check_fraction(
             "explained_variance", explained_variance
         )
@@ -356,21 +392,49 @@ class _EigenReducer(_Reducer):
     # -- the fit, shared by all eigen reducers --
 
     @torch.no_grad()
-    def fit(self, features: Tensor, weights: Tensor | None = None, returns: Tensor | None = None):
+    def fit(
+        self,
+        features: Tensor,
+        weights: Tensor | None = None,
+        returns: Tensor | None = None,
+        controller_means: Tensor | None = None,
+    ):
+        """Refit on a batch. ``controller_means`` [N, a]: the current controller's means on
+        these states, whitened by its Sigma (``rwdr.trust_region.whitened_means``); read by
+        ``dims_rule="controller"`` only (without them that rule is the threshold rule)."""
         features = _check_features(
             features, self.n_features, check_finite=False, float64=self._fit_needs_float64
         )
         weights = _check_weights(weights, features.shape[0], features.device)
         rows, weights, lift_state = self._lift_for_fit(features, weights)
         covariance, mean = self._covariance_and_mean(rows, weights)
-        return self._fit_moments(covariance, mean, lift_state)
+        if self.dims_rule != "controller":
+            controller_means = None
+        elif controller_means is not None and (
+            controller_means.ndim != 2 or controller_means.shape[0] != rows.shape[0]
+        ):
+            raise ValueError(
+                f"controller_means must be [N, a] with N={rows.shape[0]}; "
+                f"got {tuple(controller_means.shape)}"
+            )
+        return self._fit_moments(covariance, mean, lift_state, rows, controller_means)
 
-    def _fit_moments(self, covariance: Tensor, mean: Tensor, lift_state: dict | None = None):
+    def _fit_moments(
+        self,
+        covariance: Tensor,
+        mean: Tensor,
+        lift_state: dict | None = None,
+        rows: Tensor | None = None,
+        controller_means: Tensor | None = None,
+    ):
         """Eigen-decompose ``covariance`` and store the leading components and ``mean``."""
         _require_finite(covariance, mean)
         lift_state = lift_state or {}
         eigenvalues, eigenvectors = sorted_eigh(covariance)
-        n = self._choose_n(eigenvalues)
+        floor = 1
+        if controller_means is not None:
+            floor = controller_dims(rows, eigenvectors, controller_means, self.controller_kl)
+        n = self._choose_n(eigenvalues, floor)
         for name, value in lift_state.items():
             self._store(name, value)
         self._store("mean", mean)
@@ -380,13 +444,15 @@ class _EigenReducer(_Reducer):
         self._store("fitted", torch.tensor(True))
         return self
 
-    def _choose_n(self, eigenvalues: Tensor) -> int:
-        """The threshold rule; ``monotone`` never goes below the previous fit's n (SPEC §5)."""
+    def _choose_n(self, eigenvalues: Tensor, floor: int = 1) -> int:
+        """The threshold rule; ``monotone`` never goes below the previous fit's n;
+        ``controller`` never below ``floor``, the n that still carries the controller."""
         n = count_components(
             eigenvalues, self.explained_variance_threshold, self.eigenvalue_tolerance
         )
         if self.dims_rule == "monotone" and bool(self.fitted):
             n = max(n, self.components.shape[1])
+        n = max(n, floor)
         if self.max_components is not None:
             n = min(n, self.max_components)
         return max(1, min(n, eigenvalues.shape[0]))
@@ -499,9 +565,15 @@ class ReturnWeightedPCA(_EigenReducer):
         dims_rule: str = "threshold",
         max_components: int | None = None,
         eigenvalue_tolerance: float = 1e-10,
+        controller_kl: float = 0.1,
     ):
         super().__init__(
-            n_features, explained_variance, dims_rule, max_components, eigenvalue_tolerance
+            n_features,
+            explained_variance,
+            dims_rule,
+            max_components,
+            eigenvalue_tolerance,
+            controller_kl=controller_kl,
         )
         self.weighting = _check_choice("weighting", weighting, WEIGHTINGS)
 
@@ -629,6 +701,7 @@ class KernelRWPCA(ReturnWeightedPCA):
         seed: int = 0,
         eigenvalue_tolerance: float = 1e-10,
         fallback_bandwidth: float = 1.0,
+        controller_kl: float = 0.1,
     ):
         super().__init__(
             n_features,
@@ -637,7 +710,10 @@ class KernelRWPCA(ReturnWeightedPCA):
             dims_rule,
             max_components,
             eigenvalue_tolerance,
+            controller_kl=controller_kl,
         )
+        if dims_rule == "controller":  # its eigenproblem's rows are landmarks, not the batch
+            raise ValueError("dims_rule='controller' is for pca and rwpca, not kpca")
         self.max_landmarks = _check_positive_int("landmarks", landmarks, allow_none=False)
         if bandwidth is not None and not (
             isinstance(bandwidth, int | float) and math.isfinite(bandwidth) and bandwidth > 0

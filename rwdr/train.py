@@ -58,6 +58,7 @@ from rwdr.policies import LinearGaussianHead, make_policy  # noqa: E402
 from rwdr.recorder import TensorBoard, open_run_outputs, write_summary  # noqa: E402
 from rwdr.reducers import Identity, make_reducer  # noqa: E402
 from rwdr.tasks import Task, make_task  # noqa: E402
+from rwdr.trust_region import TrustRegion  # noqa: E402
 
 register_configs()
 
@@ -81,6 +82,14 @@ def make_head(cfg: DictConfig, n_features: int, n_actions: int) -> LinearGaussia
         ridge=cfg.policy.ridge,
         min_std=cfg.policy.min_std,
     )
+
+
+def make_trust_region(cfg: DictConfig) -> TrustRegion | None:
+    """The refit's trust region (``policy.trust_region``), or None for the paper's plain refit."""
+    p = cfg.policy
+    if not p.trust_region:
+        return None
+    return TrustRegion(p.kl_bound, p.max_entropy_drop, p.projection_ridge)
 
 
 def make_collector(env, policy, frames_per_batch: int) -> Collector:
@@ -147,6 +156,8 @@ def build_reducer(cfg: DictConfig, task: Task, pretrain: bool = True) -> torch.n
     options = OmegaConf.to_container(cfg.reducer)
     name = options.pop("name")
     pretrain_samples = options.pop("pretrain_samples")
+    # dims_rule=controller: the kept subspace carries the controller within this KL
+    options["controller_kl"] = options.pop("controller_kl_fraction") * cfg.policy.kl_bound
     reducer = make_reducer(name, task.n_features, strict=False, seed=cfg.seed, **options)
     if name == "pre_pca" and pretrain:
         samples = pretrain_samples or task.episodes * task.horizon
@@ -222,7 +233,13 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     if task.keep_episodes is not None:  # contextual episodic: one step per episode
         window = EpisodeWindow(task.keep_episodes)
         stepper = ContextualRefitStepper(
-            algorithm, reducer, head, window, task.success_keys, task.exclude_key
+            algorithm,
+            reducer,
+            head,
+            window,
+            task.success_keys,
+            task.exclude_key,
+            trust_region=make_trust_region(cfg),
         )
     else:
         stepper = RefitStepper(
@@ -232,6 +249,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             task.horizon,
             task.success_keys,
             use_time_features=cfg.algo.time_features,
+            trust_region=make_trust_region(cfg),
         )
     if task.demonstrations is not None and checkpoint is None:
         imitation_start(cfg, task, reducer, head)
