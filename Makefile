@@ -61,8 +61,9 @@ TB_SWEEP_DIR ?= outputs/reproduce/tetherball
 TB_TRIALS ?= 10
 TB_METHODS ?= none,pre_pca,cmi,pca,rwpca
 TB_ARGS ?=
+TB_TASK ?= tetherball
 reproduce-tetherball: $(STAMP)
-	$(PY) -m rwdr.train -m hydra/launcher=parallel task=tetherball task.nthread=1 \
+	$(PY) -m rwdr.train -m hydra/launcher=parallel task=$(TB_TASK) task.nthread=1 \
 		'seed=range(0,$(TB_TRIALS))' +method=$(TB_METHODS) skip_finished=true resume=true \
 		log.progress=false $(TB_ARGS) hydra.sweep.dir=$(TB_SWEEP_DIR) \
 		'hydra.sweep.subdir="$${method}/seed=$${seed}"'

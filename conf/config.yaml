@@ -40,6 +40,7 @@ policy:
 eval:
   episodes: 1000       # noise-free controller (paper)
   every: 5             # iterations; the last one is always evaluated
+  at_start: true       # row 0 of metrics.csv: the start controller, before any refit
 
 log:
   tensorboard: true

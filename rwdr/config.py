@@ -83,6 +83,9 @@ class TetherballTaskConf(TaskConf):
     demonstrations: int = MISSING  # imitation start: scripted demos in random contexts
     exploration: float = MISSING  # initial policy std, as a fraction of the demos' weight std
     nthread: int = MISSING  # mujoco.rollout threads
+    standardize: bool = True  # contexts standardised before the reducers
+    standardize_samples: int = 2000  # start contexts their mean and std come from
+    min_window: int = MISSING  # the first refit waits until the window holds this many turns
     params: dict[str, Any] = field(default_factory=dict)  # TetherballParams overrides
 
 
@@ -131,6 +134,7 @@ class PolicyConf:
 class EvalConf:
     episodes: int = 1000  # noise-free evaluation episodes (paper)
     every: int = 5  # iterations between evaluations; the last iteration is always evaluated
+    at_start: bool = True  # also evaluate the start controller (row 0 of metrics.csv)
 
 
 @dataclass
@@ -265,7 +269,13 @@ def validate(cfg: DictConfig) -> DictConfig:
         cfg.algo.max_restarts,
     )
     if cfg.task.name == "tetherball":
-        for key in ("task.keep_episodes", "task.demonstrations", "task.nthread"):
+        for key in (
+            "task.keep_episodes",
+            "task.demonstrations",
+            "task.nthread",
+            "task.standardize_samples",
+            "task.min_window",
+        ):
             _positive(cfg, key, integer=True)
         _positive(cfg, "task.exploration")
         _require(cfg.task.horizon == 1, "task.horizon", "1 (one step per turn)", cfg.task.horizon)

@@ -10,8 +10,10 @@ episodes by weighted maximum likelihood.
 
 from __future__ import annotations
 
+import math
+
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.trainers import Trainer
 
 from rwdr.hooks import RefitStepper, check_finite_batch
@@ -60,6 +62,7 @@ class ContextualRefitStepper(RefitStepper):
         success_keys,
         exclude_key,
         trust_region=None,
+        min_window: int = 1,
     ):
         super().__init__(
             algorithm,
@@ -71,6 +74,7 @@ class ContextualRefitStepper(RefitStepper):
             trust_region=trust_region,
         )
         self.window = window
+        self.min_window = min_window  # no refit before the window holds this many episodes
         self.exclude_key = exclude_key  # flagged turns (unstable) stay out of the fit
 
     def step(self, trainer: Trainer, batch: TensorDictBase) -> TensorDictBase:
@@ -89,12 +93,30 @@ class ContextualRefitStepper(RefitStepper):
         check_finite_batch(batch, self.iterations_done)
         returns = batch.get(("next", "reward")).reshape(-1)
         self.window.add(batch.get("observation"), batch.get("action"), returns)
+        if len(self.window) < self.min_window:
+            return self._wait(returns, rates)
         contexts, actions, kept = self.window.contexts, self.window.actions, self.window.returns
         reduced = self.reducer(contexts)  # V's features, and the old controller's in the KL
         with torch.enable_grad():  # the dual is minimised by L-BFGS with autograd
             result = self.algorithm.solve(kept, features=reduced)
         self._record(result, returns, len(self.window), rates)
         return self._refit_controller(result, contexts, actions, kept, reduced)
+
+    def _wait(self, returns: torch.Tensor, rates: dict) -> TensorDictBase:
+        """An iteration that only fills the window: the controller is kept, nothing is fitted."""
+        nan = math.nan
+        self.last = {
+            "train_return": returns.mean().item(),
+            "n_episodes": returns.numel(),
+            "samples": len(self.window),
+            **dict.fromkeys(("eta", "sample_kl", "ess", "kl", "kl_fit", "tr_step"), nan),
+            "tr_infeasible": 0,
+            "log_det_sigma": self.head.log_det_covariance,
+            "dims": self.reducer.n_components,
+            "skipped": 0,
+            **rates,
+        }
+        return TensorDict(kl=torch.as_tensor(nan), eta=torch.as_tensor(nan))
 
     def state_dict(self) -> dict:
         return {**super().state_dict(), "window": self.window.state_dict()}

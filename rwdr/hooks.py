@@ -242,6 +242,7 @@ class IterationLog(TrainerHookBase):
         self.converged = False
         self.eval_history: list[float] = []
         self.last_row: dict = {}
+        self.start_row: dict = {}  # row 0 (evaluate_start), when written
         self._clock = time.perf_counter()
 
     def __call__(self, batch: TensorDictBase | None = None):
@@ -262,10 +263,7 @@ class IterationLog(TrainerHookBase):
             **last,
         }
         if self.iteration % self.config.eval.every == 0 or final:
-            evaluation = self.evaluator()
-            row["eval_return"] = evaluation.pop("return")
-            row["eval_return_std"] = evaluation.pop("return_std")
-            row.update({f"eval_{k}": v for k, v in evaluation.items()})
+            row.update(self._evaluation())
             self.eval_history.append(row["eval_return"])
         row["seconds"] = time.perf_counter() - self._clock
         self._clock = time.perf_counter()
@@ -283,6 +281,27 @@ class IterationLog(TrainerHookBase):
             trainer.request_stop(f"controller KL {kl:.3g} < {self.config.kl_stop}")
         elif self.iteration >= self.config.iterations:
             trainer.request_stop("iterations done")
+
+    def evaluate_start(self, dims: int | None) -> dict:
+        """Row 0: the controller before any refit, evaluated, so every curve shows its start."""
+        row = {"iteration": 0, "env_steps": 0, "episodes": 0, "dims": dims}
+        row.update(self._evaluation())
+        row["seconds"] = time.perf_counter() - self._clock
+        self._clock = time.perf_counter()
+        self.recorder.write(row)
+        self.start_row = row
+        if self.tensorboard is not None:
+            self.tensorboard.scalars(namespaced_scalars(row, ["dims"]), 0)
+        return row
+
+    def _evaluation(self) -> dict:
+        evaluation = self.evaluator()
+        row = {
+            "eval_return": evaluation.pop("return"),
+            "eval_return_std": evaluation.pop("return_std"),
+        }
+        row.update({f"eval_{k}": v for k, v in evaluation.items()})
+        return row
 
     def _log_tensorboard(self, row: dict) -> None:
         step = row["env_steps"]
@@ -308,6 +327,7 @@ class IterationLog(TrainerHookBase):
             "converged": self.converged,
             "eval_history": list(self.eval_history),
             "last_row": dict(self.last_row),
+            "start_row": dict(self.start_row),
         }
 
     def load_state_dict(self, state_dict):

@@ -233,7 +233,7 @@ class LinearGaussianHead(nn.Module):
         return scale_tril
 
     def set_parameters(self, k: torch.Tensor, K: torch.Tensor, covariance: torch.Tensor) -> None:
-        """Replace the mean map and Sigma (e.g. a trust-region step), Sigma floored as in ``fit``."""
+        """Replace the mean map and Sigma (a trust-region step); Sigma floored as in ``fit``."""
         scale_tril = self._floored_scale_tril(covariance.to(torch.float64))
         if not torch.isfinite(scale_tril).all():
             raise ValueError("covariance is not positive semi-definite")

@@ -31,6 +31,8 @@ WEIGHTINGS = ("rows", "cov")
 # relative diagonal loading of the components' Gram matrix in controller_dims: components with
 # no variance in the batch are zero columns, and the loading keeps the factor defined
 CONTROLLER_GRAM_JITTER = 1e-12
+# Standardized: a feature whose spread is below this fraction of the largest keeps scale 1
+STANDARDIZE_MIN_STD = 1e-9
 DIMS_RULES = ("threshold", "monotone", "controller")
 
 
@@ -1084,6 +1086,74 @@ class CMISelector(_Reducer):
 # --------------------------------------------------------------------------------------------
 # Factory.
 # --------------------------------------------------------------------------------------------
+
+
+class Standardized(_Reducer):
+    """``inner`` applied to standardised features (phi - loc) / scale, with loc and scale fixed.
+
+    Contexts mix units and offsets (joint angles, heights of 1-2 m, a quaternion's w near 1);
+    uncentred rwPCA of such rows puts almost all its variance in the directions of their means.
+    Standardising first is the convention (docs/method.md, "Contexts"). ``loc`` and ``scale`` are
+    buffers (the checkpoint keeps them); a feature with no spread keeps scale 1.
+
+    >>> import torch
+    >>> from rwdr.reducers import PCA, Standardized
+    >>> sample = torch.randn(500, 3) * torch.tensor([1.0, 100.0, 0.0]) + 5.0
+    >>> reducer = Standardized.from_sample(PCA(explained_variance=0.99), sample)
+    >>> reducer.scale.tolist()[2], reducer.fit(sample).n_components
+    (1.0, 2)
+    """
+
+    def __init__(self, inner: nn.Module, loc: Tensor, scale: Tensor):
+        super().__init__()
+        self.inner = inner
+        self.register_buffer("loc", loc.detach().clone())
+        self.register_buffer("scale", scale.detach().clone())
+
+    @classmethod
+    def from_sample(cls, inner: nn.Module, sample: Tensor) -> Standardized:
+        sample = as_float64(sample)
+        loc, std = sample.mean(0), sample.std(0, correction=0)
+        scale = torch.where(std > STANDARDIZE_MIN_STD * std.max().clamp_min(1e-300), std, 1.0)
+        return cls(inner, loc.to(torch.float32), scale.to(torch.float32))
+
+    @property
+    def n_features(self) -> int | None:
+        return self.loc.shape[0]
+
+    @property
+    def n_components(self) -> int | None:
+        return self.inner.n_components
+
+    @property
+    def dims_rule(self) -> str | None:
+        return getattr(self.inner, "dims_rule", None)
+
+    def standardize(self, features: Tensor) -> Tensor:
+        self._check_input_width(features)
+        features = self._as_floating(features, self.loc)
+        return (features - self.loc.to(features.dtype)) / self.scale.to(features.dtype)
+
+    def fit(self, features: Tensor, weights: Tensor | None = None, returns=None, **kwargs):
+        self.inner.fit(self.standardize(features), weights, returns=returns, **kwargs)
+        return self
+
+    def forward(self, features: Tensor) -> Tensor:
+        return self.inner(self.standardize(features))
+
+    def affine_map(self) -> tuple[Tensor, Tensor] | None:
+        inner = getattr(self.inner, "affine_map", lambda: None)()
+        if inner is None:
+            return None
+        A, b = (t.to(torch.float64) for t in inner)
+        scale, loc = self.scale.to(torch.float64), self.loc.to(torch.float64)
+        return A / scale[:, None], b - (loc / scale) @ A
+
+    def pretrain_streamed(self, chunks) -> Standardized:
+        """pre_pca's pretraining, on the standardised chunks."""
+        self.inner.pretrain_streamed(self.standardize(chunk) for chunk in chunks)
+        return self
+
 
 REDUCERS = {
     "none": Identity,

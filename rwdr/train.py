@@ -56,7 +56,7 @@ from rwdr.hooks import (  # noqa: E402
 from rwdr.objectives import make_algorithm  # noqa: E402
 from rwdr.policies import LinearGaussianHead, make_policy  # noqa: E402
 from rwdr.recorder import TensorBoard, open_run_outputs, write_summary  # noqa: E402
-from rwdr.reducers import Identity, make_reducer  # noqa: E402
+from rwdr.reducers import Identity, Standardized, make_reducer  # noqa: E402
 from rwdr.tasks import Task, make_task  # noqa: E402
 from rwdr.trust_region import TrustRegion  # noqa: E402
 
@@ -65,6 +65,7 @@ register_configs()
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never share a random stream with training
 PRETRAIN_SEED_OFFSET = 2_000_003
 DEMONSTRATION_SEED_OFFSET = 3_000_003
+STANDARDIZE_SEED_OFFSET = 4_000_003
 
 
 def seed_everything(seed: int) -> None:
@@ -159,6 +160,12 @@ def build_reducer(cfg: DictConfig, task: Task, pretrain: bool = True) -> torch.n
     # dims_rule=controller: the kept subspace carries the controller within this KL
     options["controller_kl"] = options.pop("controller_kl_fraction") * cfg.policy.kl_bound
     reducer = make_reducer(name, task.n_features, strict=False, seed=cfg.seed, **options)
+    if task.initial_observations is not None and cfg.task.get("standardize", False):
+        # contexts: standardised before any reducer, with the start distribution's statistics
+        sample = task.initial_observations(
+            cfg.task.standardize_samples, cfg.seed + STANDARDIZE_SEED_OFFSET
+        )
+        reducer = Standardized.from_sample(reducer, sample)
     if name == "pre_pca" and pretrain:
         samples = pretrain_samples or task.episodes * task.horizon
         reducer.pretrain_streamed(initial_controller_observations(cfg, task, samples))
@@ -240,6 +247,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             task.success_keys,
             task.exclude_key,
             trust_region=make_trust_region(cfg),
+            min_window=cfg.task.min_window,
         )
     else:
         stepper = RefitStepper(
@@ -303,6 +311,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                     "random state: the resumed run is not bit-identical to an uninterrupted one",
                     file=sys.stderr,
                 )
+        if checkpoint is None and cfg.eval.at_start:
+            log.evaluate_start(reducer.n_components)
         if log.iteration < cfg.iterations and not log.converged:
             trainer.train()
     finally:
@@ -311,6 +321,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
 
     history = log.eval_history
     summary = {
+        "start_eval_return": log.start_row.get("eval_return"),
         "final_eval_return": history[-1] if history else None,
         "best_eval_return": max(history) if history else None,
         "dims": reducer.n_components,

@@ -12,6 +12,12 @@ task:
   episodes: 50            # new turns per iteration (paper)
   horizon: 1              # one step per turn
   keep_episodes: 450      # REPS fits on the last 450 turns (paper)
+  # The first refit waits until the window is full: at iteration 1 the 50 turns' weights have an
+  # effective sample size of ~17 for a 24 x (1 + n) mean map and a 24 x 24 Sigma, and that refit
+  # lost the imitation start (0.90 -> 0.4-0.6 returned). Waiting costs no extra turns.
+  min_window: ${task.keep_episodes}
+  standardize: true       # contexts standardised (start distribution's mean and std) before
+  standardize_samples: 2000   # the reducers: uncentred rwPCA of raw contexts kept 1-3 dims
   demonstrations: 20      # imitation start: 20 demos in random contexts (paper)
   exploration: 0.5        # initial std = this x the demos' per-weight std (rwdr; not in the paper)
   nthread: 2              # mujoco.rollout threads
