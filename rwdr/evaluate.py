@@ -51,3 +51,11 @@ def evaluate(
     result = {"return": total.mean().item(), "return_std": total.std(correction=0).item()}
     result.update({name: hit.float().mean().item() for name, hit in hits.items()})
     return result
+
+
+def evaluation_columns(evaluation: dict[str, float]) -> dict[str, float]:
+    """:func:`evaluate`'s result as metrics.csv columns: ``eval_return``, ``eval_<metric>``."""
+    return {
+        "eval_return" if key == "return" else f"eval_{key}": value
+        for key, value in evaluation.items()
+    }

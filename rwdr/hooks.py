@@ -16,6 +16,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
 
+from rwdr.evaluate import evaluation_columns
 from rwdr.policies import LinearGaussianHead, controller_kl
 from rwdr.recorder import namespaced_scalars
 from rwdr.trust_region import TrustRegion, whitened_means
@@ -295,13 +296,7 @@ class IterationLog(TrainerHookBase):
         return row
 
     def _evaluation(self) -> dict:
-        evaluation = self.evaluator()
-        row = {
-            "eval_return": evaluation.pop("return"),
-            "eval_return_std": evaluation.pop("return_std"),
-        }
-        row.update({f"eval_{k}": v for k, v in evaluation.items()})
-        return row
+        return evaluation_columns(self.evaluator())
 
     def _log_tensorboard(self, row: dict) -> None:
         step = row["env_steps"]

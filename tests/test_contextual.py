@@ -129,3 +129,23 @@ def test_tetherball_resume_continues_the_window_exactly(tmp_path):
         return [{k: v for k, v in r.items() if k != "seconds"} for r in rows]
 
     assert strip(read_metrics(tmp_path / "part")) == strip(read_metrics(tmp_path / "whole"))
+
+
+@pytest.mark.slow
+def test_first_tetherball_refit_keeps_the_imitation_start(tmp_path):
+    """The first refit (once the 450-turn window is full, trust region on) does not lower the
+    start's noise-free return rate by more than 0.05 (seed 0, 200 turns). On the plain refit
+    after 50 turns the start fell from ~0.90 to 0.4-0.6."""
+    first_refit = 9  # 450 / 50 turns
+    rwdr_train(
+        "task=tetherball",
+        f"iterations={first_refit}",
+        f"eval.every={first_refit}",
+        "eval.episodes=200",
+        "log.progress=false",
+        f"hydra.run.dir={tmp_path}",
+    )
+    start, *rows = read_metrics(tmp_path, include_start=True)
+    assert all(r["kl"] == "" for r in rows[:-1]) and rows[-1]["kl"] != ""  # waited, then refit
+    before, after = float(start["eval_return_rate"]), float(rows[-1]["eval_return_rate"])
+    assert after >= before - 0.05, (before, after)

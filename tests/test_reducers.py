@@ -743,3 +743,59 @@ def test_pre_pca_streamed_pretraining_equals_pretraining_on_all_rows():
     torch.testing.assert_close(streamed.components, whole.components, rtol=1e-6, atol=1e-8)
     oracle = SklearnPCA(n_components=0.99, svd_solver="full").fit(data.double().numpy())
     assert streamed.n_components == oracle.n_components_
+
+
+# ----------------------------------------------------------------------------------------------
+# dims_rule="controller": never drop a direction the controller reads
+# ----------------------------------------------------------------------------------------------
+
+
+def controller_case():
+    """The narrow batch of shrinking_component_batches and whitened controller means on it that
+    read the shrinking third direction (gain 5) or only the two wide ones."""
+    _, narrow = shrinking_component_batches()
+    basis = torch.linalg.svd(narrow - narrow.mean(0), full_matrices=False)[2]  # rows: directions
+    reads_narrow = (narrow @ basis[2]).unsqueeze(-1) * 5.0
+    reads_wide = (narrow @ basis[:2].T) @ torch.tensor([[0.3], [-0.2]], dtype=narrow.dtype)
+    return narrow, reads_narrow, reads_wide
+
+
+@pytest.mark.parametrize("cls", [PCA, ReturnWeightedPCA])
+def test_controller_rule_keeps_the_direction_the_controller_reads(cls):
+    narrow, reads_narrow, reads_wide = controller_case()
+    assert cls(dims_rule="threshold").fit(narrow).n_components == 2  # drops the third
+    kept = cls(dims_rule="controller", controller_kl=0.05).fit(
+        narrow, controller_means=reads_narrow
+    )
+    assert kept.n_components == 3
+    # a controller on the wide directions only lets the threshold rule stand
+    wide = cls(dims_rule="controller", controller_kl=0.05).fit(narrow, controller_means=reads_wide)
+    assert wide.n_components == 2
+    # without the controller's means the rule is the threshold rule
+    assert cls(dims_rule="controller").fit(narrow).n_components == 2
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_controller_dims_kl_matches_least_squares_residuals(seed):
+    """Oracle: numpy's lstsq of the means on [1, reduced features] for every prefix n."""
+    generator = torch.Generator().manual_seed(seed)
+    rows = torch.randn(300, 8, generator=generator, dtype=torch.float64) * torch.logspace(1, -1, 8)
+    means = rows @ torch.randn(8, 2, generator=generator, dtype=torch.float64) + 1.0
+    reducer = PCA(explained_variance=1.0).fit(rows)
+    components, mean = reducer.components.double(), reducer.mean.double()
+    for tolerance in (1e-3, 0.1, 1.0, 10.0):
+        expected = components.shape[1]
+        for n in range(1, components.shape[1] + 1):
+            reduced = ((rows - mean) @ components[:, :n]).numpy()
+            design = np.hstack([np.ones((300, 1)), reduced])
+            coef = np.linalg.lstsq(design, means.numpy(), rcond=None)[0]
+            kl = 0.5 * ((means.numpy() - design @ coef) ** 2).sum() / 300
+            if kl <= tolerance:
+                expected = n
+                break
+        assert reducers.controller_dims(rows, components, means, tolerance) == expected
+
+
+def test_controller_rule_is_refused_by_kernel_rwpca():
+    with pytest.raises(ValueError, match="controller"):
+        KernelRWPCA(dims_rule="controller")

@@ -141,15 +141,18 @@ def test_module_colon_id_is_imported_by_gymnasium(tmp_path):
 
 
 # -- learning ----------------------------------------------------------------------------------
-def lqr_oracle_return(params: LQRParams, episodes: int, seed: int) -> float:
-    """The finite-horizon LQR controller (actions clipped by the env) on the same start states."""
+def lqr_oracle_return(params: LQRParams, episodes: int, seed: int, evaluation: int = 2) -> float:
+    """The finite-horizon LQR controller (actions clipped by the env) on the start states of the
+    run's ``evaluation``-th evaluation (the 2nd: the first is the start's, row 0)."""
     env = RedundantLQREnv(episodes, params, seed=seed)
-    td, gains, total = env.reset(), env.optimal_gains(), torch.zeros(episodes)
-    for gain in gains:
-        td["action"] = -(td["state"].double() @ gain.T).float()
-        td = env.step(td)
-        total += td["next", "reward"].squeeze(-1)
-        td = td["next"]
+    gains = env.optimal_gains()
+    for _ in range(evaluation):  # each pass draws what an evaluation draws from the env's stream
+        td, total = env.reset(), torch.zeros(episodes)
+        for gain in gains:
+            td["action"] = -(td["state"].double() @ gain.T).float()
+            td = env.step(td)
+            total += td["next", "reward"].squeeze(-1)
+            td = td["next"]
     return total.mean().item()
 
 
@@ -174,6 +177,45 @@ def test_reps_with_rwpca_gets_close_to_the_lqr_optimum(tmp_path):
     assert first < 5 * oracle  # the initial controller is far from optimal
     assert summary["final_eval_return"] >= 1.15 * oracle, (summary["final_eval_return"], oracle)
     assert summary["dims"] <= params.n_features
+
+
+def test_trust_region_regulator_with_irrelevant_features_never_collapses(tmp_path):
+    """task=lqr_irrelevant: an unrelated random walk is also in the features. As control
+    succeeds, the walk's variance outgrows the state's; with the plain refit and the threshold
+    rule every drop of n gave a 10-20x worse batch. Trust region + dims_rule=controller: none."""
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose(
+            "config",
+            overrides=[
+                "task=lqr_irrelevant",
+                "reducer=rwpca",
+                "reducer.dims_rule=controller",
+                "iterations=60",
+                "eval.every=60",
+                "eval.episodes=200",
+                "log.progress=false",
+                "log.tensorboard=false",
+            ],
+        )
+    summary = run(cfg, tmp_path)
+    rows = read_metrics(tmp_path)
+    returns = [float(r["train_return"]) for r in rows]
+    for i in range(10, len(returns)):
+        assert returns[i] >= 3.0 * max(returns[:i]), (i + 1, returns[i], max(returns[:i]))
+    assert max(float(r["kl"]) for r in rows) <= cfg.policy.kl_bound + 1e-6
+    params = LQRParams.from_mapping(cfg.task)
+    oracle = lqr_oracle_return(params, 200, cfg.seed + EVAL_SEED_OFFSET)
+    assert summary["final_eval_return"] >= 1.4 * oracle, (summary["final_eval_return"], oracle)
+
+
+def test_start_controller_is_evaluated_at_iteration_zero(tmp_path):
+    rwdr_train("task=lqr", "iterations=2", "eval.every=2", f"hydra.run.dir={tmp_path}")
+    start, *rows = read_metrics(tmp_path, include_start=True)
+    assert start["iteration"] == "0" and start["env_steps"] == "0"
+    assert start["eval_return"] != "" and start["train_return"] == "" and start["kl"] == ""
+    assert [r["iteration"] for r in rows] == ["1", "2"]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["start_eval_return"] == pytest.approx(float(start["eval_return"]), rel=1e-5)
 
 
 @pytest.mark.slow

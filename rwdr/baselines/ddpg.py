@@ -54,7 +54,7 @@ from torchrl.modules import Actor, OrnsteinUhlenbeckProcessModule, ValueOperator
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
 from rwdr.config import ConfigError
-from rwdr.evaluate import evaluate
+from rwdr.evaluate import evaluate, evaluation_columns
 from rwdr.hooks import episode_batch, first_episode_mask
 from rwdr.recorder import namespaced_scalars, open_run_outputs, write_summary
 from rwdr.tasks import Task
@@ -369,7 +369,18 @@ def run_ddpg(cfg: DictConfig, task: Task, run_dir: Path) -> dict:
     eval_history: list[float] = []
     row: dict = {}
     clock = time.perf_counter()
+
+    def evaluate_actor() -> dict:
+        return evaluation_columns(evaluate(eval_env, agent.actor, task.horizon, task.success_keys))
+
+    start_row = {}
     try:
+        if cfg.eval.at_start:  # row 0: the untrained actor, as for the REPS learner
+            start_row = {"iteration": 0, "env_steps": 0, "episodes": 0, "dims": task.n_features}
+            start_row.update(evaluate_actor())
+            start_row["seconds"] = time.perf_counter() - clock
+            metrics.write(start_row)
+            clock = time.perf_counter()
         for iteration, batch in enumerate(collector, start=1):
             episodes = episode_batch(batch, task.success_keys)
             transitions = episodes.samples.select(*TRANSITION_KEYS)
@@ -406,10 +417,7 @@ def run_ddpg(cfg: DictConfig, task: Task, run_dir: Path) -> dict:
                 row.update({k: means[k].item() for k in ("critic_loss", "actor_loss", "q_sampled")})
             final = iteration >= cfg.iterations
             if iteration % cfg.eval.every == 0 or final:
-                evaluation = evaluate(eval_env, agent.actor, task.horizon, task.success_keys)
-                row["eval_return"] = evaluation.pop("return")
-                row["eval_return_std"] = evaluation.pop("return_std")
-                row.update({f"eval_{k}": v for k, v in evaluation.items()})
+                row.update(evaluate_actor())
                 eval_history.append(row["eval_return"])
             row["seconds"] = time.perf_counter() - clock
             clock = time.perf_counter()
@@ -426,6 +434,7 @@ def run_ddpg(cfg: DictConfig, task: Task, run_dir: Path) -> dict:
         metrics.close()
 
     summary = {
+        "start_eval_return": start_row.get("eval_return"),
         "final_eval_return": eval_history[-1] if eval_history else None,
         "best_eval_return": max(eval_history) if eval_history else None,
         "dims": task.n_features,

@@ -44,6 +44,8 @@ def rwdr_train(*overrides, check=True, env=None):
     return result
 
 
-def read_metrics(folder: Path) -> list[dict]:
+def read_metrics(folder: Path, include_start: bool = False) -> list[dict]:
+    """metrics.csv's rows; row 0 (the start controller's evaluation) only with include_start."""
     with open(folder / "metrics.csv") as file:
-        return list(csv.DictReader(file))
+        rows = list(csv.DictReader(file))
+    return rows if include_start else [row for row in rows if row["iteration"] != "0"]
