@@ -36,6 +36,11 @@ policy:
 
 reducer:
   pretrain_samples: 10000 # pre_pca: PCA on 10,000 contexts (paper)
+  # pca and rwpca keep the dimensions the controller reads (docs/method.md, "Dimension rules"):
+  # with the threshold rule the first refit (20 -> 9 dims) could not express the imitation
+  # controller (trust region infeasible, KL 3.1) and its return rate fell 0.885 -> 0.80 (seed 0);
+  # with this rule it kept 15 dims and 0.885. kpca takes threshold or monotone.
+  dims_rule: controller
 
 iterations: 100
 eval:
