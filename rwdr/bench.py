@@ -70,6 +70,7 @@ from rwdr.train import (  # noqa: E402
     build_reducer,
     make_collector,
     make_head,
+    make_trust_region,
     run,
 )
 
@@ -437,7 +438,13 @@ def item_iteration(sizes: Sizes, repeats: int) -> Section:
     )
     eval_env = task.make_env(cfg.eval.episodes, cfg.seed + EVAL_SEED_OFFSET)
     stepper = RefitStepper(
-        algorithm, reducer, head, task.horizon, task.success_keys, cfg.algo.time_features
+        algorithm,
+        reducer,
+        head,
+        task.horizon,
+        task.success_keys,
+        cfg.algo.time_features,
+        trust_region=make_trust_region(cfg),
     )
     reducer.fit = Stopwatch(reducer.fit)
     head.fit = Stopwatch(head.fit)

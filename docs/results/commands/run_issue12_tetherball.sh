@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Issue 12, Fig. 5 on both tetherball presets (task=tetherball, task=tetherball_hard): five
-# methods x 10 trials x 100 iterations with the defaults (trust region, dims_rule=controller,
+# methods x 10 trials x 100 iterations, evaluation (200 noise-free turns) every 10 as in the
+# earlier Fig. 5, with the defaults (trust region, dims_rule=controller,
 # standardised contexts, first refit once the window is full). Trials 0-4 of both presets run
 # first, then 5-9, so a stopped sweep has the same trials for every method. Resumable: finished
 # runs are skipped, interrupted ones resume.
@@ -10,7 +11,7 @@ ROOT=${1:-outputs/issue12/tetherball}
 PY=${PY:-.venv/bin/python}
 sweep() {  # preset first-seed last-seed
   $PY -m rwdr.train -m hydra/launcher=parallel task=$1 task.nthread=1 "seed=range($2,$(($3 + 1)))" \
-    +method=none,pre_pca,cmi,pca,rwpca skip_finished=true resume=true log.progress=false \
+    +method=none,pre_pca,cmi,pca,rwpca skip_finished=true resume=true log.progress=false eval.every=10 \
     hydra.sweep.dir=$ROOT/$1 'hydra.sweep.subdir="${method}/seed=${seed}"'
 }
 for block in "0 4" "5 9"; do
