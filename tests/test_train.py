@@ -141,6 +141,14 @@ def test_module_colon_id_is_imported_by_gymnasium(tmp_path):
 
 
 # -- learning ----------------------------------------------------------------------------------
+def quiet_config(*overrides: str):
+    """The composed config of ``overrides``, without progress bar or TensorBoard."""
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose(
+            "config", overrides=[*overrides, "log.progress=false", "log.tensorboard=false"]
+        )
+
+
 def lqr_oracle_return(params: LQRParams, episodes: int, seed: int, evaluation: int = 2) -> float:
     """The finite-horizon LQR controller (actions clipped by the env) on the start states of the
     run's ``evaluation``-th evaluation (the 2nd: the first is the start's, row 0)."""
@@ -157,19 +165,13 @@ def lqr_oracle_return(params: LQRParams, episodes: int, seed: int, evaluation: i
 
 
 def test_reps_with_rwpca_gets_close_to_the_lqr_optimum(tmp_path):
-    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        cfg = compose(
-            "config",
-            overrides=[
-                "task=lqr",
-                "reducer=rwpca",
-                "iterations=10",
-                "eval.every=10",
-                "eval.episodes=200",
-                "log.progress=false",
-                "log.tensorboard=false",
-            ],
-        )
+    cfg = quiet_config(
+        "task=lqr",
+        "reducer=rwpca",
+        "iterations=10",
+        "eval.every=10",
+        "eval.episodes=200",
+    )
     summary = run(cfg, tmp_path)
     params = LQRParams.from_mapping(cfg.task)
     oracle = lqr_oracle_return(params, 200, cfg.seed + EVAL_SEED_OFFSET)
@@ -183,20 +185,14 @@ def test_trust_region_regulator_with_irrelevant_features_never_collapses(tmp_pat
     """task=lqr_irrelevant: an unrelated random walk is also in the features. As control
     succeeds, the walk's variance outgrows the state's; with the plain refit and the threshold
     rule every drop of n gave a 10-20x worse batch. Trust region + dims_rule=controller: none."""
-    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        cfg = compose(
-            "config",
-            overrides=[
-                "task=lqr_irrelevant",
-                "reducer=rwpca",
-                "reducer.dims_rule=controller",
-                "iterations=60",
-                "eval.every=60",
-                "eval.episodes=200",
-                "log.progress=false",
-                "log.tensorboard=false",
-            ],
-        )
+    cfg = quiet_config(
+        "task=lqr_irrelevant",
+        "reducer=rwpca",
+        "reducer.dims_rule=controller",
+        "iterations=60",
+        "eval.every=60",
+        "eval.episodes=200",
+    )
     summary = run(cfg, tmp_path)
     rows = read_metrics(tmp_path)
     returns = [float(r["train_return"]) for r in rows]
@@ -221,17 +217,11 @@ def test_start_controller_is_evaluated_at_iteration_zero(tmp_path):
 @pytest.mark.slow
 def test_rwpca_reps_learns_pixelworld(tmp_path):
     """Every one of the 10 sweep seeds reached delivery >= 0.94 in some evaluation by 30."""
-    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-        cfg = compose(
-            "config",
-            overrides=[
-                "reducer=rwpca",
-                "iterations=30",
-                "eval.every=5",
-                "log.progress=false",
-                "log.tensorboard=false",
-            ],
-        )
+    cfg = quiet_config(
+        "reducer=rwpca",
+        "iterations=30",
+        "eval.every=5",
+    )
     run(cfg, tmp_path)
     rows = read_metrics(tmp_path)
     evaluated = [r for r in rows if r["eval_return"]]
