@@ -278,6 +278,12 @@ def validate(cfg: DictConfig) -> DictConfig:
         ):
             _positive(cfg, key, integer=True)
         _positive(cfg, "task.exploration")
+        _require(
+            cfg.task.min_window <= cfg.task.keep_episodes,
+            "task.min_window",
+            f"at most task.keep_episodes={cfg.task.keep_episodes} (the window never holds more)",
+            cfg.task.min_window,
+        )
         _require(cfg.task.horizon == 1, "task.horizon", "1 (one step per turn)", cfg.task.horizon)
         _require(
             cfg.baseline.name == "none",
