@@ -231,14 +231,41 @@ def rate_label(rate: str) -> str:
     return rate.replace("_", " ")
 
 
+VARIANT_LINESTYLES = ("-", "--", ":", "-.")
+
+
+def base_method(name: str) -> str | None:
+    """The known method a ``<method>_<variant>`` name varies (``rwpca_plain`` -> ``rwpca``)."""
+    for method in sorted(METHOD_COLORS, key=len, reverse=True):
+        if name.startswith(f"{method}_"):
+            return method
+    return None
+
+
 def method_colors(names) -> dict[str, str]:
-    """Fixed colours for the known methods, the remaining palette for the others in order."""
+    """Fixed colours for the known methods and their ``<method>_<variant>`` folders, the
+    remaining palette for the others in order."""
     spare = [c for c in _PALETTE if c not in METHOD_COLORS.values()]
-    others = sorted(set(names) - set(METHOD_COLORS))
     colors = {m: METHOD_COLORS[m] for m in names if m in METHOD_COLORS}
+    colors.update({m: METHOD_COLORS[base_method(m)] for m in names if base_method(m)})
+    others = sorted(set(names) - set(colors))
     for i, m in enumerate(others):
         colors[m] = spare[i % len(spare)] if spare else _PALETTE[i % len(_PALETTE)]
     return colors
+
+
+def method_linestyles(names) -> dict[str, str]:
+    """Solid lines, except for variants of one method: one style each, in name order."""
+    styles = {m: "-" for m in names}
+    by_base: dict[str, list[str]] = {}
+    for m in sorted(names):
+        base = base_method(m)
+        if base is not None:
+            by_base.setdefault(base, []).append(m)
+    for variants in by_base.values():
+        for i, m in enumerate(variants):
+            styles[m] = VARIANT_LINESTYLES[i % len(VARIANT_LINESTYLES)]
+    return styles
 
 
 # --------------------------------------------------------------------------- reading runs
@@ -805,7 +832,7 @@ def plot_curves(
     panels = figure_panels(groups, success)
     fig = Figure(figsize=(5.0 * len(panels), 3.8), layout="constrained")
     axes = fig.subplots(1, len(panels), squeeze=False, sharex=True)[0]
-    colors = method_colors(groups)
+    colors, styles = method_colors(groups), method_linestyles(groups)
     for method in sort_methods(groups):
         runs = groups[method]
         for ax, (column, _) in zip(axes, panels, strict=True):
@@ -818,6 +845,7 @@ def plot_curves(
                 curve.x,
                 curve.mean,
                 color=colors[method],
+                ls=styles[method],
                 label=label,
                 lw=1.6,
                 marker="o" if sparse else None,

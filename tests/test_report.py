@@ -562,3 +562,16 @@ def test_pixelworld_defaults_to_delivery_rate_and_lists_no_unstable_turns(sweep,
     assert report.figure_panels(groups)[-1] == ("eval_delivery_rate", "noise-free delivery rate")
     rwpca = np.array([v[1] for v in FINALS["rwpca"].values()])
     assert table_rows(text)["rwpca"][7].startswith(f"{stats.trim_mean(rwpca, 0.25):.3f} [")
+
+
+def test_variants_share_their_method_colour_and_differ_in_line_style():
+    from rwdr.report import METHOD_COLORS, method_colors, method_linestyles
+
+    names = ["pca_plain", "pca_trust_region", "pre_pca", "rwpca", "custom"]
+    colors, styles = method_colors(names), method_linestyles(names)
+    assert colors["pca_plain"] == colors["pca_trust_region"] == METHOD_COLORS["pca"]
+    assert colors["pre_pca"] == METHOD_COLORS["pre_pca"] and colors["custom"] not in (
+        METHOD_COLORS.values()
+    )
+    assert styles["pca_plain"] != styles["pca_trust_region"]
+    assert styles["rwpca"] == styles["pre_pca"] == "-"

@@ -1,7 +1,7 @@
 """The README's `make train` table, from that run's metrics.csv.
 
-    make train ARGS="hydra.run.dir=outputs/make_train"
-    .venv/bin/python docs/results/commands/make_train_table.py outputs/make_train
+make train ARGS="hydra.run.dir=outputs/make_train"
+.venv/bin/python docs/results/commands/make_train_table.py outputs/make_train
 """
 
 import csv
