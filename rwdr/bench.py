@@ -53,8 +53,15 @@ from torchrl.collectors import Collector  # noqa: E402
 from torchrl.modules import IndependentNormal  # noqa: E402
 
 from envs.pixelworld import PixelWorldDynamics, PixelWorldEnv, row_seeds  # noqa: E402
+from rwdr.builders import (  # noqa: E402
+    EVAL_SEED_OFFSET,
+    algorithm_options,
+    build_reducer,
+    make_collector,
+    make_head,
+    make_trust_region,
+)
 from rwdr.evaluate import evaluate  # noqa: E402
-from rwdr.hooks import RefitStepper, episode_batch  # noqa: E402
 from rwdr.objectives import (  # noqa: E402
     fit_feature_scaling,
     make_algorithm,
@@ -63,16 +70,9 @@ from rwdr.objectives import (  # noqa: E402
 )
 from rwdr.policies import LinearGaussianHead, make_policy  # noqa: E402
 from rwdr.reducers import ReturnWeightedPCA, make_reducer  # noqa: E402
+from rwdr.refit import RefitStepper, episode_batch  # noqa: E402
 from rwdr.tasks import make_task  # noqa: E402
-from rwdr.train import (  # noqa: E402
-    EVAL_SEED_OFFSET,
-    algorithm_options,
-    build_reducer,
-    make_collector,
-    make_head,
-    make_trust_region,
-    run,
-)
+from rwdr.train import run  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -360,7 +360,7 @@ def item_collection(sizes: Sizes, repeats: int) -> Section:
                     "1.00x",
                 ],
                 [
-                    "TorchRL Collector, `rwdr.train.make_collector` + `LinearGaussianPolicy`",
+                    "TorchRL Collector, `rwdr.builders.make_collector` + `LinearGaussianPolicy`",
                     f"{rate['collector']:,.0f}",
                     f"{median(times['collector']):.3f}",
                     spread(times["collector"]),

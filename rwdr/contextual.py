@@ -13,10 +13,10 @@ from __future__ import annotations
 import math
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.trainers import Trainer
 
-from rwdr.hooks import RefitStepper, check_finite_batch
+from rwdr.refit import RefitStepper, check_finite_batch
 
 
 class EpisodeWindow:
@@ -104,19 +104,9 @@ class ContextualRefitStepper(RefitStepper):
 
     def _wait(self, returns: torch.Tensor, rates: dict) -> TensorDictBase:
         """An iteration that only fills the window: the controller is kept, nothing is fitted."""
-        nan = math.nan
-        self.last = {
-            "train_return": returns.mean().item(),
-            "n_episodes": returns.numel(),
-            "samples": len(self.window),
-            **dict.fromkeys(("eta", "sample_kl", "ess", "kl", "kl_fit", "tr_step"), nan),
-            "tr_infeasible": 0,
-            "log_det_sigma": self.head.log_det_covariance,
-            "dims": self.reducer.n_components,
-            "skipped": 0,
-            **rates,
-        }
-        return TensorDict(kl=torch.as_tensor(nan), eta=torch.as_tensor(nan))
+        no_dual = dict.fromkeys(("eta", "kl", "ess"), math.nan)
+        self._record(no_dual, returns, len(self.window), rates)
+        return self._controller_kept(skipped=0)
 
     def state_dict(self) -> dict:
         return {**super().state_dict(), "window": self.window.state_dict()}

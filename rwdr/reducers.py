@@ -541,8 +541,10 @@ class ReturnWeightedPCA(_EigenReducer):
         n_features: m; ``None`` = taken from the first fit.
         explained_variance: fraction in (0, 1] of the (weighted) variance kept.
         weighting: ``"rows"`` or ``"cov"``.
-        dims_rule: ``"threshold"`` (plain rule) or ``"monotone"`` (n never falls below the
-            previous fit's n).
+        dims_rule: ``"threshold"`` (plain rule), ``"monotone"`` (n never falls below the
+            previous fit's n) or ``"controller"`` (n never below what carries the controller
+            whose whitened means ``fit`` gets as ``controller_means``; see ``controller_dims``).
+        controller_kl: the KL (nats) within which ``"controller"`` must carry it.
         max_components: upper bound on n (``None`` = m).
         eigenvalue_tolerance: eigenvalues below this fraction of the largest count as zero
             when ``explained_variance == 1``.
@@ -620,10 +622,16 @@ class PrePCA(PCA):
         covariance, mean, _ = streamed_covariance(chunks, self.n_features)
         return self._fit_moments(covariance, mean)
 
-    def fit(self, features: Tensor, weights: Tensor | None = None, returns: Tensor | None = None):
+    def fit(
+        self,
+        features: Tensor,
+        weights: Tensor | None = None,
+        returns: Tensor | None = None,
+        controller_means: Tensor | None = None,
+    ):
         if bool(self.fitted):
             return self
-        return super().fit(features, weights, returns)
+        return super().fit(features, weights, returns, controller_means)
 
 
 # --------------------------------------------------------------------------------------------

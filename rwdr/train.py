@@ -9,7 +9,6 @@ weighted maximum likelihood on the reduced ones. Outputs go to the run's Hydra f
 from __future__ import annotations
 
 import os
-import random
 import sys
 import time
 import warnings
@@ -19,16 +18,24 @@ os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 warnings.filterwarnings("ignore", category=DeprecationWarning, message=r"Creating .*WeightUpdater")
 
 import hydra  # noqa: E402
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from hydra.types import RunMode  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
-from torchrl.collectors import Collector  # noqa: E402
 from torchrl.trainers import Trainer  # noqa: E402
-from tqdm.auto import tqdm  # noqa: E402
 
+from rwdr.builders import (  # noqa: E402
+    EVAL_SEED_OFFSET,
+    algorithm_options,
+    build_reducer,
+    imitation_start,
+    make_collector,
+    make_components_drawer,
+    make_head,
+    make_trust_region,
+    seed_everything,
+)
 from rwdr.checkpoint import (  # noqa: E402
     Checkpointer,
     CheckpointError,
@@ -47,156 +54,14 @@ from rwdr.errors import (  # noqa: E402
     report_config_errors,
 )
 from rwdr.evaluate import evaluate  # noqa: E402
-from rwdr.hooks import (  # noqa: E402
-    IterationLog,
-    NonFiniteBatchError,
-    RefitStepper,
-    first_episode_mask,
-)
+from rwdr.hooks import IterationLog  # noqa: E402
 from rwdr.objectives import make_algorithm  # noqa: E402
-from rwdr.policies import LinearGaussianHead, make_policy  # noqa: E402
-from rwdr.recorder import TensorBoard, open_run_outputs, write_summary  # noqa: E402
-from rwdr.reducers import Identity, Standardized, make_reducer  # noqa: E402
-from rwdr.tasks import Task, make_task  # noqa: E402
-from rwdr.trust_region import TrustRegion  # noqa: E402
+from rwdr.policies import make_policy  # noqa: E402
+from rwdr.recorder import open_run_outputs, write_summary  # noqa: E402
+from rwdr.refit import NonFiniteBatchError, RefitStepper  # noqa: E402
+from rwdr.tasks import make_task  # noqa: E402
 
 register_configs()
-
-EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never share a random stream with training
-PRETRAIN_SEED_OFFSET = 2_000_003
-DEMONSTRATION_SEED_OFFSET = 3_000_003
-STANDARDIZE_SEED_OFFSET = 4_000_003
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
-def make_head(cfg: DictConfig, n_features: int, n_actions: int) -> LinearGaussianHead:
-    return LinearGaussianHead(
-        n_features,
-        n_actions,
-        covariance=cfg.policy.covariance,
-        init_std=cfg.policy.init_std,
-        ridge=cfg.policy.ridge,
-        min_std=cfg.policy.min_std,
-    )
-
-
-def make_trust_region(cfg: DictConfig) -> TrustRegion | None:
-    """The refit's trust region (``policy.trust_region``), or None for the paper's plain refit."""
-    p = cfg.policy
-    if not p.trust_region:
-        return None
-    return TrustRegion(p.kl_bound, p.max_entropy_drop, p.projection_ridge)
-
-
-def make_collector(env, policy, frames_per_batch: int) -> Collector:
-    """The Collector of one batch per iteration; each row starts a fresh episode every batch.
-
-    The refit keeps each row's first episode. ``device=env.device`` puts policy, env and
-    storage on one device: left unset, the Collector copies its carrier tensordict to the env's
-    device on every step (``.to(cpu)`` of ~20 entries, even on the CPU). ``return_same_td``
-    yields the Collector's own buffer instead of a clone of it (one 60 MB copy per pixelworld
-    batch): every consumer here (the refit, DDPG's replay buffer) copies the samples it keeps
-    before the next batch overwrites the buffer.
-    """
-    return Collector(
-        env,
-        policy,
-        frames_per_batch=frames_per_batch,
-        total_frames=-1,
-        device=env.device,
-        reset_at_each_iter=True,
-        track_traj_ids=False,
-        return_same_td=True,
-        auto_register_policy_transforms=False,
-    )
-
-
-def initial_controller_observations(cfg: DictConfig, task: Task, n_samples: int):
-    """Observations of the initial controller (zero mean, identity covariance), ``n_samples``
-    rows in all, as an iterator of [n_i, m] chunks (one per collected batch: pre-PCA's 500,000
-    pixel rows are never held at once)."""
-    if task.initial_observations is not None:  # contexts: drawn without simulating
-        yield task.initial_observations(n_samples, cfg.seed + PRETRAIN_SEED_OFFSET)
-        return
-    env = task.make_env(task.episodes, cfg.seed + PRETRAIN_SEED_OFFSET)
-    head = make_head(cfg, task.n_features, task.n_actions)
-    policy = make_policy(Identity(task.n_features), head, return_log_prob=False)
-    collector = make_collector(env, policy, task.episodes * task.horizon)
-    bar = tqdm(
-        total=n_samples,
-        desc="pre_pca samples",
-        unit="obs",
-        disable=not cfg.log.progress,
-        file=sys.stderr,
-    )
-    remaining = n_samples
-    try:
-        for batch in collector:
-            valid = first_episode_mask(batch.get(("next", "done")).squeeze(-1))
-            observations = batch.get("observation")[valid][:remaining]  # a copy
-            remaining -= observations.shape[0]
-            bar.update(observations.shape[0])
-            yield observations
-            if remaining <= 0:
-                break
-    finally:
-        bar.close()
-        collector.shutdown()
-
-
-def build_reducer(cfg: DictConfig, task: Task, pretrain: bool = True) -> torch.nn.Module:
-    """The configured reducer (each class takes the options of the flat config it knows).
-
-    ``pretrain=False`` skips pre_pca's pretraining (a resumed run loads the fitted state).
-    """
-    options = OmegaConf.to_container(cfg.reducer)
-    name = options.pop("name")
-    pretrain_samples = options.pop("pretrain_samples")
-    # dims_rule=controller: the kept subspace carries the controller within this KL
-    options["controller_kl"] = options.pop("controller_kl_fraction") * cfg.policy.kl_bound
-    reducer = make_reducer(name, task.n_features, strict=False, seed=cfg.seed, **options)
-    if task.initial_observations is not None and cfg.task.get("standardize", False):
-        # contexts: standardised before any reducer, with the start distribution's statistics
-        sample = task.initial_observations(
-            cfg.task.standardize_samples, cfg.seed + STANDARDIZE_SEED_OFFSET
-        )
-        reducer = Standardized.from_sample(reducer, sample)
-    if name == "pre_pca" and pretrain:
-        samples = pretrain_samples or task.episodes * task.horizon
-        reducer.pretrain_streamed(initial_controller_observations(cfg, task, samples))
-    return reducer
-
-
-def imitation_start(cfg: DictConfig, task: Task, reducer, head: LinearGaussianHead) -> None:
-    """Contextual tasks: pi(theta | s) regressed on demonstrations (paper Sec. IV-B).
-
-    Weighted ML with uniform weights on the reduced contexts gives k, K and the residual Sigma
-    (about 0 with 20 demos for 20+ features); Sigma is then widened by ``task.exploration`` times
-    the demos' per-parameter standard deviation, squared, so that REPS has something to weigh.
-    """
-    contexts, actions = task.demonstrations(cfg.seed + DEMONSTRATION_SEED_OFFSET)
-    features = reducer(contexts)
-    head.fit(features, actions, torch.ones(actions.shape[0], device=actions.device))
-    spread = actions.std(0, correction=0) * cfg.task.exploration
-    head.set_covariance(head.covariance_matrix + torch.diag(spread**2))
-
-
-def make_components_drawer(task: Task, reducer, tensorboard: TensorBoard, shown: int):
-    if task.image_shape is None or tensorboard is None:
-        return None
-
-    def draw(step: int) -> None:
-        components = getattr(reducer, "components", None)  # [m, n] for the linear reducers
-        pixels = task.image_shape[0] * task.image_shape[1]
-        if components is not None and components.ndim == 2 and components.shape[0] == pixels:
-            tensorboard.components(components[:, :shown], task.image_shape, step)
-
-    return draw
 
 
 def resume_point(cfg: DictConfig, run_dir: Path) -> dict | None:
@@ -336,21 +201,6 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         tensorboard.close({k: v for k, v in summary.items() if isinstance(v, float)})
     write_summary(run_dir / "summary.json", summary, cfg)
     return summary
-
-
-def algorithm_options(cfg: DictConfig) -> dict:
-    a = cfg.algo
-    if a.name == "rwr":
-        return dict(beta=a.beta)
-    return dict(
-        epsilon=a.epsilon,
-        advantage=a.advantage,
-        ridge=a.ridge,
-        standardize=a.standardize,
-        max_iter=a.max_iter,
-        max_restarts=a.max_restarts,
-        recondition=a.recondition,
-    )
 
 
 ERROR_FILE = "error.txt"  # a failed run's one-line reason, read by rwdr.report

@@ -149,3 +149,10 @@ def test_first_tetherball_refit_keeps_the_imitation_start(tmp_path):
     assert all(r["kl"] == "" for r in rows[:-1]) and rows[-1]["kl"] != ""  # waited, then refit
     before, after = float(start["eval_return_rate"]), float(rows[-1]["eval_return_rate"])
     assert after >= before - 0.05, (before, after)
+
+
+@pytest.mark.parametrize("reducer", ["pre_pca", "cmi", "none"])
+def test_controller_rule_preset_runs_with_reducers_that_ignore_it(tmp_path, reducer):
+    """task=tetherball sets dims_rule=controller; the reducers it does not apply to run."""
+    rwdr_train(*TINY_TETHERBALL, "iterations=3", f"reducer={reducer}", f"hydra.run.dir={tmp_path}")
+    assert len(read_metrics(tmp_path)) == 3

@@ -32,9 +32,9 @@ from scipy.optimize import linprog, minimize
 from scipy.special import logsumexp
 from tensordict import TensorDict
 
-from rwdr.hooks import time_features
 from rwdr.objectives import REPS, RWR
 from rwdr.reducers import make_reducer
+from rwdr.refit import time_features
 
 torch.set_num_threads(1)
 

@@ -7,9 +7,10 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from envs.lqr import LQRParams, RedundantLQREnv
-from rwdr.hooks import first_episode_mask, returns_to_go, time_features
+from rwdr.builders import EVAL_SEED_OFFSET
 from rwdr.recorder import BASE_COLUMNS
-from rwdr.train import EVAL_SEED_OFFSET, run
+from rwdr.refit import first_episode_mask, returns_to_go, time_features
+from rwdr.train import run
 from tests.support.cli import ROOT, TINY_PIXELWORLD, read_metrics, rwdr_train
 
 CONF = str(ROOT / "conf")

@@ -3,7 +3,7 @@
 Lillicrap et al. (ICLR 2016), on TorchRL: ``DDPGLoss`` (target actor and target critic, TD(0)),
 ``SoftUpdate(tau)``, a ``TensorDictReplayBuffer`` over a ``LazyTensorStorage`` and
 ``OrnsteinUhlenbeckProcessModule`` exploration, on exactly the environment steps of a REPS run:
-each iteration the TorchRL ``Collector`` of :func:`rwdr.train.make_collector` samples
+each iteration the TorchRL ``Collector`` of :func:`rwdr.builders.make_collector` samples
 ``task.episodes`` episodes of ``task.horizon`` steps, and each row's first episode (rows restart
 after an early delivery, like the REPS refit) goes to the replay buffer. After each batch,
 ``round(updates_per_step * transitions added)`` gradient steps follow, once the buffer holds
@@ -53,10 +53,11 @@ from torchrl.envs import DTypeCastTransform, InitTracker, TransformedEnv
 from torchrl.modules import Actor, OrnsteinUhlenbeckProcessModule, ValueOperator
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
+from rwdr.builders import EVAL_SEED_OFFSET, make_collector
 from rwdr.config import ConfigError
 from rwdr.evaluate import evaluate, evaluation_columns
-from rwdr.hooks import episode_batch, first_episode_mask
 from rwdr.recorder import namespaced_scalars, open_run_outputs, write_summary
+from rwdr.refit import episode_batch, first_episode_mask
 from rwdr.tasks import Task
 
 # Lillicrap et al. (2016), Sec. 7: final layers of actor and critic U[-3e-3, 3e-3], "to ensure the
@@ -345,8 +346,6 @@ DDPG_COLUMNS = (
 # -- the run -----------------------------------------------------------------------------------
 def run_ddpg(cfg: DictConfig, task: Task, run_dir: Path) -> dict:
     """``cfg.iterations`` iterations of collect -> replay -> updates -> (evaluate); the summary."""
-    from rwdr.train import EVAL_SEED_OFFSET, make_collector
-
     start = time.perf_counter()
     b = cfg.baseline
     device = torch.device(cfg.device)
