@@ -219,7 +219,11 @@ def fail(run_dir: Path, message: str, code: int) -> None:
     exit_with(message, code)
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+# an absolute path: the same folder whether this module runs as __main__ or is imported
+CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> float | None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     if cfg.skip_finished and (run_dir / "summary.json").exists():

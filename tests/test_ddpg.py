@@ -99,7 +99,8 @@ def test_tiny_run_writes_metrics_summary_and_tensorboard(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
 
     with open(tmp_path / "metrics.csv") as file:
-        rows = list(csv.DictReader(file))
+        start, *rows = list(csv.DictReader(file))
+    assert start["iteration"] == "0" and start["eval_return"] != "" and start["train_return"] == ""
     assert [int(r["iteration"]) for r in rows] == [1, 2]
     assert list(rows[0])[: len(BASE_COLUMNS)] == list(BASE_COLUMNS)
     assert [int(r["env_steps"]) for r in rows] == [120, 240]

@@ -20,6 +20,7 @@ from tests.support.cli import (
     TINY_PIXELWORLD,
     read_metrics,
     rwdr_train,
+    rwdr_train_in_process,
     train_command,
     train_environment,
 )
@@ -264,15 +265,30 @@ if not torch.cuda.is_available():
     CATALOGUE.append((["device=cuda"], "device"))
 
 
+def with_run_dir(overrides, folder) -> list[str]:
+    if any(o.startswith("hydra.run.dir") for o in overrides):
+        return list(overrides)
+    return [*overrides, f"hydra.run.dir={folder}"]
+
+
 @pytest.mark.parametrize(("overrides", "names"), CATALOGUE, ids=lambda v: " ".join(v))
 def test_bad_invocation_fails_with_one_line_naming_it(tmp_path, overrides, names):
-    folder = [] if any(o.startswith("hydra.run.dir") for o in overrides) else [tmp_path]
-    result = rwdr_train(*overrides, *(f"hydra.run.dir={f}" for f in folder), check=False)
-    lines = result.stderr.strip().splitlines()
-    assert result.returncode == 2
+    code, stderr = rwdr_train_in_process(*with_run_dir(overrides, tmp_path))
+    lines = stderr.strip().splitlines()
+    assert code == 2
     assert len(lines) == 1 and lines[0].startswith("rwdr: error:") and names in lines[0], lines
-    assert "Traceback" not in result.stderr
+    assert "Traceback" not in stderr
     assert not (tmp_path / "metrics.csv").exists()
+
+
+@pytest.mark.parametrize("case", [0, 9, 27], ids=lambda i: " ".join(CATALOGUE[i][0]))
+def test_bad_invocation_from_the_shell_exits_2_with_one_line(tmp_path, case):
+    """A few catalogue cases in a fresh interpreter: the real exit status and stderr."""
+    overrides, names = CATALOGUE[case]
+    result = rwdr_train(*with_run_dir(overrides, tmp_path), check=False)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2 and len(lines) == 1 and names in lines[0], lines
+    assert "Traceback" not in result.stderr
 
 
 def test_catalogue_is_at_least_twenty_cases():

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import os
 import subprocess
 import sys
@@ -49,3 +51,20 @@ def read_metrics(folder: Path, include_start: bool = False) -> list[dict]:
     with open(folder / "metrics.csv") as file:
         rows = list(csv.DictReader(file))
     return rows if include_start else [row for row in rows if row["iteration"] != "0"]
+
+
+def rwdr_train_in_process(*overrides) -> tuple[int | None, str]:
+    """``python -m rwdr.train`` in this interpreter: (exit status, stderr). For invocations that
+    stop at start (config errors): one fresh interpreter each cost ~8 s, this ~0.3 s."""
+    import rwdr.train
+
+    argv, stderr, code = sys.argv, io.StringIO(), 0
+    sys.argv = [rwdr.train.__file__, *overrides]
+    try:
+        with contextlib.redirect_stderr(stderr):
+            rwdr.train.cli()
+    except SystemExit as exit_:
+        code = exit_.code
+    finally:
+        sys.argv = argv
+    return code, stderr.getvalue()
