@@ -12,7 +12,7 @@ from rwdr.contextual import ContextualRefitStepper, EpisodeWindow
 from rwdr.objectives import make_algorithm
 from rwdr.policies import LinearGaussianHead
 from rwdr.reducers import make_reducer
-from tests.support.cli import read_metrics, rwdr_train
+from tests.support.cli import read_metrics, rwdr_train, rwdr_train_in_process
 
 
 def test_window_keeps_the_last_episodes_in_order():
@@ -99,13 +99,22 @@ TINY_TETHERBALL = [
     "eval.episodes=6",
     "eval.every=2",
     "reducer.pretrain_samples=200",
+    "task.standardize_samples=200",
     "log.progress=false",
 ]
 
 
 @pytest.mark.parametrize("reducer", ["none", "pca", "rwpca", "pre_pca", "cmi"])
 def test_tetherball_runs_with_every_reducer(tmp_path, reducer):
-    rwdr_train(*TINY_TETHERBALL, "iterations=2", f"reducer={reducer}", f"hydra.run.dir={tmp_path}")
+    """Also with the preset's dims_rule=controller, which pre_pca, cmi and none ignore."""
+    overrides = (
+        *TINY_TETHERBALL,
+        "iterations=2",
+        f"reducer={reducer}",
+        f"hydra.run.dir={tmp_path}",
+    )
+    code, stderr = rwdr_train_in_process(*overrides)
+    assert code == 0, stderr[-3000:]
     rows = read_metrics(tmp_path)
     assert [int(r["episodes"]) for r in rows] == [8, 16]
     for split in ("train", "eval"):
@@ -119,11 +128,13 @@ def test_tetherball_runs_with_every_reducer(tmp_path, reducer):
 
 
 def test_tetherball_resume_continues_the_window_exactly(tmp_path):
-    rwdr_train(*TINY_TETHERBALL, "iterations=4", f"hydra.run.dir={tmp_path / 'whole'}")
-    rwdr_train(*TINY_TETHERBALL, "iterations=2", f"hydra.run.dir={tmp_path / 'part'}")
-    rwdr_train(
-        *TINY_TETHERBALL, "iterations=4", "resume=true", f"hydra.run.dir={tmp_path / 'part'}"
-    )
+    for overrides in (
+        ["iterations=4", f"hydra.run.dir={tmp_path / 'whole'}"],
+        ["iterations=2", f"hydra.run.dir={tmp_path / 'part'}"],
+        ["iterations=4", "resume=true", f"hydra.run.dir={tmp_path / 'part'}"],
+    ):
+        code, stderr = rwdr_train_in_process(*TINY_TETHERBALL, *overrides)
+        assert code == 0, stderr[-3000:]
 
     def strip(rows):
         return [{k: v for k, v in r.items() if k != "seconds"} for r in rows]
@@ -149,10 +160,3 @@ def test_first_tetherball_refit_keeps_the_imitation_start(tmp_path):
     assert all(r["kl"] == "" for r in rows[:-1]) and rows[-1]["kl"] != ""  # waited, then refit
     before, after = float(start["eval_return_rate"]), float(rows[-1]["eval_return_rate"])
     assert after >= before - 0.05, (before, after)
-
-
-@pytest.mark.parametrize("reducer", ["pre_pca", "cmi", "none"])
-def test_controller_rule_preset_runs_with_reducers_that_ignore_it(tmp_path, reducer):
-    """task=tetherball sets dims_rule=controller; the reducers it does not apply to run."""
-    rwdr_train(*TINY_TETHERBALL, "iterations=3", f"reducer={reducer}", f"hydra.run.dir={tmp_path}")
-    assert len(read_metrics(tmp_path)) == 3
