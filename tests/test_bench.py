@@ -30,6 +30,7 @@ def report(tmp_path_factory):
     return text
 
 
+@pytest.mark.slow  # trains six methods: make test-slow
 def test_quick_bench_writes_every_item_with_a_verdict(report):
     for item in ITEMS:
         assert f"## {item}" in report, item
@@ -40,6 +41,7 @@ def test_quick_bench_writes_every_item_with_a_verdict(report):
         assert re.search(r"\*\*(not )?met\*\*", section), section.splitlines()[0]
 
 
+@pytest.mark.slow  # trains six methods: make test-slow
 def test_report_header_names_the_machine_the_command_and_the_gpu_gap(report):
     assert "torch " + torch.__version__ in report
     assert "python -m rwdr.bench --quick" in report

@@ -614,6 +614,7 @@ def test_cmi_uncentred_forward_is_plain_selection():
     torch.testing.assert_close(reducer(features), features[:, reducer.selected])
 
 
+@pytest.mark.slow  # a wall-clock assertion: make test-slow
 def test_cmi_full_size_is_reasonably_fast():
     """N=25000 samples, m=441 pixel-like features, k=256 (the paper's pixelworld setting)."""
     g = torch.Generator().manual_seed(0)

@@ -206,7 +206,7 @@ def test_trust_region_regulator_with_irrelevant_features_never_collapses(tmp_pat
 
 
 def test_start_controller_is_evaluated_at_iteration_zero(tmp_path):
-    rwdr_train("task=lqr", "iterations=2", "eval.every=2", f"hydra.run.dir={tmp_path}")
+    run(quiet_config("task=lqr", "iterations=2", "eval.every=2"), tmp_path)
     start, *rows = read_metrics(tmp_path, include_start=True)
     assert start["iteration"] == "0" and start["env_steps"] == "0"
     assert start["eval_return"] != "" and start["train_return"] == "" and start["kl"] == ""
