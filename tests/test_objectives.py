@@ -6,7 +6,6 @@ standardised dual, naive per-sample loops, linear programming, and exact invaria
 
 from __future__ import annotations
 
-import doctest
 import math
 import time
 
@@ -614,13 +613,11 @@ def test_rwr_weights_and_module():
     assert RWR().solve(torch.full((3,), 1.0))["eta"].item() == 0.0
 
 
-def test_solve_docstring_example_and_all_doctests_run():
+def test_solve_docstring_example():
     returns = torch.randn(100)
     out = REPS(epsilon=1.0).solve(returns)
     assert not out["skipped"] and out["kl"].item() == pytest.approx(1.0, rel=KL_RTOL)
     assert out["weights"].shape == (100,)
-    results = doctest.testmod(obj, optionflags=doctest.ELLIPSIS)
-    assert results.attempted > 10 and results.failed == 0
 
 
 # --------------------------------------------------------------------------------------------

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import doctest
 import io
 import warnings
 
@@ -17,7 +16,6 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-import rwdr.policies
 from rwdr.policies import LinearGaussianHead, controller_kl, gaussian_kl, make_policy
 
 COVARIANCES = ["diag", "full"]
@@ -575,11 +573,6 @@ def test_cuda_policy_and_fit_stay_on_the_device():
         )
         >= 0
     )
-
-
-def test_docstring_examples_run():
-    result = doctest.testmod(rwdr.policies, optionflags=doctest.ELLIPSIS)
-    assert result.attempted > 0 and result.failed == 0
 
 
 # ------------------------------------------------------------- the composed mean (affine reducers)

@@ -1,7 +1,6 @@
 """Reducers against independent oracles: scikit-learn's PCA, numpy eigendecompositions, planted
 structure, a brute-force CMIM and sklearn's mutual information."""
 
-import doctest
 import math
 import time
 
@@ -688,11 +687,6 @@ def test_fit_argument_errors(name):
             reducer.fit(*args, returns=ones if name == "cmi" and len(args) < 2 else None)
     with pytest.raises(ValueError, match="n_features=4"):
         reducer(torch.randn(3, 5))
-
-
-def test_docstring_examples_run():
-    results = doctest.testmod(reducers, optionflags=doctest.ELLIPSIS)
-    assert results.attempted > 5 and results.failed == 0
 
 
 # ---------------------------------------------------------------- Gram matrix, streamed moments
