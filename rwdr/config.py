@@ -14,11 +14,17 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-TASKS = ("pixelworld", "gym", "lqr", "tetherball")
-REDUCERS = ("none", "pca", "rwpca", "kpca", "pre_pca", "cmi")
-ALGORITHMS = ("reps", "rwr")
+from rwdr.objectives import ADVANTAGES
+from rwdr.objectives import ALGORITHMS as ALGORITHM_CLASSES
+from rwdr.policies import COVARIANCE_TYPES
+from rwdr.reducers import DIMS_RULES, WEIGHTINGS
+from rwdr.reducers import REDUCERS as REDUCER_CLASSES
+
+# The choices each group or key allows: the modules that implement them own the lists.
+TASKS = ("pixelworld", "gym", "lqr", "tetherball")  # rwdr.tasks.make_task
+REDUCERS = tuple(REDUCER_CLASSES)
+ALGORITHMS = tuple(ALGORITHM_CLASSES)
 BASELINES = ("none", "ddpg")
-DIMS_RULES = ("threshold", "monotone", "controller")  # rwdr.reducers.DIMS_RULES
 
 
 class ConfigError(ValueError):
@@ -228,9 +234,9 @@ def validate(cfg: DictConfig) -> DictConfig:
             "threshold or monotone with reducer=kpca (its eigenproblem's rows are landmarks)",
             "controller",
         )
-    _choice(cfg, "reducer.weighting", ("rows", "cov"))
-    _choice(cfg, "algo.advantage", ("return_to_go", "bellman"))
-    _choice(cfg, "policy.covariance", ("diag", "full"))
+    _choice(cfg, "reducer.weighting", WEIGHTINGS)
+    _choice(cfg, "algo.advantage", ADVANTAGES)
+    _choice(cfg, "policy.covariance", COVARIANCE_TYPES)
     compact = cfg.baseline.compact_observations  # a bool override arrives as "True" / "False"
     _require(
         str(compact).lower() in ("auto", "true", "false"),

@@ -69,3 +69,9 @@ def symmetric_eigh(matrix: Tensor) -> tuple[Tensor, Tensor]:
         values, vectors = np.linalg.eigh(matrix.numpy())
         return torch.from_numpy(values), torch.from_numpy(vectors)
     return torch.linalg.eigh(matrix)
+
+
+def with_constant_column(features: Tensor) -> Tensor:
+    """``[1, features]`` for features [N, p] -> [N, p + 1] (the bias of a linear map, in the
+    features' dtype and device)."""
+    return torch.cat([torch.ones_like(features[:, :1]), features], dim=1)

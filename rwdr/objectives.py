@@ -81,7 +81,7 @@ import torch
 from tensordict import NestedKey, TensorDict, TensorDictBase
 from torchrl.objectives import LossModule
 
-from rwdr.linalg import gram_matrix, symmetric_eigh
+from rwdr.linalg import gram_matrix, symmetric_eigh, with_constant_column
 
 __all__ = [
     "AffineAdvantage",
@@ -130,12 +130,6 @@ def _mat(x: torch.Tensor | None, n: int, device: torch.device | None = None) -> 
     if x.dim() != 2 or x.shape[0] != n:
         raise ValueError(f"expected features of shape [{n}, p], got {tuple(x.shape)}")
     return x.to(DTYPE)
-
-
-def _with_constant(features: torch.Tensor) -> torch.Tensor:
-    """psi = [1, features] ([N, p] -> [N, p + 1])."""
-    ones = torch.ones(features.shape[0], 1, dtype=features.dtype, device=features.device)
-    return torch.cat([ones, features], dim=1)
 
 
 # --------------------------------------------------------------------------------------------
@@ -187,8 +181,8 @@ def bellman_error_terms(
     """
     r = _vec(reward)
     n = r.shape[0]
-    psi = _with_constant(_mat(features, n))
-    psi_next = _with_constant(_mat(next_features, n))
+    psi = with_constant_column(_mat(features, n))
+    psi_next = with_constant_column(_mat(next_features, n))
     if terminated is None:
         alive = torch.ones(n, dtype=DTYPE, device=r.device)
     else:
@@ -255,7 +249,7 @@ def episodic_advantage_terms(
 ) -> AffineAdvantage:
     """Contextual episodic REPS: ``b = J``, ``A = -psi(s)``, linear term ``c = mean_i psi(s_i)``."""
     j = _vec(returns)
-    psi = _with_constant(_mat(features, j.shape[0], j.device))
+    psi = with_constant_column(_mat(features, j.shape[0], j.device))
     return AffineAdvantage(j, -psi, psi.mean(0))
 
 

@@ -29,6 +29,8 @@ from tensordict.nn.probabilistic import interaction_type
 from torch import nn
 from torchrl.modules import IndependentNormal
 
+from rwdr.linalg import with_constant_column
+
 RELATIVE_EIGENVALUE_FLOOR = 1e-12  # full Sigma: eigenvalues >= this x the largest (Cholesky)
 
 COVARIANCE_TYPES = ("diag", "full")
@@ -179,7 +181,7 @@ class LinearGaussianHead(nn.Module):
         if not bias_correction > 0:
             return {"skipped": True, "reason": "all weight on one sample (Z = 0)"}
 
-        inputs = with_bias_column(features.to(torch.float64))
+        inputs = with_constant_column(features.to(torch.float64))
         targets = actions.to(torch.float64)
         coefficients = weighted_ridge_least_squares(inputs, targets, w, self.ridge)
         residuals = targets - inputs @ coefficients
@@ -310,11 +312,6 @@ def _invalid_weights_reason(weights: torch.Tensor) -> str | None:
     if not weights.sum() > 0:
         return "weights sum to zero"
     return None
-
-
-def with_bias_column(features: torch.Tensor) -> torch.Tensor:
-    """[1, phi~] for features [N, n] -> [N, n + 1]."""
-    return torch.cat([torch.ones_like(features[:, :1]), features], dim=1)
 
 
 def weighted_ridge_least_squares(

@@ -43,12 +43,8 @@ from dataclasses import dataclass
 
 import torch
 
-from rwdr.policies import (
-    LinearGaussianHead,
-    controller_kl,
-    weighted_ridge_least_squares,
-    with_bias_column,
-)
+from rwdr.linalg import with_constant_column
+from rwdr.policies import LinearGaussianHead, controller_kl, weighted_ridge_least_squares
 
 BISECTION_STEPS = 60  # halvings of [0, 1]: the step to 1e-18, far below any bound's meaning
 STORAGE_RETRIES = 4  # re-aims when rounding to the head's dtype lands past the bound
@@ -101,7 +97,7 @@ def project_controller(
 
     Uniform weights: the trust region averages the KL uniformly over the batch's states.
     """
-    inputs = with_bias_column(features.to(torch.float64))
+    inputs = with_constant_column(features.to(torch.float64))
     uniform = torch.full_like(inputs[:, 0], 1.0 / inputs.shape[0])
     coefficients = weighted_ridge_least_squares(inputs, old_loc, uniform, ridge)
     return coefficients[0], coefficients[1:].T
