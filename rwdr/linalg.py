@@ -74,4 +74,4 @@ def symmetric_eigh(matrix: Tensor) -> tuple[Tensor, Tensor]:
 def with_constant_column(features: Tensor) -> Tensor:
     """``[1, features]`` for features [N, p] -> [N, p + 1] (the bias of a linear map, in the
     features' dtype and device)."""
-    return torch.cat([torch.ones_like(features[:, :1]), features], dim=1)
+    return torch.cat([features.new_ones(features.shape[0], 1), features], dim=1)  # p = 0 too
