@@ -17,7 +17,7 @@ device: cpu            # cpu | cuda[:N]
 # and 17.4 s with 2 while another process loaded the second core). Sweeps run one job per core.
 threads: 1
 iterations: 50         # at most (fewer with stop_on_convergence)
-kl_stop: 0.1           # SPEC §1 step 7: KL(pi_new || pi_old) averaged over the batch's states
+kl_stop: 0.1           # docs/method.md, Algorithm 1 step 7: KL(pi_new || pi_old) averaged over the batch's states
 # Off by default: measured on pixelworld, the controller KL is ~0.04-0.09 from iteration 1 on while
 # the return still climbs (-800 -> -90 over 4 iterations), so the rule would stop at iteration 1.
 stop_on_convergence: false

@@ -68,14 +68,14 @@ from torchrl.envs import EnvBase
 
 from envs.specs import done_spec, flag_spec
 
-# Guard for cell indices (in cells): the SPEC's floor/ceil are meant in exact arithmetic, and
+# Guard for cell indices (in cells): the image rule's floor/ceil are meant in exact arithmetic, and
 # positions are float32.
 _INDEX_EPS = 1e-5
 
 
 @dataclass(frozen=True)
 class PixelWorldParams:
-    """Every number of the task (SPEC §2); the defaults are the SPEC's."""
+    """Every number of the task (docs/method.md "Pixelworld"); defaults: the paper's and mips'."""
 
     coin: tuple[float, float] = (0.2, 0.1)
     goal: tuple[float, float] = (0.9, 0.8)

@@ -115,9 +115,9 @@ class AlgoConf:
     name: str = MISSING
     epsilon: float = MISSING  # KL bound (REPS)
     advantage: str = "return_to_go"  # return_to_go | bellman (REPS step-based)
-    ridge: float = 1e-3  # on v, standardised features (SPEC §5)
-    standardize: bool = True  # psi standardised and returns scaled inside the dual (SPEC §5)
-    time_features: bool = True  # t/T, (t/T)^2, (t/T)^3 in psi (SPEC §5)
+    ridge: float = 1e-3  # on v, standardised features (docs/method.md, "Hazards")
+    standardize: bool = True  # psi standardised, returns scaled in the dual (method.md "Hazards")
+    time_features: bool = True  # t/T, (t/T)^2, (t/T)^3 in psi (docs/method.md, "Hazards")
     beta: float = 10.0  # RWR temperature
     max_iter: int = 100  # L-BFGS iterations per round of the dual (conf/algo/reps.yaml)
     max_restarts: int = 5  # further rounds while the dual still falls
@@ -153,7 +153,8 @@ class LogConf:
 
 @dataclass
 class BaselineConf:
-    """``none`` (the REPS learner) or ``ddpg`` (TorchRL DDPG on the raw features; SPEC §4)."""
+    """``none`` (the REPS learner) or ``ddpg`` (TorchRL DDPG on the raw features;
+    docs/method.md, "Baselines")."""
 
     name: str = "none"
     actor_lr: float = 1e-4
@@ -184,7 +185,7 @@ class Config:
     device: str = "cpu"
     threads: int = 1  # torch CPU threads (see conf/config.yaml)
     iterations: int = 50  # at most; see stop_on_convergence
-    kl_stop: float = 0.1  # SPEC §1 step 7
+    kl_stop: float = 0.1  # docs/method.md, Algorithm 1 step 7
     stop_on_convergence: bool = False
     method: str = "custom"  # a Fig. 4 method name when set through the method group
     skip_finished: bool = False  # a run folder with summary.json is not run again (sweeps)

@@ -17,7 +17,7 @@ Every REPS advantage used here is affine in the value-function parameters ``v`` 
 
 One solver, :func:`solve_reps_dual`, minimises the dual (Eq. 6) for all three forms with
 ``torch.optim.LBFGS(line_search_fn="strong_wolfe")`` in float64. The measured hazards of
-SPEC section 5 are handled as follows:
+docs/method.md, "Hazards" are handled as follows:
 
 * **Feature standardisation** (``standardize=True`` in the modules): before the affine terms are
   built, every feature column is standardised to zero mean and unit (population) standard
@@ -951,7 +951,7 @@ class REPS(LossModule):
         return self._solve(advantage, scaling)
 
     def solve(self, returns: torch.Tensor, features: torch.Tensor | None = None) -> TensorDict:
-        """Contextual episodic REPS weights (SPEC section 1, tetherball).
+        """Contextual episodic REPS weights (docs/method.md, "Weights").
 
         ``g(eta, v) = eta*eps + mean_i V(s_i) + eta*log(mean_i exp((J_i - V(s_i))/eta))``.
 

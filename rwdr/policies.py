@@ -1,6 +1,6 @@
 """Linear-Gaussian controller pi(u | phi~(x)) = N(k + K phi~(x), Sigma) and its TensorDict policy.
 
-SPEC §1 "Controller" (paper Sec. III; mips ``GaussianLinearDiag``/``GaussianLinearFull``):
+docs/method.md, "Controller" (paper Sec. III; mips ``GaussianLinearDiag``/``GaussianLinearFull``):
 
 * :class:`LinearGaussianHead` holds ``k`` [a], ``K`` [a, n] and ``scale_tril`` [a, a] (the Cholesky
   factor of Sigma; kept diagonal for ``covariance="diag"``) as *buffers*: REPS refits them in
@@ -8,13 +8,14 @@ SPEC §1 "Controller" (paper Sec. III; mips ``GaussianLinearDiag``/``GaussianLin
   The number of features ``n`` follows the reducer: ``fit`` replaces the buffers with new shapes
   and ``load_state_dict`` resizes them to the stored ``n``.
 * :func:`gaussian_kl` and :func:`controller_kl` give the closed-form KL used by the stopping rule
-  (SPEC §1 step 7), also between controllers that read features of different dimension.
+  (docs/method.md, Algorithm 1 step 7), also between controllers that read features of
+  different dimension.
 * :func:`make_policy` chains reducer -> head -> sampler into one
   :class:`LinearGaussianPolicy` (a :class:`~tensordict.nn.TensorDictModuleBase`) that samples
   under ``ExplorationType.RANDOM`` (its default) and returns ``loc`` under ``DETERMINISTIC``.
 
 Actions are never clipped here, neither by the fit nor by the policy: the environment clips them
-to its action space (SPEC §1).
+to its action space (docs/method.md, "Controller").
 """
 
 from __future__ import annotations
@@ -398,7 +399,8 @@ def controller_kl(
     old_head: LinearGaussianHead,
     old_features: torch.Tensor,
 ) -> torch.Tensor:
-    """Mean over states of KL(pi_new(.|x) || pi_old(.|x)) in float64 (SPEC §1 step 7).
+    """Mean over states of KL(pi_new(.|x) || pi_old(.|x)) in float64 (docs/method.md,
+    Algorithm 1 step 7).
 
     The two controllers may read different features of the same states (one row per state in
     both), of different dimensions: ``new_features`` = phi~_new(x) [N, n_new] and

@@ -34,7 +34,7 @@ def returns_to_go(reward: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 def time_features(step: torch.Tensor, horizon: int) -> torch.Tensor:
-    """[N, 3]: t/T, (t/T)^2, (t/T)^3 (SPEC §5: V must see the time on finite horizons)."""
+    """[N, 3]: t/T, (t/T)^2, (t/T)^3: V must see the time (docs/method.md, "Hazards")."""
     tau = step.float().reshape(-1, 1) / horizon
     return torch.cat([tau, tau**2, tau**3], -1)
 

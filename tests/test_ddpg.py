@@ -1,4 +1,5 @@
-"""The DDPG baseline (SPEC §4): outputs of a tiny run, the architecture, the optimisers, the
+"""The DDPG baseline (docs/method.md "Baselines"): outputs of a tiny run, the architecture, the
+optimisers, the
 soft target update, the TD(0) target, OU exploration, and learning on a contextual bandit."""
 
 import csv

@@ -422,7 +422,7 @@ def test_feature_affine_rescaling_does_not_change_weights():
 
 
 # --------------------------------------------------------------------------------------------
-# SPEC section 5 hazard: short episodes, many features -> dual unbounded below in v
+# docs/method.md "Hazards": short episodes, many features -> dual unbounded below in v
 # --------------------------------------------------------------------------------------------
 def short_episodes(seed: int, n_episodes: int = 30, p: int = 200) -> TensorDict:
     """2-3 step episodes whose features drift far (final - initial) relative to their spread."""

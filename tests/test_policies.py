@@ -100,7 +100,8 @@ def linear_gaussian_data(n_samples, n_features, n_actions, seed, covariance="ful
 
 
 def numpy_weighted_ml(phi, u, d, ridge=0.0):
-    """Independent oracle: weighted (ridge) least squares + SPEC's Z-corrected covariance."""
+    """Independent oracle: weighted (ridge) least squares + the Z-corrected covariance
+    (docs/method.md, "Controller")."""
     phi, u, d = (np.asarray(t, dtype=np.float64) for t in (phi, u, d))
     w = d / d.sum()
     X = np.hstack([np.ones((len(phi), 1)), phi])
@@ -245,7 +246,7 @@ def test_integer_weights_equal_repeated_samples(covariance):
     )
     torch.testing.assert_close(weighted.k, repeated.k, atol=1e-6, rtol=1e-6)
     torch.testing.assert_close(weighted.K, repeated.K, atol=1e-6, rtol=1e-6)
-    # the ML numerators agree; the SPEC's Z differs: 1 - sum c^2 / C^2 against 1 - 1 / C
+    # the ML numerators agree; the Z of docs/method.md differs: 1 - sum c^2 / C^2 against 1 - 1 / C
     total = counts.sum()
     z_weighted = float(1 - (counts**2).sum() / total**2)
     z_repeated = float(1 - 1 / total)

@@ -332,7 +332,7 @@ UNGUARDED_SMALL_REASON = (
     "so L-BFGS steps lower it by less than the absolute tolerance_change (1e-14) long before "
     "the optimum (return_to_go converges with tolerance_change=0; bellman and the episodic "
     "form stay ill-conditioned in those units): converged=False, duality gap 1e-2 to 1e3 "
-    "std(b). The guarded default scales the returns (SPEC section 5: L-BFGS needs it)."
+    "std(b). The guarded default scales the returns (docs/method.md 'Hazards': L-BFGS needs it)."
 )
 
 

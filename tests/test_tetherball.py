@@ -1,4 +1,5 @@
-"""Tetherball (SPEC §3): env checker, determinism, batch == single, winding, hand-checked rewards,
+"""Tetherball (docs/method.md "Tetherball"): env checker, determinism, batch == single, winding,
+hand-checked rewards,
 instability flag, malformed actions, the scripted planner and rendering."""
 
 from __future__ import annotations

@@ -5,8 +5,8 @@ defaults:
 
 name: reps
 epsilon: 1.0               # KL bound (paper, pixelworld)
-advantage: return_to_go    # return_to_go (mips sREPS, default: SPEC §5) | bellman (paper Eq. 5)
-ridge: 1.0e-3              # on v, standardised features (SPEC §5)
+advantage: return_to_go    # return_to_go (mips sREPS, default: docs/method.md, "Hazards") | bellman (paper Eq. 5)
+ridge: 1.0e-3              # on v, standardised features (docs/method.md, "Hazards")
 standardize: true
 time_features: true
 # L-BFGS rounds of the dual: up to max_iter iterations each, then a restart (fresh history,

@@ -1,4 +1,4 @@
-# DDPG on the raw features (SPEC §4): python -m rwdr.train baseline=ddpg. Lillicrap et al.,
+# DDPG on the raw features (docs/method.md, "Baselines"): python -m rwdr.train baseline=ddpg. Lillicrap et al.,
 # "Continuous control with deep reinforcement learning", ICLR 2016, Sec. 7 "Experiment details".
 defaults:
   - base_baseline

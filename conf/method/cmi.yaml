@@ -1,5 +1,5 @@
 # @package _global_
-# Fig. 4 method "cmi": REPS with reducer=cmi (SPEC §4).
+# Fig. 4 method "cmi": REPS with reducer=cmi (docs/method.md, "Baselines").
 defaults:
   - override /reducer: cmi
   - override /baseline: none

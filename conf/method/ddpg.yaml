@@ -1,5 +1,5 @@
 # @package _global_
-# Fig. 4 method "ddpg": TorchRL DDPG on the raw features (SPEC §4).
+# Fig. 4 method "ddpg": TorchRL DDPG on the raw features (docs/method.md, "Baselines").
 defaults:
   - override /reducer: none
   - override /baseline: ddpg

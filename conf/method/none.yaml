@@ -1,5 +1,5 @@
 # @package _global_
-# Fig. 4 method "none": REPS with reducer=none (SPEC §4).
+# Fig. 4 method "none": REPS with reducer=none (docs/method.md, "Baselines").
 defaults:
   - override /reducer: none
   - override /baseline: none

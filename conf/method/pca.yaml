@@ -1,5 +1,5 @@
 # @package _global_
-# Fig. 4 method "pca": REPS with reducer=pca (SPEC §4).
+# Fig. 4 method "pca": REPS with reducer=pca (docs/method.md, "Baselines").
 defaults:
   - override /reducer: pca
   - override /baseline: none

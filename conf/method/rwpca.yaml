@@ -1,5 +1,5 @@
 # @package _global_
-# Fig. 4 method "rwpca": REPS with reducer=rwpca (SPEC §4).
+# Fig. 4 method "rwpca": REPS with reducer=rwpca (docs/method.md, "Baselines").
 defaults:
   - override /reducer: rwpca
   - override /baseline: none

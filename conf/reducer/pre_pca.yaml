@@ -6,4 +6,4 @@ defaults:
 name: pre_pca
 explained_variance: 0.99
 dims_rule: threshold
-pretrain_samples: 500000   # pixelworld (SPEC; tetherball: 10,000)
+pretrain_samples: 500000   # pixelworld (the paper; tetherball: 10,000)

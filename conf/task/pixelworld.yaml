@@ -1,4 +1,4 @@
-# Pixelworld (paper Sec. IV-A; SPEC §2). Every constant of the task, with the SPEC's default.
+# Pixelworld (paper Sec. IV-A; docs/method.md, "Pixelworld"). Every constant of the task, with its default.
 defaults:
   - base_pixelworld
   - _self_
@@ -19,7 +19,7 @@ grid_size: 21
 pickup_reward: 1.0      # reward of the pickup step (mips)
 delivery_reward: 1.0    # reward of the delivery step, which ends the episode (mips)
 penalty: 1.0            # added (negated) when blocked by the wall or out of bounds (mips)
-background_value: 0.0   # image codes (SPEC §2)
+background_value: 0.0   # image codes (docs/method.md, "Pixelworld")
 wall_value: -10.0
 agent_value: -5.0
 goal_value: 10.0

@@ -1,5 +1,5 @@
 # @package _global_
-# Robot tetherball (paper Sec. IV-B; SPEC §3): contextual episodic REPS on a public MuJoCo game
+# Robot tetherball (paper Sec. IV-B; docs/method.md, "Tetherball"): contextual episodic REPS on a public MuJoCo game
 # (envs/tetherball). One step = one turn: observation = the 20-variable context, action = the 24
 # DMP weights. This preset also sets the paper's learner values for the task (algo, policy, eval);
 # command-line overrides still win.

@@ -1,4 +1,4 @@
-"""Robot tetherball (paper Sec. IV-B, SPEC §3) in MuJoCo: ``rwdr/Tetherball-v0``.
+"""Robot tetherball (paper Sec. IV-B; docs/method.md) in MuJoCo: ``rwdr/Tetherball-v0``.
 
 * :mod:`envs.tetherball.model`: :class:`TetherballParams` (every constant) and the MJCF;
 * :mod:`envs.tetherball.sim`: :class:`TetherballSimulator`, many turns at once through

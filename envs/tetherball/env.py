@@ -15,7 +15,9 @@ __all__ = ["TetherballEnv"]
 
 
 class TetherballEnv(gym.Env):
-    """Robot tetherball (Parisi et al., IROS 2017, Sec. IV-B; SPEC §3), simulated in MuJoCo.
+    """Robot tetherball (Parisi et al., IROS 2017, Sec. IV-B), simulated in MuJoCo.
+
+    docs/method.md, "Tetherball".
 
     ## Description
     A ball hangs from a vertical pole (radius 0.05 m, 2 m high) by a rope of 16 capsule links

@@ -6,7 +6,7 @@ demonstrations in random contexts: each demonstration's DMP weights ``theta_i`` 
 contexts ``s_i`` (:func:`regress_policy`).
 
 Choices of :func:`regress_policy` (the same conventions as the controller's weighted ML refit,
-``rwdr.policies`` / SPEC §2, with uniform weights):
+``rwdr.policies`` / docs/method.md, "Pixelworld", with uniform weights):
 
 * Features ``X = [1, s]`` (intercept first). ``[k K] = argmin sum_i |theta_i - k - K s_i|^2 +
   lam |K|_F^2`` with the *relative* ridge ``lam = ridge * trace(X^T X) / (d + 1)``; the intercept

@@ -45,7 +45,7 @@ class TetherballParams:
     """Every constant of the tetherball game. Lengths in m, angles in rad, masses in kg, s."""
 
     # --- simulation --------------------------------------------------------------------
-    timestep: float = 0.002  # MuJoCo step (SPEC §3: 0.004 was unstable)
+    timestep: float = 0.002  # MuJoCo step (docs/method.md, "Tetherball": 0.004 was unstable)
     horizon: float = 2.0  # time limit of one turn
     chunk_time: float = 0.2  # turns are simulated in chunks; decided turns stop early
     integrator: str = "implicitfast"  # handles the servos' and the rope's damping implicitly
@@ -53,12 +53,12 @@ class TetherballParams:
     pole_radius: float = 0.05  # a wide pole: one turn takes ~0.4 m of rope
     pole_height: float = 2.0  # standing on the floor (z = 0)
     # --- rope and ball -----------------------------------------------------------------
-    n_links: int = 16  # capsules in the chain (SPEC §3: ~16 with two hinges each)
+    n_links: int = 16  # capsules in the chain, two hinges each (docs/method.md "Tetherball")
     rope_length: float = 1.2  # anchor to the ball's attachment point
-    link_radius: float = 0.006  # capsule radius of a rope link (SPEC §3)
-    link_mass: float = 0.004  # per link (SPEC §3)
+    link_radius: float = 0.006  # capsule radius of a rope link (docs/method.md, "Tetherball")
+    link_mass: float = 0.004  # per link (docs/method.md, "Tetherball")
     rope_damping: float = 0.002  # per hinge, N m s / rad
-    rope_armature: float = 1e-4  # per hinge (1e-5 went unstable, SPEC §3)
+    rope_armature: float = 1e-4  # per hinge (1e-5 went unstable, docs/method.md, "Tetherball")
     anchor_height: float = 1.9  # height of the rope's anchor on the pole's surface
     anchor_azimuth: float = math.pi  # where on the pole's circumference the anchor sits
     wound_pitch: float = 0.004  # height lost per wound link (keeps the turns apart)

@@ -1,4 +1,4 @@
-"""DDPG on the raw features (SPEC §4): ``python -m rwdr.train baseline=ddpg``.
+"""DDPG on the raw features (docs/method.md, "Baselines"): ``python -m rwdr.train baseline=ddpg``.
 
 Lillicrap et al. (ICLR 2016), on TorchRL: ``DDPGLoss`` (target actor and target critic, TD(0)),
 ``SoftUpdate(tau)``, a ``TensorDictReplayBuffer`` over a ``LazyTensorStorage`` and
