@@ -74,6 +74,7 @@ Examples:
 from __future__ import annotations
 
 import functools
+import inspect
 import math
 from dataclasses import dataclass
 
@@ -779,6 +780,14 @@ def solve_reps_dual(
 # --------------------------------------------------------------------------------------------
 # Loss modules
 # --------------------------------------------------------------------------------------------
+# the options REPS passes through to the solver (what it sets itself is left out)
+SOLVER_OPTIONS = tuple(
+    name
+    for name, parameter in inspect.signature(solve_reps_dual).parameters.items()
+    if parameter.kind is inspect.Parameter.KEYWORD_ONLY and name not in ("ridge", "scale_returns")
+)
+
+
 def _result_td(result: dict) -> TensorDict:
     return TensorDict({k: v.detach() for k, v in result.items()}, batch_size=[])
 
@@ -808,11 +817,10 @@ class REPS(LossModule):
         ridge_constant: ridge on the constant's coefficient (``None``: ``ridge``); it only
             matters for ``bellman`` with terminal steps (see :func:`solve_reps_dual`).
         feature_tol: relative std below which a feature column counts as constant (dropped).
-        max_iter, max_restarts, tolerance_grad, tolerance_change, history_size: L-BFGS.
-        eta_min, eta_max: bounds of eta in the dual's (scaled) units.
-        precondition: run L-BFGS on a whitened parametrisation of v (same minimiser).
-        convergence_tol: ``converged`` is reported when the largest gradient entry is below it.
-        max_kl_violation: skip if ``kl > epsilon * (1 + max_kl_violation)``.
+        **solver_options: any keyword option of :func:`solve_reps_dual` but ``ridge`` and
+            ``scale_returns`` (``SOLVER_OPTIONS``: L-BFGS budgets and tolerances, the eta bounds,
+            ``precondition``, ``recondition``, ``convergence_tol``, ``max_kl_violation``),
+            with its defaults there.
 
     Examples:
         >>> import torch
@@ -863,19 +871,8 @@ class REPS(LossModule):
         ridge: float = 1e-3,
         standardize: bool = True,
         *,
-        ridge_constant: float | None = None,
         feature_tol: float = 1e-8,
-        max_iter: int = 100,
-        max_restarts: int = 5,
-        tolerance_grad: float = 1e-9,
-        tolerance_change: float = 1e-14,
-        history_size: int = 100,
-        eta_min: float = 1e-10,
-        eta_max: float = 1e10,
-        precondition: bool = True,
-        recondition: bool = True,
-        convergence_tol: float = 1e-6,
-        max_kl_violation: float = 0.1,
+        **solver_options,
     ) -> None:
         if not epsilon > 0:
             raise ValueError(f"epsilon must be > 0, got {epsilon}")
@@ -883,26 +880,16 @@ class REPS(LossModule):
             raise ValueError(f"unknown advantage {advantage!r}; allowed: {list(ADVANTAGES)}")
         if ridge < 0:
             raise ValueError(f"ridge must be >= 0, got {ridge}")
+        unknown = sorted(set(solver_options) - set(SOLVER_OPTIONS))
+        if unknown:
+            raise TypeError(f"unknown REPS option(s) {unknown}; allowed: {list(SOLVER_OPTIONS)}")
         super().__init__()
         self.epsilon = float(epsilon)
         self.advantage = advantage
         self.ridge = float(ridge)
         self.standardize = bool(standardize)
         self.feature_tol = float(feature_tol)
-        self.solver_options = dict(
-            ridge_constant=ridge_constant,
-            max_iter=max_iter,
-            max_restarts=max_restarts,
-            tolerance_grad=tolerance_grad,
-            tolerance_change=tolerance_change,
-            history_size=history_size,
-            eta_min=eta_min,
-            eta_max=eta_max,
-            precondition=precondition,
-            recondition=recondition,
-            convergence_tol=convergence_tol,
-            max_kl_violation=max_kl_violation,
-        )
+        self.solver_options = solver_options  # the rest keep solve_reps_dual's defaults
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
