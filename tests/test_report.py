@@ -1,6 +1,6 @@
 """rwdr.report on synthetic sweep folders with planted numbers; metrics against scipy/rliable.
 
-The module is loaded from its file, not through ``rwdr/__init__`` (which imports torch): it
+The package is loaded from its folder, not through ``rwdr/__init__`` (which imports torch): it
 stands apart from the trainer, and this keeps the file's tests fast. ``test_cli_subprocess``
 runs it once as ``python -m rwdr.report``.
 """
@@ -16,8 +16,12 @@ import numpy as np
 import pytest
 from scipy import stats
 
-REPORT_PY = Path(__file__).resolve().parents[1] / "rwdr" / "report.py"
-_spec = importlib.util.spec_from_file_location("rwdr_report_standalone", REPORT_PY)
+REPORT_DIR = Path(__file__).resolve().parents[1] / "rwdr" / "report"
+_spec = importlib.util.spec_from_file_location(
+    "rwdr_report_standalone",
+    REPORT_DIR / "__init__.py",
+    submodule_search_locations=[str(REPORT_DIR)],
+)
 report = sys.modules[_spec.name] = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(report)
 
@@ -326,10 +330,11 @@ def test_cli_subprocess(sweep, tmp_path):
 
 def test_report_stands_apart_from_torch_and_the_trainer(sweep, tmp_path):
     """Loaded from its file alone (not through rwdr/__init__), it runs without torch."""
-    path = REPORT_PY
+    path, folder = REPORT_DIR / "__init__.py", str(REPORT_DIR)
     code = (
         "import importlib.util, sys\n"
-        f"spec = importlib.util.spec_from_file_location('report', {str(path)!r})\n"
+        f"spec = importlib.util.spec_from_file_location('report', {str(path)!r}, "
+        f"submodule_search_locations=[{folder!r}])\n"
         "m = sys.modules['report'] = importlib.util.module_from_spec(spec)\n"
         "spec.loader.exec_module(m)\n"
         f"assert m.main([{str(sweep)!r}, '--out', {str(tmp_path / 'alone')!r}]) == 0\n"
