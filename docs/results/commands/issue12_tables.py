@@ -4,7 +4,8 @@
     .venv/bin/python docs/results/commands/issue12_tables.py outputs/issue12/pixelworld \
         [--rate eval_delivery_rate] [--late 25]
 
-Columns: finished runs (with summary.json), the final rate, the mean
+Columns: finished runs (with summary.json), the start's rate (row 0, where the runs have
+one), the final rate, the mean
 and the worst of the evaluations after iteration ``--late`` (a collapse shows in the worst),
 the largest controller KL of any refit, refits where the trust region was infeasible, and the
 final dims. Mean +- std over runs.
@@ -12,16 +13,18 @@ final dims. Mean +- std over runs.
 
 import argparse
 import csv
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 
 
-def read(path: Path) -> list[dict]:
+def read(path: Path) -> tuple[dict | None, list[dict]]:
+    """(row 0, the start's evaluation, or None where the run has none; the iterations' rows)."""
     with open(path) as file:
-        return [r for r in csv.DictReader(file) if r["iteration"] != "0"]
+        rows = list(csv.DictReader(file))
+    start = rows[0] if rows and rows[0]["iteration"] == "0" else None
+    return start, [r for r in rows if r["iteration"] != "0"]
 
 
 def number(value: str) -> float:
@@ -42,10 +45,10 @@ def main() -> None:
     parser.add_argument("--late", type=int, default=25)
     args = parser.parse_args()
     print(
-        f"| condition | method | finished runs | final {args.rate} | mean after {args.late} "
-        f"| worst after {args.late} | max controller KL | infeasible refits | final dims |"
+        f"| condition | method | finished runs | start | final {args.rate} "
+        f"| mean after {args.late} | worst after {args.late} | max controller KL | infeasible refits | final dims |"
     )
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for condition in sorted(p for p in args.root.iterdir() if p.is_dir()):
         for method in sorted(p for p in condition.iterdir() if p.is_dir()):
             runs = [
@@ -56,7 +59,8 @@ def main() -> None:
             if not runs:
                 continue
             finals, means, worsts, kls, infeasible, dims = [], [], [], [], [], []
-            for rows in runs:
+            starts = [number(start[args.rate]) for start, _ in runs if start is not None]
+            for _, rows in runs:
                 evaluated = [r for r in rows if r[args.rate] != ""]
                 late = [number(r[args.rate]) for r in evaluated if int(r["iteration"]) > args.late]
                 finals.append(number(evaluated[-1][args.rate]))
@@ -66,7 +70,8 @@ def main() -> None:
                 infeasible.append(sum(int(number(r.get("tr_infeasible") or "0")) for r in rows))
                 dims.append(number(rows[-1]["dims"]))
             print(
-                f"| {condition.name} | {method.name} | {len(runs)} | {mean_std(finals)} "
+                f"| {condition.name} | {method.name} | {len(runs)} | {mean_std(starts)} "
+                f"| {mean_std(finals)} "
                 f"| {mean_std(means)} | {mean_std(worsts)} | {max(kls):.3g} "
                 f"| {sum(infeasible)} | {mean_std(dims, 0)} |"
             )
