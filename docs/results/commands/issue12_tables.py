@@ -46,7 +46,8 @@ def main() -> None:
     args = parser.parse_args()
     print(
         f"| condition | method | finished runs | start | final {args.rate} "
-        f"| mean after {args.late} | worst after {args.late} | max controller KL | infeasible refits | final dims |"
+        f"| mean after {args.late} | worst after {args.late} "
+        "| max controller KL | infeasible refits | final dims |"
     )
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for condition in sorted(p for p in args.root.iterdir() if p.is_dir()):
