@@ -629,137 +629,205 @@ def solve_reps_dual(
     inputs_finite = bool(torch.isfinite(b).all() and torch.isfinite(A).all())
     inputs_finite = inputs_finite and (c is None or bool(torch.isfinite(c).all()))
 
+    returns = _scaled_returns(b, scale_returns)
+    dual = _ScaledDual(
+        AffineAdvantage(returns.b, A, c),
+        epsilon,
+        ridge,
+        ridge if ridge_constant is None else ridge_constant,
+        eta_min,
+        eta_max,
+    )
+    # the free variables: x = log(eta - eta_min) first, then u with v = P u
+    params = torch.zeros(q + 1, dtype=DTYPE, device=b.device)
+    params[0] = returns.log_eta_start
+    params.requires_grad_(True)
+    if precondition and inputs_finite and n > 1 and q > 1:
+        dual.whiten(dual.eta_of(params[0].detach()))
+
+    num_iter = 0
+    lbfgs = dict(
+        max_iter=max_iter,
+        max_eval=int(max_iter * 1.25) + 1,  # function evaluations per L-BFGS round
+        tolerance_grad=tolerance_grad,
+        tolerance_change=tolerance_change,
+        history_size=history_size,
+    )
+    projection = None
+    if returns.constant and inputs_finite and n > 1:
+        projection, num_iter = _information_projection(
+            A, c, dual.P, epsilon, convergence_tol, **lbfgs
+        )
+    if projection is not None:  # bound inactive: eta at its floor, v = eta w
+        with torch.no_grad():
+            params[0] = math.log(eta_min) - 30.0
+            params[1:] = dual.eta_of(params[0]) * projection
+    elif inputs_finite and n > 0:
+        num_iter = _lbfgs_rounds(dual, params, lbfgs, max_restarts, recondition)
+    if inputs_finite and n > 0:
+        grad_max = dual.grad_max(params)
+    else:
+        grad_max = torch.tensor(math.nan, dtype=DTYPE, device=b.device)
+    return _dual_result(
+        dual,
+        params,
+        returns,
+        n,
+        inputs_finite,
+        max_kl_violation,
+        grad_max,
+        num_iter,
+        convergence_tol,
+    )
+
+
+@dataclass(frozen=True)
+class _ScaledReturns:
+    """The advantage's returns as the dual sees them: ``b = scale * b_s + shift``."""
+
+    b: torch.Tensor  # b_s
+    scale: torch.Tensor
+    shift: torch.Tensor
+    constant: bool  # all returns equal (up to _RETURN_CONST_TOL): the KL bound is inactive
+    log_eta_start: float  # where x = log(eta - eta_min) starts
+
+
+def _scaled_returns(b: torch.Tensor, scale_returns: bool) -> _ScaledReturns:
+    """Standardised returns (``scale_returns`` or constant returns) or the returns as they are;
+    the optimum in v and eta / scale is the same, and L-BFGS needs the unit scale."""
+    n = b.shape[0]
     zero = torch.zeros((), dtype=DTYPE, device=b.device)
     b_mean = b.mean() if n else zero
     b_std = b.std(correction=0) if n else zero
     constant = n == 0 or not bool(b_std > _RETURN_CONST_TOL * b.abs().max())
     if scale_returns or constant:
         scale = zero + 1.0 if constant else b_std
-        shift = b_mean
         b_s = torch.zeros_like(b) if constant else (b - b_mean) / b_std
-        x0 = 0.0
-    else:
-        scale, shift, b_s = zero + 1.0, zero, b
-        x0 = math.log(b_std.item()) if b_std.item() > 0 else 0.0
-    problem = AffineAdvantage(b_s, A, c)
-    log_eta_max = math.log(eta_max)
-    ridge_constant = ridge if ridge_constant is None else ridge_constant
+        return _ScaledReturns(b_s, scale, b_mean, constant, 0.0)
+    log_eta_start = math.log(b_std.item()) if b_std.item() > 0 else 0.0
+    return _ScaledReturns(b, zero + 1.0, zero, constant, log_eta_start)
 
-    def eta_of(x: torch.Tensor) -> torch.Tensor:
-        return eta_min + torch.exp(x.clamp(max=log_eta_max))
 
-    theta = torch.zeros(q + 1, dtype=DTYPE, device=b.device)
-    theta[0] = x0
-    theta.requires_grad_(True)
-    P = None
-    if precondition and inputs_finite and n > 1 and q > 1:
-        P, _ = _preconditioner(A, eta_of(theta[0].detach()), ridge, ridge_constant)
+class _ScaledDual:
+    """The dual in the solver's variables: ``eta = eta_min + exp(x)`` (x clamped at
+    log(eta_max)) and ``v = P u`` (``P`` the whitening, or the identity before :meth:`whiten`)."""
 
-    def v_of(u: torch.Tensor) -> torch.Tensor:
-        return u if P is None else P @ u
+    def __init__(self, problem, epsilon, ridge, ridge_constant, eta_min, eta_max):
+        self.problem = problem
+        self.epsilon, self.ridge, self.ridge_constant = epsilon, ridge, ridge_constant
+        self.eta_min, self.eta_max = eta_min, eta_max
+        self.log_eta_max = math.log(eta_max)
+        self.P = None
 
-    def objective(t: torch.Tensor) -> torch.Tensor:
-        return reps_dual(eta_of(t[0]), v_of(t[1:]), problem, epsilon, ridge, ridge_constant)
+    def eta_of(self, x: torch.Tensor) -> torch.Tensor:
+        return self.eta_min + torch.exp(x.clamp(max=self.log_eta_max))
 
-    def closure() -> torch.Tensor:
-        if theta.grad is not None:
-            theta.grad = None
-        g = objective(theta)
-        g.backward()
-        return g
+    def v_of(self, u: torch.Tensor) -> torch.Tensor:
+        return u if self.P is None else self.P @ u
 
-    num_iter, grad_max = 0, zero + float("nan")
-    max_eval = int(max_iter * 1.25) + 1  # function evaluations per L-BFGS round
-    projection = None
-    if constant and inputs_finite and n > 1:
-        projection, num_iter = _information_projection(
-            A,
-            c,
-            P,
-            epsilon,
-            convergence_tol,
-            max_iter=max_iter,
-            max_eval=max_eval,
-            tolerance_grad=tolerance_grad,
-            tolerance_change=tolerance_change,
-            history_size=history_size,
+    def whiten(self, eta: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+        """Set ``P = H^(-1/2)`` for the Hessian in v at ``weights`` (uniform: None); returns
+        ``P^-1``."""
+        self.P, P_inv = _preconditioner(
+            self.problem.A, eta, self.ridge, self.ridge_constant, weights
         )
-    if projection is not None:  # bound inactive: eta at its floor, v = eta w
-        with torch.no_grad():
-            theta[0] = math.log(eta_min) - 30.0
-            theta[1:] = eta_of(theta[0]) * projection
-    elif inputs_finite and n > 0:
-        previous = math.inf
-        crawled = False  # the last round ended on its budget of iterations or evaluations
-        for _ in range(max_restarts + 1):
-            if recondition and P is not None and crawled:
-                # the whitening no longer fits the Hessian (the weights have concentrated
-                # since it was computed): whiten with the one at the current weights
-                with torch.no_grad():
-                    v_now, eta_now = v_of(theta[1:]), eta_of(theta[0])
-                    weights_now = reps_weights(problem.delta(v_now), eta_now)
-                    P, P_inv = _preconditioner(A, eta_now, ridge, ridge_constant, weights_now)
-                    theta[1:] = P_inv @ v_now
-            opt = torch.optim.LBFGS(
-                [theta],
-                lr=1.0,
-                max_iter=max_iter,
-                max_eval=max_eval,
-                tolerance_grad=tolerance_grad,
-                tolerance_change=tolerance_change,
-                history_size=history_size,
-                line_search_fn="strong_wolfe",
-            )
-            opt.step(closure)
-            round_iterations = opt.state[theta].get("n_iter", 0)
-            # the round ended on its budget (iterations or function evaluations), not on a
-            # tolerance: L-BFGS was still making progress, slowly
-            evaluations = opt.state[theta].get("func_evals", 0)
-            crawled = round_iterations >= max_iter or evaluations >= max_eval
-            num_iter += round_iterations
-            value = closure().item()
-            if math.isfinite(value) and torch.isfinite(theta).all():
-                # exact minimisation over eta for the current v: escapes eta ~ eta_min, where
-                # the x-gradient exp(x) (eps - KL) vanishes even when KL > eps
-                with torch.no_grad():
-                    x_old = theta[0].item()
-                    delta = problem.delta(v_of(theta[1:]))
-                    theta[0] = _exact_log_eta(delta, epsilon, eta_min, eta_max)
-                polished = closure().item()
-                if not polished <= value:
-                    with torch.no_grad():
-                        theta[0] = x_old
-                    polished = closure().item()
-                value = polished
-            grad_u = theta.grad.abs().max().item()
-            if not (math.isfinite(value) and torch.isfinite(theta).all() and math.isfinite(grad_u)):
-                break
-            if grad_u <= tolerance_grad or not previous - value > tolerance_change:
-                break
-            previous = value
-    if inputs_finite and n > 0:
-        # gradient in the dual's own variables (x, v) for the report
-        xv = torch.cat([theta.detach()[:1], v_of(theta.detach()[1:])]).requires_grad_(True)
-        reps_dual(eta_of(xv[0]), xv[1:], problem, epsilon, ridge, ridge_constant).backward()
-        grad_max = xv.grad.abs().max()
+        return P_inv
 
+    def value(self, eta: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        return reps_dual(eta, v, self.problem, self.epsilon, self.ridge, self.ridge_constant)
+
+    def closure(self, params: torch.Tensor):
+        def evaluate() -> torch.Tensor:
+            if params.grad is not None:
+                params.grad = None
+            g = self.value(self.eta_of(params[0]), self.v_of(params[1:]))
+            g.backward()
+            return g
+
+        return evaluate
+
+    def grad_max(self, params: torch.Tensor) -> torch.Tensor:
+        """The largest gradient entry in the dual's own variables (x, v), for the report."""
+        xv = torch.cat([params.detach()[:1], self.v_of(params.detach()[1:])]).requires_grad_(True)
+        self.value(self.eta_of(xv[0]), xv[1:]).backward()
+        return xv.grad.abs().max()
+
+
+def _lbfgs_rounds(
+    dual: _ScaledDual, params: torch.Tensor, lbfgs: dict, max_restarts: int, recondition: bool
+) -> int:
+    """L-BFGS rounds on ``params`` with an exact eta step after each, restarted while the dual
+    still falls (see :func:`solve_reps_dual`); returns the L-BFGS iterations."""
+    closure = dual.closure(params)
+    num_iter, previous = 0, math.inf
+    crawled = False  # the last round ended on its budget of iterations or evaluations
+    for _ in range(max_restarts + 1):
+        if recondition and dual.P is not None and crawled:
+            # the whitening no longer fits the Hessian (the weights have concentrated
+            # since it was computed): whiten with the one at the current weights
+            with torch.no_grad():
+                v_now, eta_now = dual.v_of(params[1:]), dual.eta_of(params[0])
+                weights_now = reps_weights(dual.problem.delta(v_now), eta_now)
+                P_inv = dual.whiten(eta_now, weights_now)
+                params[1:] = P_inv @ v_now
+        opt = torch.optim.LBFGS([params], lr=1.0, line_search_fn="strong_wolfe", **lbfgs)
+        opt.step(closure)
+        round_iterations = opt.state[params].get("n_iter", 0)
+        # the round ended on its budget (iterations or function evaluations), not on a
+        # tolerance: L-BFGS was still making progress, slowly
+        evaluations = opt.state[params].get("func_evals", 0)
+        crawled = round_iterations >= lbfgs["max_iter"] or evaluations >= lbfgs["max_eval"]
+        num_iter += round_iterations
+        value = closure().item()
+        if math.isfinite(value) and torch.isfinite(params).all():
+            value = _exact_eta_step(dual, params, closure, value)
+        grad_u = params.grad.abs().max().item()
+        if not (math.isfinite(value) and torch.isfinite(params).all() and math.isfinite(grad_u)):
+            break
+        if grad_u <= lbfgs["tolerance_grad"] or not previous - value > lbfgs["tolerance_change"]:
+            break
+        previous = value
+    return num_iter
+
+
+def _exact_eta_step(dual: _ScaledDual, params: torch.Tensor, closure, value: float) -> float:
+    """eta set to its exact minimiser for the current v, kept only if the dual does not rise:
+    escapes eta ~ eta_min, where the x-gradient exp(x) (eps - KL) vanishes even when KL > eps."""
     with torch.no_grad():
-        t = theta.detach()
-        eta_s = eta_of(t[0])
-        v_s = v_of(t[1:])
+        x_old = params[0].item()
+        delta = dual.problem.delta(dual.v_of(params[1:]))
+        params[0] = _exact_log_eta(delta, dual.epsilon, dual.eta_min, dual.eta_max)
+    polished = closure().item()
+    if not polished <= value:
+        with torch.no_grad():
+            params[0] = x_old
+        polished = closure().item()
+    return polished
+
+
+def _dual_result(
+    dual, params, returns, n, inputs_finite, max_kl_violation, grad_max, num_iter, convergence_tol
+) -> dict:
+    """The solution in the original units, with the guard: non-finite values or a KL past
+    ``epsilon * (1 + max_kl_violation)`` skip the weights (NaN)."""
+    device = params.device
+    with torch.no_grad():
+        t = params.detach()
+        eta_s = dual.eta_of(t[0])
+        v_s = dual.v_of(t[1:])
         if n > 0 and inputs_finite:
-            dual_s = reps_dual(eta_s, v_s, problem, epsilon, ridge, ridge_constant)
-            weights = reps_weights(problem.delta(v_s), eta_s)
+            dual_s = dual.value(eta_s, v_s)
+            weights = reps_weights(dual.problem.delta(v_s), eta_s)
         else:
-            dual_s = zero + float("nan")
-            weights = torch.full((n,), float("nan"), dtype=DTYPE, device=b.device)
+            dual_s = torch.tensor(math.nan, dtype=DTYPE, device=device)
+            weights = torch.full((n,), float("nan"), dtype=DTYPE, device=device)
         kl = sample_kl(weights)
         ess = effective_sample_size(weights)
-        eta = scale * eta_s
-        v = scale * v_s
-        dual = scale * dual_s + shift
-        finite = all(bool(torch.isfinite(x).all()) for x in (eta, v, dual, weights, kl))
-        within_kl = bool(kl <= epsilon * (1.0 + max_kl_violation)) if finite else False
+        eta = returns.scale * eta_s
+        v = returns.scale * v_s
+        dual_value = returns.scale * dual_s + returns.shift
+        finite = all(bool(torch.isfinite(x).all()) for x in (eta, v, dual_value, weights, kl))
+        within_kl = bool(kl <= dual.epsilon * (1.0 + max_kl_violation)) if finite else False
         skipped = not (finite and within_kl and n > 0)
         if skipped:
             weights = torch.full_like(weights, float("nan"))
@@ -767,7 +835,7 @@ def solve_reps_dual(
         "weights": weights,
         "eta": eta,
         "v": v,
-        "dual": dual,
+        "dual": dual_value,
         "kl": kl,
         "ess": ess,
         "skipped": torch.tensor(skipped),
