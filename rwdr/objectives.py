@@ -592,10 +592,8 @@ def solve_reps_dual(
     ``tolerance_grad`` and the last round still lowered the dual. With ``recondition`` a
     restart after a round that ran out of its budget (``max_iter`` iterations or
     ``int(1.25 * max_iter) + 1`` evaluations) first re-whitens v with the Hessian at the
-    current weights (see ``precondition``):
-    on pixelworld batches of the unreduced 441 pixels, whose weights had concentrated, the
-    uniform-weight whitening left L-BFGS crawling (~2000 iterations, 20-40 s, unconverged);
-    re-whitened 100-iteration rounds converged in ~130 iterations (conf/algo/reps.yaml).
+    current weights (see ``precondition``): once the weights concentrate, the uniform-weight
+    whitening no longer fits the Hessian (docs/method.md, "Weights").
 
     ``precondition``: L-BFGS runs on ``u`` with ``v = P u``, ``P = H^(-1/2)`` for the dual's
     Hessian in v at uniform weights and the initial eta, ``H = Cov(A)/eta_0 + 2 diag(ridge)``
