@@ -4,5 +4,5 @@ defaults:
   - _self_
 
 name: rwr
-epsilon: 1.0               # unused by RWR (kept so sweeps can share overrides)
+epsilon: 1.0               # not in RWR's weights; the default trust-region bound (policy.kl_bound)
 beta: 10.0
