@@ -7,13 +7,17 @@ of ranges and choices are in :func:`validate`, which names the key and what is a
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import typing
 from dataclasses import dataclass, field
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from envs.lqr import LQRParams
+from envs.pixelworld import PixelWorldParams
 from rwdr.objectives import ADVANTAGES
 from rwdr.objectives import ALGORITHMS as ALGORITHM_CLASSES
 from rwdr.policies import COVARIANCE_TYPES
@@ -39,48 +43,30 @@ class TaskConf:
 
 
 @dataclass
-class PixelWorldTaskConf(TaskConf):
-    coin: list[float] = MISSING
-    goal: list[float] = MISSING
-    reach_radius: float = MISSING
-    wall_y: float = MISSING
-    hole_width: float = MISSING
-    hole_speed: float = MISSING
-    max_speed: float = MISSING
-    start_margin: float = MISSING
-    cell_size: float = MISSING
-    grid_size: int = MISSING
-    pickup_reward: float = MISSING
-    delivery_reward: float = MISSING
-    penalty: float = MISSING
-    background_value: float = MISSING
-    wall_value: float = MISSING
-    agent_value: float = MISSING
-    goal_value: float = MISSING
-    coin_value: float = MISSING
-    pixel_noise: float = MISSING
-
-
-@dataclass
 class GymTaskConf(TaskConf):
     id: str = MISSING  # a Gymnasium id, "module:Id" allowed
     kwargs: dict[str, Any] = field(default_factory=dict)  # passed to gymnasium.make
 
 
-@dataclass
-class LQRTaskConf(TaskConf):
-    state_dim: int = MISSING
-    action_dim: int = MISSING
-    redundant_features: int = MISSING
-    feature_noise: float = MISSING
-    action_cost: float = MISSING
-    init_range: float = MISSING
-    max_action: float = MISSING
-    dt: float = MISSING
-    mixing_seed: int = MISSING
-    irrelevant_dim: int = 0  # an unrelated random walk seen in the features (envs/lqr.py)
-    irrelevant_features: int = 0
-    walk_std: float = 0.1
+def task_schema(name: str, params: type) -> type:
+    """A :class:`TaskConf` with one required field per constant of the env's ``params``
+    dataclass (its type; tuples as lists), so that a task's constants are declared where the
+    env defines them and valued in its YAML (a test checks the YAML against the defaults)."""
+    hints = typing.get_type_hints(params)
+    own = {f.name for f in dataclasses.fields(TaskConf)}
+    schema_fields = []
+    for constant in dataclasses.fields(params):
+        if constant.name in own:
+            continue
+        kind = hints[constant.name]
+        if typing.get_origin(kind) is tuple:
+            kind = list[typing.get_args(kind)[0]]
+        schema_fields.append((constant.name, kind, field(default=MISSING)))
+    return dataclasses.make_dataclass(name, schema_fields, bases=(TaskConf,))
+
+
+PixelWorldTaskConf = task_schema("PixelWorldTaskConf", PixelWorldParams)
+LQRTaskConf = task_schema("LQRTaskConf", LQRParams)
 
 
 @dataclass

@@ -228,3 +228,14 @@ def test_rwpca_reps_learns_pixelworld(tmp_path):
     evaluated = [r for r in rows if r["eval_return"]]
     assert max(float(r["eval_delivery_rate"]) for r in evaluated) >= 0.9
     assert float(rows[0]["train_return"]) < -500 and float(rows[-1]["train_return"]) > -200
+
+
+def test_lqr_yaml_carries_every_constant_with_the_env_default():
+    """conf/task/lqr.yaml values each constant of LQRParams (the schema is derived from it)."""
+    from dataclasses import asdict
+
+    import yaml
+
+    task = yaml.safe_load((ROOT / "conf/task/lqr.yaml").read_text())
+    for name, default in asdict(LQRParams()).items():
+        assert task[name] == default, name

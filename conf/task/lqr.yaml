@@ -15,3 +15,6 @@ init_range: 1.0          # x0 ~ U[-init_range, init_range]^d
 max_action: 1.0
 dt: 0.1                  # x' = x + dt * u
 mixing_seed: 0           # fixed random mixing matrix M of the redundant features
+irrelevant_dim: 0        # an unrelated random walk seen in the features (task=lqr_irrelevant)
+irrelevant_features: 0
+walk_std: 0.1
