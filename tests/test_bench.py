@@ -8,6 +8,8 @@ from tensordict import TensorDict
 
 from envs.pixelworld import PixelWorldDynamics
 from rwdr import bench
+from rwdr.bench.collection import raw_rollout, sequential_policy
+from rwdr.bench.sweep import TrialCost
 from rwdr.policies import LinearGaussianHead, make_policy
 from rwdr.reducers import make_reducer
 
@@ -51,7 +53,7 @@ def test_report_header_names_the_machine_the_command_and_the_gpu_gap(report):
 def test_raw_loop_stores_what_the_collector_stores():
     reducer = make_reducer("none", 441)
     head = LinearGaussianHead(441, 2)
-    out = bench.raw_rollout(PixelWorldDynamics(), 0, reducer, head, rows=3, steps=5)
+    out = raw_rollout(PixelWorldDynamics(), 0, reducer, head, rows=3, steps=5)
     assert out["observation"].shape == (3, 5, 441)
     torch.testing.assert_close(out["observation"][:, 1:], out["next_observation"][:, :-1])
     assert (out["next_step_count"] == out["step_count"] + 1).all()
@@ -62,7 +64,7 @@ def test_sequential_policy_draws_what_the_lean_policy_draws():
     head = LinearGaussianHead(reducer.n_components, 2)
     observation = torch.randn(9, 6)
     outputs = []
-    for policy in (bench.sequential_policy(reducer, head), make_policy(reducer, head)):
+    for policy in (sequential_policy(reducer, head), make_policy(reducer, head)):
         torch.manual_seed(0)
         outputs.append(policy(TensorDict(observation=observation, batch_size=[9])))
     # the lean policy composes reducer and head into one map: equal up to float32 rounding
@@ -72,6 +74,6 @@ def test_sequential_policy_draws_what_the_lean_policy_draws():
 
 
 def test_trial_projection_counts_the_final_evaluation():
-    cost = bench.TrialCost(setup=1.0, first=2.0, typical=1.0, evaluation=3.0)
+    cost = TrialCost(setup=1.0, first=2.0, typical=1.0, evaluation=3.0)
     assert cost.projected(50, 5) == 1.0 + 2.0 + 49 * 1.0 + 10 * 3.0
     assert cost.projected(7, 5) == 1.0 + 2.0 + 6 * 1.0 + 2 * 3.0
