@@ -17,14 +17,14 @@ the oracle for the learning test.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs.specs import done_spec
+from envs.specs import dataclass_kwargs, done_spec
 
 
 @dataclass(frozen=True)
@@ -48,8 +48,7 @@ class LQRParams:
 
     @classmethod
     def from_mapping(cls, values) -> LQRParams:
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in dict(values).items() if k in names})
+        return cls(**dataclass_kwargs(cls, values))
 
     @property
     def n_features(self) -> int:

@@ -57,7 +57,7 @@ Every constant is a field of :class:`PixelWorldParams`, mirrored in ``conf/task/
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 
 import gymnasium as gym
 import numpy as np
@@ -66,7 +66,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs.specs import done_spec, flag_spec
+from envs.specs import dataclass_kwargs, done_spec, flag_spec
 
 # Guard for cell indices (in cells): the image rule's floor/ceil are meant in exact arithmetic, and
 # positions are float32.
@@ -101,8 +101,7 @@ class PixelWorldParams:
     @classmethod
     def from_mapping(cls, values) -> PixelWorldParams:
         """Build from a dict-like (e.g. a Hydra node), ignoring keys that are not task constants."""
-        names = {f.name for f in fields(cls)}
-        kwargs = {k: v for k, v in dict(values).items() if k in names}
+        kwargs = dataclass_kwargs(cls, values)
         for key in ("coin", "goal"):
             if key in kwargs:
                 kwargs[key] = tuple(float(v) for v in kwargs[key])

@@ -1,7 +1,15 @@
 """Spec pieces shared by rwdr's batched TorchRL envs."""
 
+from dataclasses import fields
+
 import torch
 from torchrl.data import Composite, Unbounded
+
+
+def dataclass_kwargs(cls, values) -> dict:
+    """The entries of a dict-like (e.g. a Hydra node) that are fields of dataclass ``cls``."""
+    names = {f.name for f in fields(cls)}
+    return {k: v for k, v in dict(values).items() if k in names}
 
 
 def flag_spec(batch_size: torch.Size, device) -> Unbounded:
