@@ -15,12 +15,16 @@ Outside Hydra:
 """
 
 import os
+import warnings
 
-os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")  # before torchrl is imported: no INFO lines
+# before torchrl is imported (every rwdr module imports this package first): no INFO lines, and
+# no deprecation note for the weight updater that TorchRL's Collector creates itself
+os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+warnings.filterwarnings("ignore", category=DeprecationWarning, message=r"Creating .*WeightUpdater")
 
-from rwdr.objectives import REPS, RWR, make_algorithm
-from rwdr.policies import LinearGaussianHead, controller_kl, gaussian_kl, make_policy
-from rwdr.reducers import (
+from rwdr.objectives import REPS, RWR, make_algorithm  # noqa: E402
+from rwdr.policies import LinearGaussianHead, controller_kl, gaussian_kl, make_policy  # noqa: E402
+from rwdr.reducers import (  # noqa: E402
     PCA,
     CMISelector,
     Identity,

@@ -8,24 +8,19 @@ weighted maximum likelihood on the reduced ones. Outputs go to the run's Hydra f
 
 from __future__ import annotations
 
-import os
 import sys
 import time
-import warnings
 from pathlib import Path
 
-os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-warnings.filterwarnings("ignore", category=DeprecationWarning, message=r"Creating .*WeightUpdater")
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
+from omegaconf import DictConfig
+from threadpoolctl import threadpool_limits
+from torchrl.trainers import Trainer
 
-import hydra  # noqa: E402
-import torch  # noqa: E402
-from hydra.core.hydra_config import HydraConfig  # noqa: E402
-from hydra.types import RunMode  # noqa: E402
-from omegaconf import DictConfig  # noqa: E402
-from threadpoolctl import threadpool_limits  # noqa: E402
-from torchrl.trainers import Trainer  # noqa: E402
-
-from rwdr.builders import (  # noqa: E402
+from rwdr.builders import (
     EVAL_SEED_OFFSET,
     algorithm_options,
     build_reducer,
@@ -36,16 +31,16 @@ from rwdr.builders import (  # noqa: E402
     make_trust_region,
     seed_everything,
 )
-from rwdr.checkpoint import (  # noqa: E402
+from rwdr.checkpoint import (
     Checkpointer,
     CheckpointError,
     check_same_run,
     latest_checkpoint,
     load_checkpoint,
 )
-from rwdr.config import ConfigError, register_configs, validate  # noqa: E402
-from rwdr.contextual import ContextualRefitStepper, EpisodeWindow  # noqa: E402
-from rwdr.errors import (  # noqa: E402
+from rwdr.config import ConfigError, register_configs, validate
+from rwdr.contextual import ContextualRefitStepper, EpisodeWindow
+from rwdr.errors import (
     EXIT_CONFIG_ERROR,
     EXIT_RUN_ERROR,
     RunFailed,
@@ -53,13 +48,13 @@ from rwdr.errors import (  # noqa: E402
     one_line,
     report_config_errors,
 )
-from rwdr.evaluate import evaluate  # noqa: E402
-from rwdr.hooks import IterationLog  # noqa: E402
-from rwdr.objectives import make_algorithm  # noqa: E402
-from rwdr.policies import make_policy  # noqa: E402
-from rwdr.recorder import open_run_outputs, write_summary  # noqa: E402
-from rwdr.refit import NonFiniteBatchError, RefitStepper  # noqa: E402
-from rwdr.tasks import make_task  # noqa: E402
+from rwdr.evaluate import evaluate
+from rwdr.hooks import IterationLog
+from rwdr.objectives import make_algorithm
+from rwdr.policies import make_policy
+from rwdr.recorder import open_run_outputs, write_summary
+from rwdr.refit import NonFiniteBatchError, RefitStepper
+from rwdr.tasks import make_task
 
 register_configs()
 

@@ -25,17 +25,13 @@ import os
 import platform
 import sys
 import time
-import warnings
 from pathlib import Path
 
-os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-warnings.filterwarnings("ignore", category=DeprecationWarning, message=r"Creating .*WeightUpdater")
+import torch
+import torchrl
 
-import torch  # noqa: E402
-import torchrl  # noqa: E402
-
-from rwdr.bench.collection import item_collection  # noqa: E402
-from rwdr.bench.common import (  # noqa: E402
+from rwdr.bench.collection import item_collection
+from rwdr.bench.common import (
     FULL,
     QUICK,
     ROOT,
@@ -46,13 +42,13 @@ from rwdr.bench.common import (  # noqa: E402
     pixelworld_config,
     table,
 )
-from rwdr.bench.dual import item_dual  # noqa: E402
-from rwdr.bench.env import item_env  # noqa: E402
-from rwdr.bench.iteration import item_iteration  # noqa: E402
-from rwdr.bench.memory import item_memory  # noqa: E402
-from rwdr.bench.rwpca import item_rwpca  # noqa: E402
-from rwdr.bench.sweep import item_sweep  # noqa: E402
-from rwdr.refit import episode_batch  # noqa: E402
+from rwdr.bench.dual import item_dual
+from rwdr.bench.env import item_env
+from rwdr.bench.iteration import item_iteration
+from rwdr.bench.memory import item_memory
+from rwdr.bench.rwpca import item_rwpca
+from rwdr.bench.sweep import item_sweep
+from rwdr.refit import episode_batch
 
 
 # ----------------------------------------------------------------------------------- report

@@ -2,25 +2,20 @@
 
 from __future__ import annotations
 
-import os
 import time
-import warnings
 
-os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-warnings.filterwarnings("ignore", category=DeprecationWarning, message=r"Creating .*WeightUpdater")
-
-import torch  # noqa: E402
-from tensordict.nn import (  # noqa: E402
+import torch
+from tensordict.nn import (
     InteractionType,
     ProbabilisticTensorDictModule,
     ProbabilisticTensorDictSequential,
     TensorDictModule,
 )
-from torchrl.collectors import Collector  # noqa: E402
-from torchrl.modules import IndependentNormal  # noqa: E402
+from torchrl.collectors import Collector
+from torchrl.modules import IndependentNormal
 
-from envs.pixelworld import PixelWorldDynamics, PixelWorldEnv, row_seeds  # noqa: E402
-from rwdr.bench.common import (  # noqa: E402
+from envs.pixelworld import PixelWorldDynamics, PixelWorldEnv, row_seeds
+from rwdr.bench.common import (
     Section,
     Sizes,
     fitted_rwpca,
@@ -31,11 +26,11 @@ from rwdr.bench.common import (  # noqa: E402
     table,
     yes_no,
 )
-from rwdr.builders import (  # noqa: E402
+from rwdr.builders import (
     make_collector,
 )
-from rwdr.policies import LinearGaussianHead, make_policy  # noqa: E402
-from rwdr.refit import episode_batch  # noqa: E402
+from rwdr.policies import LinearGaussianHead, make_policy
+from rwdr.refit import episode_batch
 
 
 # ------------------------------------------------------------------------ 1. collection

@@ -2,25 +2,20 @@
 
 from __future__ import annotations
 
-import os
 import statistics
 import time
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-warnings.filterwarnings("ignore", category=DeprecationWarning, message=r"Creating .*WeightUpdater")
+from hydra import compose, initialize_config_dir
 
-from hydra import compose, initialize_config_dir  # noqa: E402
-
-from envs.pixelworld import PixelWorldEnv  # noqa: E402
-from rwdr.builders import (  # noqa: E402
+from envs.pixelworld import PixelWorldEnv
+from rwdr.builders import (
     make_collector,
 )
-from rwdr.policies import LinearGaussianHead, make_policy  # noqa: E402
-from rwdr.reducers import ReturnWeightedPCA, make_reducer  # noqa: E402
+from rwdr.policies import LinearGaussianHead, make_policy
+from rwdr.reducers import ReturnWeightedPCA, make_reducer
 
 ROOT = Path(__file__).resolve().parents[2]
 CONF = ROOT / "conf"

@@ -3,18 +3,13 @@
 from __future__ import annotations
 
 import math
-import os
-import warnings
 from dataclasses import dataclass
 
-os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-warnings.filterwarnings("ignore", category=DeprecationWarning, message=r"Creating .*WeightUpdater")
+import numpy as np
+import torch
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from rwdr.bench.common import Section, Sizes, median, side_by_side, spread, table, yes_no  # noqa: E402
-from rwdr.objectives import (  # noqa: E402
+from rwdr.bench.common import Section, Sizes, median, side_by_side, spread, table, yes_no
+from rwdr.objectives import (
     fit_feature_scaling,
     return_to_go_advantage_terms,
     solve_reps_dual,

@@ -2,14 +2,7 @@
 
 from __future__ import annotations
 
-import os
-import warnings
-
-os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-warnings.filterwarnings("ignore", category=DeprecationWarning, message=r"Creating .*WeightUpdater")
-
-
-from rwdr.bench.common import Section, Sizes, table, yes_no  # noqa: E402
+from rwdr.bench.common import Section, Sizes, table, yes_no
 
 
 # ------------------------------------------------------------------------- 5. batched env

@@ -2,17 +2,12 @@
 
 from __future__ import annotations
 
-import os
 import time
-import warnings
 
-os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-warnings.filterwarnings("ignore", category=DeprecationWarning, message=r"Creating .*WeightUpdater")
+import torch
 
-import torch  # noqa: E402
-
-from rwdr.bench.common import Section, Sizes, median, pixelworld_config, table, yes_no  # noqa: E402
-from rwdr.builders import (  # noqa: E402
+from rwdr.bench.common import Section, Sizes, median, pixelworld_config, table, yes_no
+from rwdr.builders import (
     EVAL_SEED_OFFSET,
     algorithm_options,
     build_reducer,
@@ -20,13 +15,13 @@ from rwdr.builders import (  # noqa: E402
     make_head,
     make_trust_region,
 )
-from rwdr.evaluate import evaluate  # noqa: E402
-from rwdr.objectives import (  # noqa: E402
+from rwdr.evaluate import evaluate
+from rwdr.objectives import (
     make_algorithm,
 )
-from rwdr.policies import make_policy  # noqa: E402
-from rwdr.refit import RefitStepper  # noqa: E402
-from rwdr.tasks import make_task  # noqa: E402
+from rwdr.policies import make_policy
+from rwdr.refit import RefitStepper
+from rwdr.tasks import make_task
 
 
 # ------------------------------------------------------------------------ 2. one iteration

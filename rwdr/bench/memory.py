@@ -6,16 +6,12 @@ import os
 import subprocess
 import sys
 import tempfile
-import warnings
 from pathlib import Path
 
-os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-warnings.filterwarnings("ignore", category=DeprecationWarning, message=r"Creating .*WeightUpdater")
+import torch
 
-import torch  # noqa: E402
-
-from rwdr.bench.common import ROOT, Section, Sizes, pixelworld_config, table, task_overrides, yes_no  # noqa: E402
-from rwdr.tasks import make_task  # noqa: E402
+from rwdr.bench.common import ROOT, Section, Sizes, pixelworld_config, table, task_overrides, yes_no
+from rwdr.tasks import make_task
 
 
 # --------------------------------------------------------------------------- 7. peak memory

@@ -2,17 +2,11 @@
 
 from __future__ import annotations
 
-import os
-import warnings
+import numpy as np
+import torch
 
-os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-warnings.filterwarnings("ignore", category=DeprecationWarning, message=r"Creating .*WeightUpdater")
-
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from rwdr.bench.common import Section, median, side_by_side, table, yes_no  # noqa: E402
-from rwdr.reducers import ReturnWeightedPCA  # noqa: E402
+from rwdr.bench.common import Section, median, side_by_side, table, yes_no
+from rwdr.reducers import ReturnWeightedPCA
 
 
 # --------------------------------------------------------------------------------- 4. rwPCA

@@ -5,18 +5,12 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 import statistics
 import tempfile
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
-warnings.filterwarnings("ignore", category=DeprecationWarning, message=r"Creating .*WeightUpdater")
-
-
-from rwdr.bench.common import (  # noqa: E402
+from rwdr.bench.common import (
     METHODS,
     ROOT,
     Section,
@@ -26,7 +20,7 @@ from rwdr.bench.common import (  # noqa: E402
     table,
     yes_no,
 )
-from rwdr.train import run  # noqa: E402
+from rwdr.train import run
 
 
 # ---------------------------------------------------------------------------- 6. the sweep
