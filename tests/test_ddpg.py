@@ -431,7 +431,8 @@ def test_auto_keeps_float32_off_pixelworld():
 
 
 def test_bytes_per_transition_fit_a_million_in_under_a_gigabyte():
-    from rwdr import bench
+    from rwdr.bench.common import FULL
+    from rwdr.bench.memory import ddpg_buffer_gb
 
     cfg, _, transitions = pixelworld_transitions(steps=4)
     sizes = {}
@@ -444,5 +445,5 @@ def test_bytes_per_transition_fit_a_million_in_under_a_gigabyte():
     assert sizes[False] == sizes[True] + 2 * 441 * 3
     assert cfg.baseline.buffer_size * sizes[True] < 1.0e9 < cfg.baseline.buffer_size * sizes[False]
     # the bench computes the full protocol's storage from the same buffer
-    assert bench.ddpg_buffer_gb(bench.FULL) == pytest.approx(1e6 * 904 / 1024**3)
-    assert bench.ddpg_buffer_gb(bench.FULL) <= bench.FULL.memory_limit_gb
+    assert ddpg_buffer_gb(FULL) == pytest.approx(1e6 * 904 / 1024**3)
+    assert ddpg_buffer_gb(FULL) <= FULL.memory_limit_gb
