@@ -35,9 +35,9 @@ def gram_matrix(rows: Tensor) -> Tensor:
 def as_float64(tensor: Tensor) -> Tensor:
     """``tensor`` in float64 (itself when it already is).
 
-    On the CPU through numpy's cast: measured 5-7x faster than torch's ``.to`` for a float32
-    25,000 x 441 batch on this machine (numpy asks the kernel for huge pages for large arrays,
-    torch's fresh 88 MB allocation page-faults 4 KB at a time).
+    On the CPU through numpy's cast, 5-7x faster than torch's ``.to`` for a float32
+    25,000 x 441 batch (docs/benchmarks.md): numpy asks the kernel for huge pages for large
+    arrays, where torch's fresh 88 MB allocation page-faults 4 KB at a time.
     """
     if tensor.dtype == torch.float64:
         return tensor

@@ -35,7 +35,8 @@ from rwdr.refit import episode_batch
 
 # ------------------------------------------------------------------------ 1. collection
 def sequential_policy(reducer, head):
-    """The policy as it was built before issue 6: reducer -> head -> sampler as three modules."""
+    """The policy as three TensorDict modules, reducer -> head -> sampler: the reference that
+    ``LinearGaussianPolicy`` (one module, a composed mean map) is measured against."""
     sampler = ProbabilisticTensorDictModule(
         in_keys=["loc", "scale"],
         out_keys=["action"],
