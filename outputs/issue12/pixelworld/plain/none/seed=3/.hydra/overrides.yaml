@@ -1,0 +1,8 @@
+- seed=3
+- +method=none
+- skip_finished=True
+- resume=True
+- log.progress=False
+- iterations=50
+- eval.every=5
+- policy.trust_region=False
