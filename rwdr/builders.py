@@ -13,10 +13,11 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.collectors import Collector
 from tqdm.auto import tqdm
 
+from rwdr.contextual import ContextualRefitStepper, EpisodeWindow
 from rwdr.policies import LinearGaussianHead, make_policy
 from rwdr.recorder import TensorBoard
 from rwdr.reducers import Identity, Standardized, make_reducer
-from rwdr.refit import first_episode_mask
+from rwdr.refit import RefitStepper, first_episode_mask
 from rwdr.tasks import Task
 from rwdr.trust_region import TrustRegion
 
@@ -169,4 +170,29 @@ def algorithm_options(cfg: DictConfig) -> dict:
         max_iter=a.max_iter,
         max_restarts=a.max_restarts,
         recondition=a.recondition,
+    )
+
+
+def make_stepper(cfg: DictConfig, task: Task, algorithm, reducer, head) -> RefitStepper:
+    """The refit of Algorithm 1 as the Trainer's optimisation step: the contextual one (with
+    its episode window) for one-step tasks, the step-based one otherwise."""
+    if task.keep_episodes is not None:  # contextual episodic: one step per episode
+        return ContextualRefitStepper(
+            algorithm,
+            reducer,
+            head,
+            EpisodeWindow(task.keep_episodes),
+            task.success_keys,
+            task.exclude_key,
+            trust_region=make_trust_region(cfg),
+            min_window=cfg.task.min_window,
+        )
+    return RefitStepper(
+        algorithm,
+        reducer,
+        head,
+        task.horizon,
+        task.success_keys,
+        use_time_features=cfg.algo.time_features,
+        trust_region=make_trust_region(cfg),
     )

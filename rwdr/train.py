@@ -28,7 +28,7 @@ from rwdr.builders import (
     make_collector,
     make_components_drawer,
     make_head,
-    make_trust_region,
+    make_stepper,
     seed_everything,
 )
 from rwdr.checkpoint import (
@@ -39,7 +39,6 @@ from rwdr.checkpoint import (
     load_checkpoint,
 )
 from rwdr.config import ConfigError, register_configs, validate
-from rwdr.contextual import ContextualRefitStepper, EpisodeWindow
 from rwdr.errors import (
     EXIT_CONFIG_ERROR,
     EXIT_RUN_ERROR,
@@ -53,7 +52,7 @@ from rwdr.hooks import IterationLog
 from rwdr.objectives import make_algorithm
 from rwdr.policies import make_policy
 from rwdr.recorder import open_run_outputs, write_summary
-from rwdr.refit import NonFiniteBatchError, RefitStepper
+from rwdr.refit import NonFiniteBatchError
 from rwdr.tasks import make_task
 
 register_configs()
@@ -97,28 +96,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     eval_env = task.make_env(cfg.eval.episodes, cfg.seed + EVAL_SEED_OFFSET)
     frames = task.episodes * task.horizon
     collector = make_collector(train_env, policy, frames)
-    if task.keep_episodes is not None:  # contextual episodic: one step per episode
-        window = EpisodeWindow(task.keep_episodes)
-        stepper = ContextualRefitStepper(
-            algorithm,
-            reducer,
-            head,
-            window,
-            task.success_keys,
-            task.exclude_key,
-            trust_region=make_trust_region(cfg),
-            min_window=cfg.task.min_window,
-        )
-    else:
-        stepper = RefitStepper(
-            algorithm,
-            reducer,
-            head,
-            task.horizon,
-            task.success_keys,
-            use_time_features=cfg.algo.time_features,
-            trust_region=make_trust_region(cfg),
-        )
+    stepper = make_stepper(cfg, task, algorithm, reducer, head)
     if task.demonstrations is not None and checkpoint is None:
         imitation_start(cfg, task, reducer, head)
     done = checkpoint["iteration"] if checkpoint is not None else 0

@@ -13,14 +13,13 @@ from rwdr.builders import (
     build_reducer,
     make_collector,
     make_head,
-    make_trust_region,
+    make_stepper,
 )
 from rwdr.evaluate import evaluate
 from rwdr.objectives import (
     make_algorithm,
 )
 from rwdr.policies import make_policy
-from rwdr.refit import RefitStepper
 from rwdr.tasks import make_task
 
 
@@ -53,15 +52,7 @@ def item_iteration(sizes: Sizes, repeats: int) -> Section:
         task.make_env(task.episodes, cfg.seed), policy, task.episodes * task.horizon
     )
     eval_env = task.make_env(cfg.eval.episodes, cfg.seed + EVAL_SEED_OFFSET)
-    stepper = RefitStepper(
-        algorithm,
-        reducer,
-        head,
-        task.horizon,
-        task.success_keys,
-        cfg.algo.time_features,
-        trust_region=make_trust_region(cfg),
-    )
+    stepper = make_stepper(cfg, task, algorithm, reducer, head)
     reducer.fit = Stopwatch(reducer.fit)
     head.fit = Stopwatch(head.fit)
     iterations = max(repeats, 2) + 1
