@@ -199,7 +199,7 @@ def trust_region_refit(
     path = kl_path(old_loc, start_loc, fit_loc, old_tril, fit_covariance)
     fit_k, fit_K = head.k.to(torch.float64), head.K.to(torch.float64)
     old_covariance = old_tril @ old_tril.T
-    target, kl = bound, path.kl(1.0)
+    target = bound
     for _ in range(STORAGE_RETRIES):
         alpha, feasible = choose_step(path, target, max_entropy_drop)
         if alpha < 1.0:
