@@ -12,14 +12,13 @@ defaults:
 
 seed: 0
 device: cpu            # cpu | cuda[:N]
-# torch CPU threads. 1 by default: an iteration is mostly small per-step ops, and on a shared
-# machine OpenMP threads stall (measured: collecting 50k pixelworld steps took 5.9 s with 1 thread
-# and 17.4 s with 2 while another process loaded the second core). Sweeps run one job per core.
+# torch CPU threads: per-step ops gain nothing from more, and OpenMP threads stall on a shared
+# machine (docs/method.md, "Defaults"). Sweeps run one job per core.
 threads: 1
 iterations: 50         # at most (fewer with stop_on_convergence)
 kl_stop: 0.1           # docs/method.md, Algorithm 1 step 7: KL(pi_new || pi_old) averaged over the batch's states
-# Off by default: measured on pixelworld, the controller KL is ~0.04-0.09 from iteration 1 on while
-# the return still climbs (-800 -> -90 over 4 iterations), so the rule would stop at iteration 1.
+# Off by default: the controller KL is small long before the return stops climbing
+# (docs/method.md, "Defaults").
 stop_on_convergence: false
 skip_finished: false   # sweeps: a run folder with summary.json is not run again
 resume: false          # continue from the run folder's checkpoint.pt (written every iteration)

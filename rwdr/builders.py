@@ -14,6 +14,7 @@ from torchrl.collectors import Collector
 from tqdm.auto import tqdm
 
 from rwdr.contextual import ContextualRefitStepper, EpisodeWindow
+from rwdr.objectives import DualSolverOptions
 from rwdr.policies import LinearGaussianHead, make_policy
 from rwdr.recorder import TensorBoard
 from rwdr.reducers import Identity, Standardized, make_reducer
@@ -167,9 +168,7 @@ def algorithm_options(cfg: DictConfig) -> dict:
         advantage=a.advantage,
         ridge=a.ridge,
         standardize=a.standardize,
-        max_iter=a.max_iter,
-        max_restarts=a.max_restarts,
-        recondition=a.recondition,
+        solver=DualSolverOptions(**a.solver),
     )
 
 

@@ -173,8 +173,8 @@ class Checkpointer(TrainerHookBase):
         return [name for name, env in self.envs.items() if not set_env_rng_state(env, stored[name])]
 
     def register(self, trainer, name: str = "checkpointer") -> None:
-        """At ``post_steps_log``, after ``IterationLog``: register that one first, so the
-        checkpoint holds the iteration whose metrics.csv row was just written."""
+        """At ``post_steps_log``; use :func:`rwdr.hooks.register_hooks`, which puts it after
+        the iteration's log."""
         trainer.register_op("post_steps_log", self)
 
     def state_dict(self) -> dict:

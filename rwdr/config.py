@@ -18,7 +18,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 
 from envs.lqr import LQRParams
 from envs.pixelworld import PixelWorldParams
-from rwdr.objectives import ADVANTAGES
+from rwdr.objectives import ADVANTAGES, DualSolverOptions
 from rwdr.objectives import ALGORITHMS as ALGORITHM_CLASSES
 from rwdr.policies import COVARIANCE_TYPES
 from rwdr.reducers import DIMS_RULES, WEIGHTINGS
@@ -96,6 +96,19 @@ class ReducerConf:
     bins: int = 8  # cmi: discretisation of features and return
 
 
+def options_schema(name: str, options: type) -> type:
+    """A mutable schema with the fields, types and defaults of a frozen options dataclass, so
+    that Hydra can override each field while the dataclass stays their one home."""
+    hints = typing.get_type_hints(options)
+    return dataclasses.make_dataclass(
+        name,
+        [(f.name, hints[f.name], field(default=f.default)) for f in dataclasses.fields(options)],
+    )
+
+
+DualSolverConf = options_schema("DualSolverConf", DualSolverOptions)
+
+
 @dataclass
 class AlgoConf:
     name: str = MISSING
@@ -105,9 +118,7 @@ class AlgoConf:
     standardize: bool = True  # psi standardised, returns scaled in the dual (method.md "Hazards")
     time_features: bool = True  # t/T, (t/T)^2, (t/T)^3 in psi (docs/method.md, "Hazards")
     beta: float = 10.0  # RWR temperature
-    max_iter: int = 100  # L-BFGS iterations per round of the dual (conf/algo/reps.yaml)
-    max_restarts: int = 5  # further rounds while the dual still falls
-    recondition: bool = True  # a round after one that ran out re-whitened (current Hessian)
+    solver: DualSolverConf = field(default_factory=DualSolverConf)  # how the dual is minimised
 
 
 @dataclass
@@ -254,13 +265,10 @@ def validate(cfg: DictConfig) -> DictConfig:
     ev = cfg.reducer.explained_variance
     _require(0 < ev <= 1, "reducer.explained_variance", "a fraction in (0, 1]", ev)
     _require(cfg.algo.ridge >= 0, "algo.ridge", "a number >= 0", cfg.algo.ridge)
-    _require(cfg.algo.max_iter > 0, "algo.max_iter", "a positive integer", cfg.algo.max_iter)
-    _require(
-        cfg.algo.max_restarts >= 0,
-        "algo.max_restarts",
-        "a non-negative integer",
-        cfg.algo.max_restarts,
-    )
+    try:
+        DualSolverOptions(**cfg.algo.solver)
+    except ValueError as error:  # "<field> must be ...": the field's checks live there
+        raise ConfigError(f"algo.solver.{error}") from None
     if cfg.task.name == "tetherball":
         for key in (
             "task.keep_episodes",

@@ -1,8 +1,8 @@
-"""What runs after each refit, as a TorchRL trainer hook.
+"""What runs after each refit, as TorchRL trainer hooks.
 
-:class:`IterationLog` (registered at ``post_steps_log``): evaluation when due, the metrics.csv
-row, TensorBoard, the progress bar and the convergence stop. Register it before the
-checkpointer (``rwdr.checkpoint``), which saves the row this hook has just written.
+:class:`IterationLog` (at ``post_steps_log``): evaluation when due, the metrics.csv row,
+TensorBoard, the progress bar and the convergence stop. :func:`register_hooks` registers it and
+the checkpointer in the one order that makes a resume exact.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from rwdr.evaluate import evaluation_columns
 from rwdr.recorder import namespaced_scalars
 
 if TYPE_CHECKING:
+    from rwdr.checkpoint import Checkpointer
     from rwdr.refit import RefitStepper
 
 
@@ -132,3 +133,11 @@ class IterationLog(TrainerHookBase):
     def load_state_dict(self, state_dict):
         for key, value in state_dict.items():
             setattr(self, key, value)
+
+
+def register_hooks(trainer: Trainer, log: IterationLog, checkpointer: Checkpointer) -> None:
+    """The iteration's log, then its checkpoint, both at ``post_steps_log``: the checkpoint
+    must hold the iteration whose metrics.csv row was just written, or a resume would write
+    that row twice (or lose it)."""
+    log.register(trainer)
+    checkpointer.register(trainer)

@@ -74,7 +74,6 @@ Examples:
 from __future__ import annotations
 
 import functools
-import inspect
 import math
 from dataclasses import dataclass
 
@@ -86,6 +85,7 @@ from rwdr.linalg import gram_matrix, symmetric_eigh, with_constant_column
 
 __all__ = [
     "AffineAdvantage",
+    "DualSolverOptions",
     "FeatureScaling",
     "REPS",
     "RWR",
@@ -539,6 +539,74 @@ def _information_projection(
     return None, iterations
 
 
+@dataclass(frozen=True)
+class DualSolverOptions:
+    """How :func:`solve_reps_dual` minimises the dual: one home for its budgets and tolerances
+    (Hydra: ``algo.solver.*``). None of them changes the optimum, only how it is reached.
+
+    Attributes:
+        max_iter: L-BFGS iterations per round (``int(1.25 * max_iter) + 1`` evaluations).
+        max_restarts: further rounds (fresh history, exact eta) while the dual still falls.
+        tolerance_grad: a round stops once the largest gradient entry is below this.
+        tolerance_change: ... or once a step changes the (scaled) dual by less than this.
+        history_size: L-BFGS memory.
+        eta_min: floor of eta (scaled units): keeps ``delta / eta`` finite when the KL bound
+            is inactive.
+        eta_max: ceiling of eta (scaled units).
+        precondition: whiten v with the dual's Hessian at uniform weights.
+        recondition: re-whiten at the current weights after a round that ran out of budget.
+        convergence_tol: ``converged`` reports the largest gradient entry below this.
+        max_kl_violation: the guard skips weights whose KL exceeds ``eps * (1 + this)``.
+
+    Examples:
+        >>> DualSolverOptions(max_iter=20).max_iter
+        20
+        >>> DualSolverOptions(max_iter=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: max_iter must be a positive integer, got 0
+    """
+
+    max_iter: int = 100
+    max_restarts: int = 5
+    tolerance_grad: float = 1e-9
+    tolerance_change: float = 1e-14
+    history_size: int = 100
+    eta_min: float = 1e-10
+    eta_max: float = 1e10
+    precondition: bool = True
+    recondition: bool = True
+    convergence_tol: float = 1e-6
+    max_kl_violation: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("max_iter", "history_size"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
+        if not (isinstance(self.max_restarts, int) and self.max_restarts >= 0):
+            raise ValueError(f"max_restarts must be an integer >= 0, got {self.max_restarts}")
+        for name in ("tolerance_grad", "tolerance_change", "convergence_tol", "max_kl_violation"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value}")
+        if not (0 < self.eta_min < self.eta_max < math.inf):
+            raise ValueError(
+                f"eta_min and eta_max must satisfy 0 < eta_min < eta_max < inf, got "
+                f"{self.eta_min} and {self.eta_max}"
+            )
+
+    @property
+    def lbfgs(self) -> dict:
+        """The keyword options of one ``torch.optim.LBFGS`` round."""
+        return dict(
+            max_iter=self.max_iter,
+            max_eval=int(self.max_iter * 1.25) + 1,
+            tolerance_grad=self.tolerance_grad,
+            tolerance_change=self.tolerance_change,
+            history_size=self.history_size,
+        )
+
+
 def _with_autograd(fn):
     """Run ``fn`` with autograd on, also when called under ``no_grad`` or ``inference_mode``."""
 
@@ -562,17 +630,7 @@ def solve_reps_dual(
     ridge: float = 1e-3,
     ridge_constant: float | None = None,
     scale_returns: bool = True,
-    max_iter: int = 100,
-    max_restarts: int = 5,
-    tolerance_grad: float = 1e-9,
-    tolerance_change: float = 1e-14,
-    history_size: int = 100,
-    eta_min: float = 1e-10,
-    eta_max: float = 1e10,
-    precondition: bool = True,
-    recondition: bool = True,
-    convergence_tol: float = 1e-6,
-    max_kl_violation: float = 0.1,
+    solver: DualSolverOptions = DualSolverOptions(),
 ) -> dict:
     """Minimise the REPS dual over (eta, v) with torch L-BFGS (strong Wolfe), float64.
 
@@ -584,7 +642,8 @@ def solve_reps_dual(
     have ``V(x') = 0``), the unregularised dual has no finite minimiser (``v[0] -> +inf`` drives
     the terminal samples' weights to 0) and L-BFGS does not converge.
 
-    L-BFGS runs up to ``max_iter`` iterations and stops when the largest gradient entry is
+    ``solver`` (:class:`DualSolverOptions`) sets how. L-BFGS runs up to ``max_iter`` iterations
+    and stops when the largest gradient entry is
     ``<= tolerance_grad`` or a step changes the dual (scaled units) by less than
     ``tolerance_change``. After each run eta is set to its exact minimiser for the current v
     (bisection of ``KL(eta) = eps``; kept only if the dual does not rise), then L-BFGS is
@@ -633,35 +692,29 @@ def solve_reps_dual(
         epsilon,
         ridge,
         ridge if ridge_constant is None else ridge_constant,
-        eta_min,
-        eta_max,
+        solver.eta_min,
+        solver.eta_max,
     )
     # the free variables: x = log(eta - eta_min) first, then u with v = P u
     params = torch.zeros(q + 1, dtype=DTYPE, device=b.device)
     params[0] = returns.log_eta_start
     params.requires_grad_(True)
-    if precondition and inputs_finite and n > 1 and q > 1:
+    if solver.precondition and inputs_finite and n > 1 and q > 1:
         dual.whiten(dual.eta_of(params[0].detach()))
 
     num_iter = 0
-    lbfgs = dict(
-        max_iter=max_iter,
-        max_eval=int(max_iter * 1.25) + 1,  # function evaluations per L-BFGS round
-        tolerance_grad=tolerance_grad,
-        tolerance_change=tolerance_change,
-        history_size=history_size,
-    )
+    lbfgs = solver.lbfgs
     projection = None
     if returns.constant and inputs_finite and n > 1:
         projection, num_iter = _information_projection(
-            A, c, dual.P, epsilon, convergence_tol, **lbfgs
+            A, c, dual.P, epsilon, solver.convergence_tol, **lbfgs
         )
     if projection is not None:  # bound inactive: eta at its floor, v = eta w
         with torch.no_grad():
-            params[0] = math.log(eta_min) - 30.0
+            params[0] = math.log(solver.eta_min) - 30.0
             params[1:] = dual.eta_of(params[0]) * projection
     elif inputs_finite and n > 0:
-        num_iter = _lbfgs_rounds(dual, params, lbfgs, max_restarts, recondition)
+        num_iter = _lbfgs_rounds(dual, params, lbfgs, solver.max_restarts, solver.recondition)
     if inputs_finite and n > 0:
         grad_max = dual.grad_max(params)
     else:
@@ -672,10 +725,10 @@ def solve_reps_dual(
         returns,
         n,
         inputs_finite,
-        max_kl_violation,
+        solver.max_kl_violation,
         grad_max,
         num_iter,
-        convergence_tol,
+        solver.convergence_tol,
     )
 
 
@@ -846,14 +899,6 @@ def _dual_result(
 # --------------------------------------------------------------------------------------------
 # Loss modules
 # --------------------------------------------------------------------------------------------
-# the options REPS passes through to the solver (what it sets itself is left out)
-SOLVER_OPTIONS = tuple(
-    name
-    for name, parameter in inspect.signature(solve_reps_dual).parameters.items()
-    if parameter.kind is inspect.Parameter.KEYWORD_ONLY and name not in ("ridge", "scale_returns")
-)
-
-
 def _result_td(result: dict) -> TensorDict:
     return TensorDict({k: v.detach() for k, v in result.items()}, batch_size=[])
 
@@ -883,10 +928,8 @@ class REPS(LossModule):
         ridge_constant: ridge on the constant's coefficient (``None``: ``ridge``); it only
             matters for ``bellman`` with terminal steps (see :func:`solve_reps_dual`).
         feature_tol: relative std below which a feature column counts as constant (dropped).
-        **solver_options: any keyword option of :func:`solve_reps_dual` but ``ridge`` and
-            ``scale_returns`` (``SOLVER_OPTIONS``: L-BFGS budgets and tolerances, the eta bounds,
-            ``precondition``, ``recondition``, ``convergence_tol``, ``max_kl_violation``),
-            with its defaults there.
+        solver: how the dual is minimised (:class:`DualSolverOptions`, or a dict of its
+            fields; ``None``: the defaults).
 
     Examples:
         >>> import torch
@@ -938,7 +981,8 @@ class REPS(LossModule):
         standardize: bool = True,
         *,
         feature_tol: float = 1e-8,
-        **solver_options,
+        ridge_constant: float | None = None,
+        solver: DualSolverOptions | dict | None = None,
     ) -> None:
         if not epsilon > 0:
             raise ValueError(f"epsilon must be > 0, got {epsilon}")
@@ -946,16 +990,18 @@ class REPS(LossModule):
             raise ValueError(f"unknown advantage {advantage!r}; allowed: {list(ADVANTAGES)}")
         if ridge < 0:
             raise ValueError(f"ridge must be >= 0, got {ridge}")
-        unknown = sorted(set(solver_options) - set(SOLVER_OPTIONS))
-        if unknown:
-            raise TypeError(f"unknown REPS option(s) {unknown}; allowed: {list(SOLVER_OPTIONS)}")
+        if solver is None:
+            solver = DualSolverOptions()
+        elif isinstance(solver, dict):
+            solver = DualSolverOptions(**solver)  # an unknown name: TypeError naming it
         super().__init__()
         self.epsilon = float(epsilon)
         self.advantage = advantage
         self.ridge = float(ridge)
         self.standardize = bool(standardize)
         self.feature_tol = float(feature_tol)
-        self.solver_options = solver_options  # the rest keep solve_reps_dual's defaults
+        self.ridge_constant = ridge_constant
+        self.solver = solver
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -977,8 +1023,9 @@ class REPS(LossModule):
             advantage,
             self.epsilon,
             ridge=self.ridge,
+            ridge_constant=self.ridge_constant,
             scale_returns=self.standardize,
-            **self.solver_options,
+            solver=self.solver,
         )
         result["v"] = scaling.coefficients_to_raw(result["v"])
         return _result_td(result)

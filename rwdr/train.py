@@ -48,7 +48,7 @@ from rwdr.errors import (
     report_config_errors,
 )
 from rwdr.evaluate import evaluate
-from rwdr.hooks import IterationLog
+from rwdr.hooks import IterationLog, register_hooks
 from rwdr.objectives import make_algorithm
 from rwdr.policies import make_policy
 from rwdr.recorder import open_run_outputs, write_summary
@@ -131,7 +131,6 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         tensorboard=tensorboard,
         components=make_components_drawer(task, reducer, tensorboard, cfg.log.components_shown),
     )
-    log.register(trainer)
     checkpointer = Checkpointer(
         run_dir,
         cfg,
@@ -139,7 +138,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         envs={"train": train_env, "eval": eval_env},
         log=log,
     )
-    checkpointer.register(trainer)
+    register_hooks(trainer, log, checkpointer)
     try:
         if checkpoint is not None:  # after the collector's first reset, which it discards
             unrestored = checkpointer.restore(checkpoint)

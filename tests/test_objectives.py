@@ -253,7 +253,7 @@ SOLVER_ROUNDS = {
 )
 def test_same_optimum_as_scipy(form, epsilon, precondition, rounds):
     ridge = 1e-3
-    options = dict(ridge=ridge, precondition=precondition, **SOLVER_ROUNDS[rounds])
+    options = dict(ridge=ridge, solver=dict(precondition=precondition, **SOLVER_ROUNDS[rounds]))
     if form == "episodic":
         j, s = contexts(4, n=200, m=4)
         (z,), mu, sd = _standardise_np(s.double().numpy())
@@ -658,7 +658,7 @@ def test_timing_pixelworld_sized_dual_torch_vs_scipy(data, capsys):
     for _ in range(3):
         for name, pc in (("torch", True), ("torch_no_precondition", False)):
             t0 = time.perf_counter()
-            outs[name] = REPS(epsilon=eps, ridge=ridge, precondition=pc)(td)
+            outs[name] = REPS(epsilon=eps, ridge=ridge, solver=dict(precondition=pc))(td)
             times[name].append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         eta_sp, _, w_sp = _scipy_solve(q.double().numpy(), A, np.zeros(p + 1), eps, ridge_vec)

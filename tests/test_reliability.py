@@ -251,6 +251,10 @@ CATALOGUE = [
     (["eval.every=0"], "eval.every"),
     (["threads=0"], "threads"),
     (["algo.ridge=-1"], "algo.ridge"),
+    (["algo.solver.max_iter=0"], "algo.solver.max_iter"),  # DualSolverOptions' own checks
+    (["algo.solver.eta_min=0"], "algo.solver.eta_min"),
+    (["algo.solver.tolerance_grad=nan"], "algo.solver.tolerance_grad"),
+    (["algo.solver.maxiter=5"], "algo.solver.maxiter"),  # misspelt solver key
     (["reducer.dims_rule=sometimes"], "reducer.dims_rule"),
     (["reducer.weighting=diag"], "reducer.weighting"),
     (["algo.advantage=td"], "algo.advantage"),
@@ -281,10 +285,16 @@ def test_bad_invocation_fails_with_one_line_naming_it(tmp_path, overrides, names
     assert not (tmp_path / "metrics.csv").exists()
 
 
-@pytest.mark.parametrize("case", [0, 9, 27], ids=lambda i: " ".join(CATALOGUE[i][0]))
-def test_bad_invocation_from_the_shell_exits_2_with_one_line(tmp_path, case):
+SHELL_CASES = [  # an unknown key (Hydra's error), a range check (ours), an unwritable folder
+    case
+    for case in CATALOGUE
+    if case[0][0] in ("algo.foo=1", "algo.epsilon=0") or "/dev/null" in case[1]
+]
+
+
+@pytest.mark.parametrize(("overrides", "names"), SHELL_CASES, ids=lambda v: " ".join(v))
+def test_bad_invocation_from_the_shell_exits_2_with_one_line(tmp_path, overrides, names):
     """A few catalogue cases in a fresh interpreter: the real exit status and stderr."""
-    overrides, names = CATALOGUE[case]
     result = rwdr_train(*with_run_dir(overrides, tmp_path), check=False)
     lines = result.stderr.strip().splitlines()
     assert result.returncode == 2 and len(lines) == 1 and names in lines[0], lines
@@ -292,7 +302,7 @@ def test_bad_invocation_from_the_shell_exits_2_with_one_line(tmp_path, case):
 
 
 def test_catalogue_is_at_least_twenty_cases():
-    assert len(CATALOGUE) >= 20
+    assert len(CATALOGUE) >= 20 and len(SHELL_CASES) == 3
 
 
 def test_corrupt_checkpoint_is_one_line(tmp_path):

@@ -416,7 +416,7 @@ def test_step_rank_deficient_features_without_ridge_only_the_span_matters(precon
     solver stopped with 20% weight errors."""
     d = stressed("rank_deficient")
     reduced = dict(d, obs=d["obs"][:, :12], next_obs=d["next_obs"][:, :12])
-    reps = REPS(epsilon=EPSILON, ridge=0.0, precondition=precondition)
+    reps = REPS(epsilon=EPSILON, ridge=0.0, solver=dict(precondition=precondition))
     full, small = reps(dual_input(d)), reps(dual_input(reduced))
     for out in (full, small):
         assert_valid_weights(out, d["obs"].shape[0], EPSILON)

@@ -239,3 +239,20 @@ def test_lqr_yaml_carries_every_constant_with_the_env_default():
     task = yaml.safe_load((ROOT / "conf/task/lqr.yaml").read_text())
     for name, default in asdict(LQRParams()).items():
         assert task[name] == default, name
+
+
+def test_hooks_register_the_log_before_the_checkpoint():
+    """A checkpoint must hold the iteration whose metrics.csv row was just written."""
+    from torchrl.trainers import Trainer
+
+    from rwdr.checkpoint import Checkpointer
+    from rwdr.hooks import IterationLog, register_hooks
+
+    order = []
+    trainer = Trainer.__new__(Trainer)
+    trainer.register_op = lambda dest, op, **kwargs: order.append((dest, type(op)))
+    trainer.register_module = lambda name, module: None
+    log = IterationLog.__new__(IterationLog)
+    checkpointer = Checkpointer.__new__(Checkpointer)
+    register_hooks(trainer, log, checkpointer)
+    assert order == [("post_steps_log", IterationLog), ("post_steps_log", Checkpointer)]

@@ -12,9 +12,8 @@ task:
   episodes: 50            # new turns per iteration (paper)
   horizon: 1              # one step per turn
   keep_episodes: 450      # REPS fits on the last 450 turns (paper)
-  # The first refit waits until the window is full: at iteration 1 the 50 turns' weights have an
-  # effective sample size of ~17 for a 24 x (1 + n) mean map and a 24 x 24 Sigma, and that refit
-  # lost the imitation start (0.90 -> 0.4-0.6 returned). Waiting costs no extra turns.
+  # The first refit waits until the window is full: 50 turns are too few effective samples for
+  # a 24 x (1 + n) mean map and a 24 x 24 Sigma (docs/method.md, "Defaults"). No extra turns.
   min_window: ${task.keep_episodes}
   standardize: true       # contexts standardised (start distribution's mean and std) before
   standardize_samples: 2000   # the reducers: uncentred rwPCA of raw contexts kept 1-3 dims
@@ -30,16 +29,14 @@ algo:
 policy:
   covariance: full        # pi(theta | s) = N(k + K phi~(s), Sigma), full Sigma (paper)
   init_std: 1.0           # replaced by the imitation start
-  # relative ridge of the weighted ML fits: the imitation start's mean controller returned 70%
-  # of 200 noise-free turns at 1e-8 and 90% at 1e-3 (20 demos for 21 coefficients per weight)
+  # relative ridge of the weighted ML fits: 20 demos for 21 coefficients per weight need more
+  # than pixelworld's 1e-8 (docs/method.md, "Defaults")
   ridge: 1.0e-3
 
 reducer:
   pretrain_samples: 10000 # pre_pca: PCA on 10,000 contexts (paper)
-  # pca and rwpca keep the dimensions the controller reads (docs/method.md, "Dimension rules"):
-  # with the threshold rule the first refit (20 -> 9 dims) could not express the imitation
-  # controller (trust region infeasible, KL 3.1) and its return rate fell 0.885 -> 0.80 (seed 0);
-  # with this rule it kept 15 dims and 0.885. kpca takes threshold or monotone.
+  # pca and rwpca keep the dimensions the controller reads (docs/method.md, "Dimension rules"
+  # and "Defaults"); kpca takes threshold or monotone.
   dims_rule: controller
 
 iterations: 100

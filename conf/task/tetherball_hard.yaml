@@ -1,8 +1,7 @@
 # @package _global_
 # Tetherball with a weak imitation start: the game of task=tetherball, but the start controller is
 # regressed on 4 demonstrations instead of 20, so that it returns at most half of the turns
-# (noise-free: 0.41, 0.41 and 0.33 for seeds 0-2 with reducer=none) and learning, not
-# imitation, has to do the work.
+# (docs/method.md, "Defaults") and learning, not imitation, has to do the work.
 defaults:
   - tetherball
   - _self_

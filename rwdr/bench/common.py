@@ -60,7 +60,11 @@ QUICK = Sizes(
     env_batches=(25, 100),
     env_seconds=0.05,
     trial_iterations=2,
-    trial_overrides=("reducer.pretrain_samples=200", "reducer.landmarks=40", "algo.max_iter=20"),
+    trial_overrides=(
+        "reducer.pretrain_samples=200",
+        "reducer.landmarks=40",
+        "algo.solver.max_iter=20",
+    ),
     memory_runs=("rwpca",),
     memory_iterations=1,
     scipy_max_iter=20,

@@ -10,6 +10,7 @@ import torch
 
 from rwdr.bench.common import Section, Sizes, median, side_by_side, spread, table, yes_no
 from rwdr.objectives import (
+    DualSolverOptions,
     fit_feature_scaling,
     return_to_go_advantage_terms,
     solve_reps_dual,
@@ -24,7 +25,7 @@ class DualProblem:
     advantage: object  # AffineAdvantage in standardised features
     epsilon: float
     ridge: float
-    max_iter: int
+    solver: DualSolverOptions
 
 
 def pixelworld_dual(samples, cfg) -> DualProblem:
@@ -35,7 +36,9 @@ def pixelworld_dual(samples, cfg) -> DualProblem:
     advantage = return_to_go_advantage_terms(
         scaling.transform(psi), scaling.transform(psi_next), samples.get("return_to_go")
     )
-    return DualProblem(advantage, cfg.algo.epsilon, cfg.algo.ridge, cfg.algo.max_iter)
+    return DualProblem(
+        advantage, cfg.algo.epsilon, cfg.algo.ridge, DualSolverOptions(**cfg.algo.solver)
+    )
 
 
 def scaled_terms(problem: DualProblem) -> tuple[np.ndarray, np.ndarray]:
@@ -95,7 +98,7 @@ def item_dual(samples, cfg, sizes: Sizes, repeats: int) -> tuple[Section, torch.
 
     def torch_side():
         results["torch"] = solve_reps_dual(
-            problem.advantage, problem.epsilon, ridge=problem.ridge, max_iter=problem.max_iter
+            problem.advantage, problem.epsilon, ridge=problem.ridge, solver=problem.solver
         )
 
     def scipy_side():
