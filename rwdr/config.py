@@ -48,6 +48,13 @@ class GymTaskConf(TaskConf):
     kwargs: dict[str, Any] = field(default_factory=dict)  # passed to gymnasium.make
 
 
+def _importable(schema: type) -> type:
+    """Name the generated class after this module: sweep workers unpickle the config by
+    reference, and a class pickled by value is another type to OmegaConf's merge checks."""
+    schema.__module__ = __name__
+    return schema
+
+
 def task_schema(name: str, params: type) -> type:
     """A :class:`TaskConf` with one required field per constant of the env's ``params``
     dataclass (its type; tuples as lists), so that a task's constants are declared where the
@@ -62,7 +69,7 @@ def task_schema(name: str, params: type) -> type:
         if typing.get_origin(kind) is tuple:
             kind = list[typing.get_args(kind)[0]]
         schema_fields.append((constant.name, kind, field(default=MISSING)))
-    return dataclasses.make_dataclass(name, schema_fields, bases=(TaskConf,))
+    return _importable(dataclasses.make_dataclass(name, schema_fields, bases=(TaskConf,)))
 
 
 PixelWorldTaskConf = task_schema("PixelWorldTaskConf", PixelWorldParams)
@@ -100,10 +107,11 @@ def options_schema(name: str, options: type) -> type:
     """A mutable schema with the fields, types and defaults of a frozen options dataclass, so
     that Hydra can override each field while the dataclass stays their one home."""
     hints = typing.get_type_hints(options)
-    return dataclasses.make_dataclass(
+    schema = dataclasses.make_dataclass(
         name,
         [(f.name, hints[f.name], field(default=f.default)) for f in dataclasses.fields(options)],
     )
+    return _importable(schema)
 
 
 DualSolverConf = options_schema("DualSolverConf", DualSolverOptions)
