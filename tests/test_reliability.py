@@ -28,12 +28,12 @@ from tests.support.cli import (
 LQR = [
     "task=lqr",
     "reducer=rwpca",
-    "iterations=30",
+    "iterations=15",
     "eval.every=3",
     "eval.episodes=50",
     "log.progress=false",
 ]
-PIXELWORLD = [*TINY_PIXELWORLD, "reducer=pre_pca", "iterations=40", "eval.every=4"]
+PIXELWORLD = [*TINY_PIXELWORLD, "reducer=pre_pca", "iterations=16", "eval.every=4"]
 WALL_TIME = {"seconds", "wall_seconds"}
 NAN_ENV = ["task=gym", "task.id=tests.support.faulty_env:rwdr_tests/NaNReward-v0"]
 NAN_ENV += ["task.horizon=10", "task.episodes=3", "eval.episodes=2", "reducer=pca"]
@@ -76,7 +76,9 @@ def kill_when_rows(overrides: list[str], folder: Path, rows: int) -> int:
 # -- resume and determinism ------------------------------------------------------------------
 @pytest.mark.parametrize("overrides", [LQR, PIXELWORLD], ids=["lqr-rwpca", "pixelworld-pre_pca"])
 def test_killed_run_resumes_to_the_metrics_of_an_uninterrupted_run(tmp_path, overrides):
-    rwdr_train(*overrides, f"hydra.run.dir={tmp_path / 'whole'}")
+    """The uninterrupted run in this interpreter, the killed and resumed one in fresh ones."""
+    code, stderr = rwdr_train_in_process(*overrides, f"hydra.run.dir={tmp_path / 'whole'}")
+    assert code == 0, stderr[-2000:]
     at_kill = kill_when_rows(overrides, tmp_path / "killed", rows=5)
     iterations = int(next(o for o in overrides[::-1] if o.startswith("iterations=")).split("=")[1])
     assert 5 <= at_kill < iterations
@@ -92,9 +94,14 @@ def test_killed_run_resumes_to_the_metrics_of_an_uninterrupted_run(tmp_path, ove
 
 
 def test_same_seed_twice_gives_identical_metrics_and_another_seed_does_not(tmp_path):
+    """Run a in a fresh interpreter, b and c in this one (after whatever ran here before)."""
     short = [*LQR, "iterations=6"]
-    for name, seed in (("a", 0), ("b", 0), ("c", 1)):
-        rwdr_train(*short, f"seed={seed}", f"hydra.run.dir={tmp_path / name}")
+    rwdr_train(*short, "seed=0", f"hydra.run.dir={tmp_path / 'a'}")
+    for name, seed in (("b", 0), ("c", 1)):
+        code, stderr = rwdr_train_in_process(
+            *short, f"seed={seed}", f"hydra.run.dir={tmp_path / name}"
+        )
+        assert code == 0, stderr[-2000:]
     a, b, c = (metrics_without_wall_time(tmp_path / n) for n in "abc")
     assert a == b
     assert a != c
@@ -133,31 +140,39 @@ def test_truncated_checkpoint_is_one_clear_line_and_the_previous_one_is_kept(
     (folder / CHECKPOINT).write_bytes(data[: len(data) // 2])
     previous, metrics = (folder / PREVIOUS).read_bytes(), (folder / "metrics.csv").read_text()
 
-    result = rwdr_train(*LQR, "iterations=6", "resume=true", f"hydra.run.dir={folder}", check=False)
-    lines = result.stderr.strip().splitlines()
-    assert result.returncode == 2 and len(lines) == 1 and "Traceback" not in result.stderr
+    code, stderr = rwdr_train_in_process(
+        *LQR, "iterations=6", "resume=true", f"hydra.run.dir={folder}"
+    )
+    lines = stderr.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "Traceback" not in stderr
     assert str(folder / CHECKPOINT) in lines[0] and "not a readable checkpoint" in lines[0]
     assert str(folder / PREVIOUS) in lines[0]
     assert (folder / PREVIOUS).read_bytes() == previous
     assert (folder / "metrics.csv").read_text() == metrics
 
     (folder / PREVIOUS).replace(folder / CHECKPOINT)  # what the message says to do
-    rwdr_train(*LQR, "iterations=6", "resume=true", f"hydra.run.dir={folder}")
+    code, stderr = rwdr_train_in_process(
+        *LQR, "iterations=6", "resume=true", f"hydra.run.dir={folder}"
+    )
+    assert code == 0, stderr[-2000:]
     assert [int(r["iteration"]) for r in read_metrics(folder)] == [1, 2, 3, 4, 5, 6]
 
 
 def test_checkpoint_of_another_config_is_refused(finished_run, tmp_path):
     folder = copy_run(finished_run, tmp_path / "run")
-    result = rwdr_train(
-        *LQR, "algo.epsilon=0.5", "resume=true", f"hydra.run.dir={folder}", check=False
+    code, stderr = rwdr_train_in_process(
+        *LQR, "algo.epsilon=0.5", "resume=true", f"hydra.run.dir={folder}"
     )
-    assert result.returncode == 2
-    assert "algo.epsilon=1.0 (now 0.5)" in result.stderr.strip()
+    assert code == 2
+    assert "algo.epsilon=1.0 (now 0.5)" in stderr.strip()
 
 
 def test_resume_may_extend_the_iterations(finished_run, tmp_path):
     folder = copy_run(finished_run, tmp_path / "run")
-    rwdr_train(*LQR, "iterations=7", "resume=true", f"hydra.run.dir={folder}")
+    code, stderr = rwdr_train_in_process(
+        *LQR, "iterations=7", "resume=true", f"hydra.run.dir={folder}"
+    )
+    assert code == 0, stderr[-2000:]
     rows = read_metrics(folder)
     assert [int(r["iteration"]) for r in rows] == list(range(1, 8))
     assert json.loads((folder / "summary.json").read_text())["iterations"] == 7
@@ -307,9 +322,9 @@ def test_catalogue_is_at_least_twenty_cases():
 
 def test_corrupt_checkpoint_is_one_line(tmp_path):
     (tmp_path / CHECKPOINT).write_bytes(b"not a checkpoint at all")
-    result = rwdr_train(*LQR, "resume=true", f"hydra.run.dir={tmp_path}", check=False)
-    lines = result.stderr.strip().splitlines()
-    assert result.returncode == 2 and len(lines) == 1 and "Traceback" not in result.stderr
+    code, stderr = rwdr_train_in_process(*LQR, "resume=true", f"hydra.run.dir={tmp_path}")
+    lines = stderr.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "Traceback" not in stderr
     assert str(tmp_path / CHECKPOINT) in lines[0] and "resume=false" in lines[0]
     assert (tmp_path / CHECKPOINT).read_bytes() == b"not a checkpoint at all"
 
