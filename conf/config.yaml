@@ -50,8 +50,12 @@ log:
 hydra:
   job:
     chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [seed, resume, skip_finished, log.progress]
   run:
     dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}_${task.name}_${reducer.name}_${algo.name}_s${seed}
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.override_dirname}
+    # <the overrides>/seed=<k>, e.g. reducer=pca/seed=0 (rwdr.config.job_subdir)
+    subdir: ${rwdr_job_subdir:${hydra.job.override_dirname},${seed}}

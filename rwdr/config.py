@@ -8,6 +8,7 @@ of ranges and choices are in :func:`validate`, which names the key and what is a
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import typing
 from dataclasses import dataclass, field
@@ -197,7 +198,35 @@ class Config:
     resume: bool = False  # continue the run folder's last checkpoint.pt (if any)
 
 
+SUBDIR_MAX_CHARS = 100  # longer override lists are cut and told apart by a hash
+
+
+def job_subdir(overrides: str, seed: Any) -> str:
+    """A sweep job's sub-folder: ``<overrides>/seed=<k>``, or ``seed=<k>`` without overrides.
+
+    ``/`` in a value becomes ``_``, so no value places a job outside the sweep folder; a long
+    override list is cut and ended with a hash of the whole.
+
+    Examples:
+        >>> job_subdir("reducer=pca,algo.epsilon=0.5", 0)
+        'reducer=pca,algo.epsilon=0.5/seed=0'
+        >>> job_subdir("", 3)
+        'seed=3'
+        >>> job_subdir("task.id=../../x", 1)
+        'task.id=.._.._x/seed=1'
+    """
+    folder = str(overrides).replace("/", "_").replace("\\", "_")
+    if folder in (".", ".."):
+        folder = folder.replace(".", "_")
+    if len(folder) > SUBDIR_MAX_CHARS:
+        digest = hashlib.sha1(folder.encode()).hexdigest()[:8]
+        folder = f"{folder[: SUBDIR_MAX_CHARS - 9]}-{digest}"
+    return f"{folder}/seed={seed}" if folder else f"seed={seed}"
+
+
 def register_configs() -> None:
+    if not OmegaConf.has_resolver("rwdr_job_subdir"):
+        OmegaConf.register_new_resolver("rwdr_job_subdir", job_subdir)
     store = ConfigStore.instance()
     store.store(name="base_config", node=Config)
     store.store(group="task", name="base_pixelworld", node=PixelWorldTaskConf)

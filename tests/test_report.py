@@ -580,3 +580,50 @@ def test_variants_share_their_method_colour_and_differ_in_line_style():
     )
     assert styles["pca_plain"] != styles["pca_trust_region"]
     assert styles["rwpca"] == styles["pre_pca"] == "-"
+
+
+# --------------------------------------------------------------------- grouping by overrides
+def write_overrides(folder: Path, *overrides: str) -> None:
+    (folder / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
+
+
+def test_runs_are_grouped_by_the_overrides_that_vary(tmp_path):
+    """Folders that name no method: an epsilon sweep of one reducer groups by epsilon, a sweep
+    over reducer and epsilon by both; the fixed overrides and the seed are left out."""
+    root = tmp_path / "sweep"
+    for eps in ("0.5", "1.0"):
+        for seed in (0, 1):
+            folder = root / f"algo.epsilon={eps},task=lqr" / f"seed={seed}"
+            write_run(folder, "custom", seed, (-50.0 * float(eps), 1.0, 1.0, 3))
+            write_overrides(folder, "task=lqr", f"algo.epsilon={eps}", f"seed={seed}")
+    runs = report.discover_runs(root)
+    assert sorted({r.method for r in runs}) == ["algo.epsilon=0.5", "algo.epsilon=1.0"]
+    assert not any(r.notes for r in runs)
+
+    folder = root / "algo.epsilon=0.5,reducer=pca,task=lqr" / "seed=0"
+    write_run(folder, "pca", 0, (-10.0, 1.0, 1.0, 3))
+    write_overrides(folder, "task=lqr", "algo.epsilon=0.5", "reducer=pca", "seed=0")
+    labels = sorted({r.method for r in report.discover_runs(root)})
+    assert labels == [
+        "reducer=default,algo.epsilon=0.5",
+        "reducer=default,algo.epsilon=1.0",
+        "reducer=pca,algo.epsilon=0.5",
+    ]
+
+
+def test_folder_named_methods_keep_their_names_and_custom_is_not_a_method(tmp_path):
+    """``<method>/seed=<k>`` folders name the method even when overrides vary beside it; a run
+    whose config says method=custom is named by its reducer, so re-laid folders agree."""
+    root = tmp_path / "sweep"
+    for name, trust in (("pca_plain", "false"), ("pca_trust_region", "true")):
+        folder = root / name / "seed=0"
+        write_run(folder, "pca", 0, (-10.0, 1.0, 1.0, 3))
+        write_overrides(folder, "+method=pca", f"policy.trust_region={trust}", "seed=0")
+    relaid = root / "rwpca" / "seed=0"
+    write_run(relaid, "custom", 0, (-10.0, 1.0, 1.0, 3))
+    summary = json.loads((relaid / "summary.json").read_text())
+    summary["config"] = {"method": "custom", "seed": 0, "reducer": {"name": "rwpca"}}
+    (relaid / "summary.json").write_text(json.dumps(summary))
+    runs = report.discover_runs(root)
+    assert sorted(r.method for r in runs) == ["pca_plain", "pca_trust_region", "rwpca"]
+    assert not any(r.notes for r in runs), [r.notes for r in runs]

@@ -6,6 +6,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+from tests.support.cli import rwdr_train_in_process
+
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
     "task=lqr",
@@ -47,3 +51,32 @@ def test_two_job_sweep_through_submitit_local_then_skipped_on_rerun(tmp_path):
     assert (tmp_path / "seed=0" / "metrics.csv").read_text() == before
     assert (tmp_path / "seed=1" / "summary.json").exists()
     assert list((tmp_path / "seed=1").glob("metrics.*.csv.bak"))  # the killed attempt is kept
+
+
+@pytest.mark.parametrize(
+    "swept",
+    [["reducer=pca,rwpca"], ["+method=pca,rwpca"]],
+    ids=["reducer-swept", "method-preset"],
+)
+def test_report_groups_a_plain_multirun_by_its_swept_override(tmp_path, swept):
+    """The README's multirun with the default sub-folders: one row per swept value, every run
+    finished, no folder or config problem."""
+    from rwdr.report import build_report
+
+    code, stderr = rwdr_train_in_process(
+        "-m", *TINY, *swept, "seed=0,1", f"hydra.sweep.dir={tmp_path}"
+    )
+    assert code == 0, stderr[-2000:]
+    key = swept[0].split("=")[0].lstrip("+")
+    folders = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.glob("*/seed=*"))
+    assert len(folders) == 4 and all(f"{key}=" in f for f in folders), folders
+    build_report(tmp_path, out=tmp_path / "report")
+    table = (tmp_path / "report" / "table.md").read_text()
+    rows = [
+        line
+        for line in table.splitlines()
+        if line.startswith("| pca") or line.startswith("| rwpca")
+    ]
+    assert [row.split("|")[1].strip() for row in rows] == ["pca", "rwpca"], table
+    assert all(row.split("|")[2].strip() == "2" for row in rows), table  # both seeds finished
+    assert table.rstrip().endswith("none"), table  # "Failed, incomplete and missing runs: none"

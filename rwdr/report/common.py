@@ -57,6 +57,7 @@ FINAL_SCORE_COLUMNS = final_score_columns(("delivery_rate", "coin_rate"))
 DEFAULT_REPS = 2000
 DEFAULT_BOOTSTRAP_SEED = 0
 _SEED_DIR = re.compile(r"^seed=(-?\d+)$")
+DEFAULT_METHOD = "custom"  # rwdr.config's ``method`` when no Fig. 4 preset (``+method=``) is set
 
 
 class ReportError(Exception):

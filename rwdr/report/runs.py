@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import _EVAL_RATE, _FINAL_RATE, _SEED_DIR, sort_rates
+from .common import _EVAL_RATE, _FINAL_RATE, _SEED_DIR, DEFAULT_METHOD, sort_rates
 
 # --------------------------------------------------------------------------- reading runs
 
@@ -28,6 +28,8 @@ class Run:
     summary: dict | None = None
     notes: list[str] = field(default_factory=list)
     name: str = ""  # the folder relative to the sweep, as listed in table.md
+    overrides: dict[str, str] | None = None  # the job's command line (.hydra/overrides.yaml)
+    labelled_by_folder: bool = False  # a ``<method>/seed=<k>`` folder named the method
 
     @property
     def finished(self) -> bool:
@@ -173,6 +175,8 @@ def _config_identity(run_dir: Path, summary: dict | None) -> tuple[str | None, i
     else:
         flat = _hydra_config(run_dir)
     method = flat.get("method")
+    if method == DEFAULT_METHOD:  # not a Fig. 4 preset: the baseline or reducer names the run
+        method = None
     if method is None and flat.get("baseline.name") not in (None, "none", "null", "None"):
         method = flat["baseline.name"]
     if method is None:
@@ -182,22 +186,92 @@ def _config_identity(run_dir: Path, summary: dict | None) -> tuple[str | None, i
 
 
 def _path_identity(run_dir: Path, root: Path) -> tuple[str | None, int | None]:
-    """(method, seed) from ``<method>/seed=<k>`` or a Hydra ``method=<m>,seed=<k>`` folder."""
+    """(method, seed) from ``<method>/seed=<k>`` or a Hydra ``method=<m>,seed=<k>`` folder.
+
+    A ``key=value[,key=value]`` folder above ``seed=<k>`` (rwdr's default sweep sub-folder)
+    names no method: the swept overrides do (:func:`label_by_overrides`), unless its only key
+    is the method."""
     parts = run_dir.relative_to(root).parts if run_dir != root else ()
     for i in range(len(parts) - 1, -1, -1):
         m = _SEED_DIR.match(parts[i])
         if m:
             method = parts[i - 1] if i > 0 else None
             if method is not None and "=" in method:
-                method = method.split("=", 1)[1]
+                pairs = _pairs(method)
+                method = pairs.get("method") if len(pairs) == 1 else None
             return method, int(m.group(1))
     for part in reversed(parts):
-        pairs = dict(p.split("=", 1) for p in part.split(",") if "=" in p)
+        pairs = _pairs(part)
         if "seed" in pairs or "method" in pairs:
             seed = pairs.get("seed")
             ok = seed is not None and re.fullmatch(r"-?\d+", seed)
             return pairs.get("method"), int(seed) if ok else None
     return None, None
+
+
+def _pairs(folder_name: str) -> dict[str, str]:
+    """``+method=pca,seed=0`` -> {"method": "pca", "seed": "0"}."""
+    pairs = (p.split("=", 1) for p in folder_name.split(",") if "=" in p)
+    return {key.lstrip("+~"): value for key, value in pairs}
+
+
+def read_overrides(run_dir: Path) -> dict[str, str] | None:
+    """The job's command-line overrides (``.hydra/overrides.yaml``, a YAML list of
+    ``key=value`` strings) as {key: value}, ``+``/``~`` stripped; None without the file."""
+    path = run_dir / ".hydra" / "overrides.yaml"
+    if not path.is_file():
+        return None
+    out = {}
+    for line in path.read_text(errors="replace").splitlines():
+        item = line.strip()
+        if not item.startswith("- "):
+            continue
+        item = item[2:].strip()
+        if len(item) >= 2 and item[0] == item[-1] and item[0] in "'\"":
+            item = item[1:-1]
+        if "=" in item:
+            key, value = item.split("=", 1)
+            out[key.strip().lstrip("+~")] = value.strip()
+    return out
+
+
+# the keys that name a method by their value alone, in the order labels list them
+_NAMING_KEYS = ("method", "reducer", "baseline", "algo", "task")
+# never part of a method's label: the seed is the trial, the rest say how a job ran
+_NOT_LABELS = {"seed", "resume", "skip_finished", "device", "threads", "log.progress"}
+
+
+def swept_keys(runs: Sequence[Run]) -> list[str]:
+    """The override keys whose values differ between the runs (the seed and the keys that only
+    say how a job ran left out), naming keys first, then alphabetically."""
+    values: dict[str, set[str | None]] = {}
+    with_overrides = [r for r in runs if r.overrides is not None]
+    for run in with_overrides:
+        for key in run.overrides:
+            values.setdefault(key, set())
+    for key in values:
+        values[key] = {run.overrides.get(key) for run in with_overrides}
+    keys = [k for k, v in values.items() if len(v) > 1 and k not in _NOT_LABELS]
+    keys = [k for k in keys if not k.startswith("hydra.")]
+    rank = {k: i for i, k in enumerate(_NAMING_KEYS)}
+    return sorted(keys, key=lambda k: (rank.get(k, len(rank)), k))
+
+
+def label_by_overrides(runs: Sequence[Run]) -> None:
+    """Name each run that its folder does not name after the overrides swept across ``runs``:
+    ``pca`` when only ``reducer`` (or ``method``, ``baseline``, ``algo``, ``task``) varies,
+    ``reducer=pca,algo.epsilon=0.5`` when several keys do. Runs without overrides.yaml, and
+    sweeps where only the seed varies, keep the name their config gives."""
+    unnamed = [r for r in runs if not r.labelled_by_folder and r.overrides is not None]
+    keys = swept_keys(unnamed)
+    if not keys:
+        return
+    for run in unnamed:
+        values = [(k, run.overrides.get(k, "default")) for k in keys]
+        if len(values) == 1 and values[0][0] in _NAMING_KEYS:
+            run.method = values[0][1]
+        else:
+            run.method = ",".join(f"{k}={v}" for k, v in values)
 
 
 def _is_run_dir(path: Path) -> bool:
@@ -219,7 +293,9 @@ def discover_runs(root: Path) -> list[Run]:
         except OSError:
             continue
         stack.extend(reversed([c for c in children if not c.name.startswith(".")]))
-    return [load_run(path, root) for path in sorted(found)]
+    runs = [load_run(path, root) for path in sorted(found)]
+    label_by_overrides(runs)
+    return runs
 
 
 def load_run(run_dir: Path, root: Path) -> Run:
@@ -247,4 +323,7 @@ def load_run(run_dir: Path, root: Path) -> Run:
     method = path_method or config_method or run_dir.name
     seed = path_seed if path_seed is not None else config_seed
     name = run_dir.relative_to(root).as_posix() if run_dir != root else "."
-    return Run(run_dir, method, seed, metrics, summary, notes, name)
+    overrides = read_overrides(run_dir)
+    return Run(
+        run_dir, method, seed, metrics, summary, notes, name, overrides, path_method is not None
+    )
