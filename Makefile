@@ -7,7 +7,7 @@ export RL_LOGGING_LEVEL ?= WARNING
 # headless MuJoCo rendering (Mesa EGL); the rendering tests skip where GL is missing
 export MUJOCO_GL ?= egl
 
-.PHONY: install train test test-slow lint bench bench-env reproduce-pixelworld reproduce-tetherball report clean
+.PHONY: install train test test-slow lint bench bench-env reproduce-pixelworld reproduce-tetherball report readme-tables make-train-results clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -71,6 +71,17 @@ reproduce-tetherball: $(STAMP)
 
 report: $(STAMP)
 	$(PY) -m rwdr.report $(SWEEP_DIR) --expected-seeds $(SEEDS)
+
+# The README's generated tables (docs/results/commands/readme_tables.py) from committed results;
+# make-train-results first reruns `make train` into docs/results/make_train/.
+readme-tables: $(STAMP)
+	$(PY) docs/results/commands/readme_tables.py
+
+make-train-results: $(STAMP)
+	$(PY) -m rwdr.train $(TRAIN_ARGS) log.progress=false hydra.run.dir=outputs/make_train
+	mkdir -p docs/results/make_train
+	cp outputs/make_train/metrics.csv docs/results/make_train/metrics.csv
+	$(PY) docs/results/commands/readme_tables.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache

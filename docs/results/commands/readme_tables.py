@@ -1,0 +1,165 @@
+"""Fill the README's generated tables from the committed results, or check that they match.
+
+    .venv/bin/python docs/results/commands/readme_tables.py          # rewrite the blocks
+    .venv/bin/python docs/results/commands/readme_tables.py --check  # exit 1 if one is stale
+
+A block is the text between ``<!-- generated: NAME ARGS -->`` and ``<!-- end generated -->``
+in README.md; NAME picks the generator below, ARGS are its arguments:
+
+- ``make_train METRICS_CSV``: `make train`'s table from that run's metrics.csv (committed as
+  docs/results/make_train/metrics.csv; `make train-table` reruns the run and this script).
+- ``fig5 SWEEP``: the Fig. 5 table of one tetherball preset from its run folders
+  (``SWEEP/<method>/seed=<k>/``): the start (row 0), the final return rate, its IQM with the
+  stratified-bootstrap 95% CI (rwdr.report's), the worst evaluation after iteration 50, the
+  largest controller KL, the final dims, and the paper's numbers.
+- ``include PATH``: the file verbatim (a table that rwdr.report wrote).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[3]
+sys.path.insert(0, str(ROOT))
+
+from rwdr.report import discover_runs, iqm, stratified_bootstrap_ci  # noqa: E402
+
+README = ROOT / "README.md"
+BLOCK = re.compile(
+    r"(<!-- generated: (?P<spec>[^>]*?) -->\n)(?P<body>.*?)(<!-- end generated -->)", re.S
+)
+
+# ------------------------------------------------------------------------------ make train
+MAKE_TRAIN_SHOWN = ("0", "1", "5", "10", "15", "20")
+MAKE_TRAIN_ROWS = (
+    ("train return (stochastic)", "train_return", "{:.0f}"),
+    ("eval return (noise-free)", "eval_return", "{:.0f}"),
+    ("eval delivery rate", "eval_delivery_rate", "{:.2f}"),
+    ("dims (rwPCA, 0.99 explained variance)", "dims", "{:.0f}"),
+    ("controller KL (bound 1)", "kl", "{:.3f}"),
+)
+
+
+def make_train(metrics_csv: str) -> str:
+    with open(ROOT / metrics_csv) as file:
+        rows = {r["iteration"]: r for r in csv.DictReader(file)}
+    lines = ["| iteration | " + " | ".join(MAKE_TRAIN_SHOWN) + " |"]
+    lines.append("|---|" + "---:|" * len(MAKE_TRAIN_SHOWN))
+    for label, key, fmt in MAKE_TRAIN_ROWS:
+        cells = [fmt.format(float(rows[i][key])) if rows[i][key] else "" for i in MAKE_TRAIN_SHOWN]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------------------------ Fig. 5
+FIG5_ORDER = ("none", "pre_pca", "cmi", "pca", "rwpca")
+FIG5_PAPER = {  # Parisi et al., Fig. 5 and Sec. IV-B
+    "none": "-",
+    "pre_pca": "fails, 18 dims",
+    "cmi": "fails, 13 features",
+    "pca": "0.75, 8 dims",
+    "rwpca": "0.85, ~8 dims",
+}
+FIG5_RATE = "eval_return_rate"
+FIG5_LATE = 50  # "worst after": the lowest evaluation after this iteration
+BOOTSTRAP = dict(reps=2000, seed=0)  # rwdr.report's defaults
+
+
+def _mean_std(values, digits: int = 2) -> str:
+    values = np.asarray([v for v in values if math.isfinite(v)], dtype=float)
+    if not values.size:
+        return "-"
+    return f"{values.mean():.{digits}f} ± {values.std():.{digits}f}"
+
+
+def _dims(values) -> str:
+    values = np.asarray(values, dtype=float)
+    if values.std() < 0.05:
+        return f"{values.mean():.3g}"
+    return f"{values.mean():.1f} ± {values.std():.1f}"
+
+
+def fig5(sweep: str) -> str:
+    runs = [r for r in discover_runs(ROOT / sweep) if r.finished]
+    lines = [
+        "| method | trials | start (row 0) | final return rate | IQM [95% CI] | worst after "
+        f"{FIG5_LATE} | max KL | dims | paper |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for method in FIG5_ORDER:
+        mine = [r for r in runs if r.method == method]
+        if not mine:
+            continue
+        starts, finals, worsts, kls, dims = [], [], [], [], []
+        for run in mine:
+            iteration, rate = run.column("iteration"), run.column(FIG5_RATE)
+            evaluated = np.isfinite(rate)
+            starts += list(rate[(iteration == 0) & evaluated])
+            finals.append(float(rate[evaluated & (iteration > 0)][-1]))
+            late = rate[evaluated & (iteration > FIG5_LATE)]
+            worsts.append(float(late.min()) if late.size else math.nan)
+            kl = run.column("kl")
+            kls.append(float(np.nanmax(kl)) if np.isfinite(kl).any() else math.nan)
+            dims.append(run.final("dims", "dims"))
+        finals_array = np.asarray(finals)
+        low, high = stratified_bootstrap_ci(finals_array, iqm, **BOOTSTRAP)
+        lines.append(
+            f"| {method} | {len(mine)} | {_mean_std(starts)} | {_mean_std(finals)} "
+            f"| {iqm(finals_array):.2f} [{low:.2f}, {high:.2f}] | {_mean_std(worsts)} "
+            f"| {max(kls):.3g} | {_dims(dims)} | {FIG5_PAPER[method]} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------------------------ include
+def include(path: str) -> str:
+    text = (ROOT / path).read_text()
+    return text if text.endswith("\n") else text + "\n"
+
+
+GENERATORS = {"make_train": make_train, "fig5": fig5, "include": include}
+
+
+def render(text: str) -> str:
+    def fill(match: re.Match) -> str:
+        name, *args = match.group("spec").split()
+        if name not in GENERATORS:
+            raise SystemExit(f"README: unknown generator {name!r} (known: {sorted(GENERATORS)})")
+        return match.group(1) + GENERATORS[name](*args) + match.group(4)
+
+    return BLOCK.sub(fill, text)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true", help="exit 1 if a block is stale")
+    parser.add_argument("--readme", type=Path, default=README)
+    args = parser.parse_args(argv)
+    text = args.readme.read_text()
+    filled = render(text)
+    blocks = len(BLOCK.findall(text))
+    if args.check:
+        if filled != text:
+            stale = [
+                m.group("spec")
+                for m, n in zip(BLOCK.finditer(text), BLOCK.finditer(filled), strict=True)
+                if m.group("body") != n.group("body")
+            ]
+            print(f"{args.readme}: stale generated blocks: {', '.join(stale)}", file=sys.stderr)
+            return 1
+        print(f"{args.readme}: {blocks} generated blocks up to date")
+        return 0
+    args.readme.write_text(filled)
+    print(f"{args.readme}: {blocks} generated blocks written")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
