@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import inspect
 import math
 import typing
 from dataclasses import dataclass, field
@@ -253,6 +254,67 @@ def _positive(cfg: DictConfig, key: str, integer: bool = False) -> None:
     value = OmegaConf.select(cfg, key)
     ok = value is not None and math.isfinite(value) and value > 0
     _require(ok, key, "a positive " + ("integer" if integer else "number"), value)
+
+
+# The keys of each group that an option uses; the schema is shared (one flat node per group),
+# so without this check a key of another option would be accepted and ignored.
+ALGORITHM_KEYS = {
+    "reps": {"name", "epsilon", "advantage", "ridge", "standardize", "time_features", "solver"},
+    "rwr": {"name", "epsilon", "beta"},  # epsilon: the trust region's default bound
+}
+BASELINE_KEYS = {
+    "none": {"name"},
+    "ddpg": {f.name for f in dataclasses.fields(BaselineConf)},
+}
+
+
+def reducer_keys(name: str) -> set[str]:
+    """The ``reducer.*`` keys reducer ``name`` uses: its constructor's options, plus the ones
+    the builder turns into them (``controller_kl_fraction``; pre_pca's ``pretrain_samples``)."""
+    accepted = set(inspect.signature(REDUCER_CLASSES[name].__init__).parameters)
+    keys = {"name"} | {f.name for f in dataclasses.fields(ReducerConf) if f.name in accepted}
+    if "controller_kl" in accepted:
+        keys.add("controller_kl_fraction")
+    if name == "pre_pca":
+        keys.add("pretrain_samples")
+    return keys
+
+
+def inapplicable_overrides(cfg: DictConfig, overrides: list[str]) -> dict[str, str]:
+    """{override: why} for each ``reducer.*``, ``algo.*`` or ``baseline.*`` override that the
+    option ``cfg`` chose does not use."""
+    ddpg = cfg.baseline.name == "ddpg"
+    found = {}
+    for override in overrides:
+        key = override.split("=", 1)[0].lstrip("+~")
+        group, _, rest = key.partition(".")
+        if not rest or group not in ("reducer", "algo", "baseline"):
+            continue
+        name = cfg[group].name
+        if ddpg and group in ("reducer", "algo"):
+            found[override] = f"{key} does not apply with baseline=ddpg (DDPG learns on the raw "
+            found[override] += "features)"
+            continue
+        if group == "reducer":
+            allowed = reducer_keys(name)
+        elif group == "algo":
+            allowed = ALGORITHM_KEYS[name]
+        else:
+            allowed = BASELINE_KEYS[name]
+        if rest.split(".")[0] not in allowed:
+            used = ", ".join(sorted(allowed - {"name"})) or "none"
+            found[override] = f"{key} does not apply to {group}={name} (its keys: {used})"
+    return found
+
+
+def check_overrides_apply(cfg: DictConfig, overrides: list[str]) -> None:
+    """Refuse a command-line ``reducer.*``, ``algo.*`` or ``baseline.*`` key that the chosen
+    option does not use (``reducer=pca reducer.landmarks=5``), with one line naming it. Only
+    the command line is checked: presets (a task's YAML) may set keys for several options, and
+    a sweep over options sets an option's own key in its YAML (conf/reducer/<name>.yaml)."""
+    found = inapplicable_overrides(cfg, overrides)
+    if found:
+        raise ConfigError(next(iter(found.values())))
 
 
 def validate(cfg: DictConfig) -> DictConfig:

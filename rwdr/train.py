@@ -38,7 +38,7 @@ from rwdr.checkpoint import (
     latest_checkpoint,
     load_checkpoint,
 )
-from rwdr.config import ConfigError, register_configs, validate
+from rwdr.config import ConfigError, check_overrides_apply, register_configs, validate
 from rwdr.errors import (
     EXIT_CONFIG_ERROR,
     EXIT_RUN_ERROR,
@@ -73,6 +73,8 @@ def resume_point(cfg: DictConfig, run_dir: Path) -> dict | None:
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     validate(cfg)
+    if HydraConfig.initialized():
+        check_overrides_apply(cfg, list(HydraConfig.get().overrides.task))
     start = time.perf_counter()
     torch.set_num_threads(cfg.threads)
     threadpool_limits(cfg.threads)  # numpy's BLAS too (the reducers' Gram matrix runs there)

@@ -98,7 +98,6 @@ TINY_TETHERBALL = [
     "task.nthread=1",
     "eval.episodes=6",
     "eval.every=2",
-    "reducer.pretrain_samples=200",
     "task.standardize_samples=200",
     "log.progress=false",
 ]
@@ -111,6 +110,7 @@ def test_tetherball_runs_with_every_reducer(tmp_path, reducer):
         *TINY_TETHERBALL,
         "iterations=2",
         f"reducer={reducer}",
+        *(["reducer.pretrain_samples=200"] if reducer == "pre_pca" else []),
         f"hydra.run.dir={tmp_path}",
     )
     code, stderr = rwdr_train_in_process(*overrides)

@@ -33,7 +33,8 @@ LQR = [
     "eval.episodes=50",
     "log.progress=false",
 ]
-PIXELWORLD = [*TINY_PIXELWORLD, "reducer=pre_pca", "iterations=16", "eval.every=4"]
+PIXELWORLD = [*TINY_PIXELWORLD, "reducer=pre_pca", "reducer.pretrain_samples=100"]
+PIXELWORLD += ["iterations=16", "eval.every=4"]
 WALL_TIME = {"seconds", "wall_seconds"}
 NAN_ENV = ["task=gym", "task.id=tests.support.faulty_env:rwdr_tests/NaNReward-v0"]
 NAN_ENV += ["task.horizon=10", "task.episodes=3", "eval.episodes=2", "reducer=pca"]
@@ -270,6 +271,13 @@ CATALOGUE = [
     (["algo.solver.eta_min=0"], "algo.solver.eta_min"),
     (["algo.solver.tolerance_grad=nan"], "algo.solver.tolerance_grad"),
     (["algo.solver.maxiter=5"], "algo.solver.maxiter"),  # misspelt solver key
+    (["reducer=pca", "reducer.landmarks=5"], "reducer.landmarks"),  # another option's key
+    (["reducer=none", "reducer.weighting=cov"], "reducer.weighting"),
+    (["reducer=cmi", "reducer.dims_rule=controller"], "reducer.dims_rule"),
+    (["algo=rwr", "algo.solver.max_iter=5"], "algo.solver.max_iter"),
+    (["algo=reps", "algo.beta=3"], "algo.beta"),
+    (["baseline.batch_size=32"], "baseline.batch_size"),  # a DDPG key without DDPG
+    (["baseline=ddpg", "reducer.k=3"], "reducer.k"),
     (["reducer.dims_rule=sometimes"], "reducer.dims_rule"),
     (["reducer.weighting=diag"], "reducer.weighting"),
     (["algo.advantage=td"], "algo.advantage"),

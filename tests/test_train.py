@@ -11,7 +11,13 @@ from rwdr.builders import EVAL_SEED_OFFSET
 from rwdr.recorder import BASE_COLUMNS
 from rwdr.refit import first_episode_mask, returns_to_go, time_features
 from rwdr.train import run
-from tests.support.cli import ROOT, TINY_PIXELWORLD, read_metrics, rwdr_train
+from tests.support.cli import (
+    ROOT,
+    TINY_PIXELWORLD,
+    read_metrics,
+    rwdr_train,
+    rwdr_train_in_process,
+)
 
 CONF = str(ROOT / "conf")
 REDUCERS = ["none", "pca", "rwpca", "kpca", "pre_pca", "cmi"]
@@ -41,15 +47,21 @@ def test_time_features():
 # -- smoke runs of every reducer x algo -------------------------------------------------------
 @pytest.fixture(scope="module")
 def sweep(tmp_path_factory):
+    """Every reducer x algo; pre_pca in its own sweep, the only one its small pretraining
+    applies to (the command line refuses a key the chosen reducer does not use)."""
     folder = tmp_path_factory.mktemp("sweep")
-    rwdr_train(
+    layout = [f"hydra.sweep.dir={folder}", "hydra.sweep.subdir=${algo.name}-${reducer.name}"]
+    others = ",".join(r for r in REDUCERS if r != "pre_pca")
+    rwdr_train("-m", f"reducer={others}", f"algo={','.join(ALGOS)}", *TINY_PIXELWORLD, *layout)
+    code, stderr = rwdr_train_in_process(
         "-m",
-        f"reducer={','.join(REDUCERS)}",
+        "reducer=pre_pca",
+        "reducer.pretrain_samples=100",
         f"algo={','.join(ALGOS)}",
         *TINY_PIXELWORLD,
-        f"hydra.sweep.dir={folder}",
-        "hydra.sweep.subdir=${algo.name}-${reducer.name}",
+        *layout,
     )
+    assert code == 0, stderr[-2000:]
     return folder
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import time
 from collections.abc import Callable
@@ -92,6 +93,16 @@ def pixelworld_config(sizes: Sizes, *overrides: str):
                 *overrides,
             ],
         )
+
+
+def method_overrides(sizes: Sizes, method: str) -> list[str]:
+    """The sizes' extra overrides that ``+method=<method>`` uses (the command line refuses a
+    key its reducer, algorithm or baseline does not use)."""
+    from rwdr.config import inapplicable_overrides
+
+    cfg = pixelworld_config(dataclasses.replace(sizes, trial_overrides=()), f"+method={method}")
+    unused = inapplicable_overrides(cfg, list(sizes.trial_overrides))
+    return [o for o in sizes.trial_overrides if o not in unused]
 
 
 # ----------------------------------------------------------------------------------- timing

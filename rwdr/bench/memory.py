@@ -10,7 +10,16 @@ from pathlib import Path
 
 import torch
 
-from rwdr.bench.common import ROOT, Section, Sizes, pixelworld_config, table, task_overrides, yes_no
+from rwdr.bench.common import (
+    ROOT,
+    Section,
+    Sizes,
+    method_overrides,
+    pixelworld_config,
+    table,
+    task_overrides,
+    yes_no,
+)
 from rwdr.tasks import make_task
 
 
@@ -21,7 +30,7 @@ def peak_rss_of_run(sizes: Sizes, method: str, folder: Path) -> float:
     overrides = [
         f"+method={method}",
         *task_overrides(sizes),
-        *sizes.trial_overrides,
+        *method_overrides(sizes, method),
         f"iterations={k}",
         f"eval.every={k}",
         "log.tensorboard=false",

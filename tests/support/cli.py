@@ -11,15 +11,14 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-# A pixelworld run that takes a second or two (every reducer's options included).
+# A pixelworld run that takes a second or two with any reducer (pre_pca pretrains on one batch
+# of samples, kpca's landmarks are the batch's 120 samples).
 TINY_PIXELWORLD = [
     "task.episodes=4",
     "task.horizon=30",
     "iterations=2",
     "eval.every=1",
     "eval.episodes=6",
-    "reducer.pretrain_samples=100",
-    "reducer.landmarks=40",
     "log.progress=false",
 ]
 
