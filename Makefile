@@ -9,11 +9,11 @@ export MUJOCO_GL ?= egl
 
 .PHONY: install train test test-slow lint bench bench-env reproduce-pixelworld reproduce-tetherball report readme-tables make-train-results clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[dev,cluster]'
+	$(PY) -m pip install -q -c constraints.txt torch
+	$(PY) -m pip install -q -c constraints.txt -e '.[tetherball,report,dev,cluster]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -40,7 +40,7 @@ bench: $(STAMP)
 
 # Item 5 of `make bench` on its own (batched pixelworld vs Gymnasium's SyncVectorEnv).
 bench-env: $(STAMP)
-	$(PY) -m envs.bench
+	$(PY) -m rwdr.envs.bench
 
 # Fig. 4: six methods x SEEDS seeds, one job per core, resumable (finished runs are skipped).
 # Seeds are the outer loop, so an interrupted sweep has the same seeds for every method.

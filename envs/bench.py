@@ -1,6 +1,7 @@
 """Steps per second of batched pixelworld against Gymnasium's SyncVectorEnv of the single env.
 
-``python -m envs.bench [--batch 1 25 1000] [--seconds 2] [--repeats 3]`` prints a markdown table.
+``python -m rwdr.envs.bench [--batch 1 25 1000] [--seconds 2] [--repeats 3]`` prints a
+markdown table.
 Both sides step random in-box actions and reset finished rows; a "step" is one env transition,
 so a vector step of B envs counts B. Each cell is the median over ``--repeats`` timed windows.
 """
@@ -15,8 +16,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-import envs  # noqa: F401  (registers rwdr/PixelWorld-v0)
-from envs.pixelworld import PixelWorldEnv
+import rwdr.envs  # noqa: F401  (registers rwdr/PixelWorld-v0)
+from rwdr.envs.pixelworld import PixelWorldEnv
 
 
 def _timed(step_once, batch: int, seconds: float, repeats: int) -> float:

@@ -24,7 +24,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs.specs import dataclass_kwargs, done_spec
+from rwdr.envs.specs import dataclass_kwargs, done_spec
 
 
 @dataclass(frozen=True)

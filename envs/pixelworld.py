@@ -12,7 +12,7 @@ torch tensors on any device. Two thin views sit on top of it:
   ``_reset``; one ``torch.Generator`` per row, so row ``i`` of the env seeded with ``seed``
   replays the single env reset with ``seed=row_seeds(seed, B)[i]``);
 * :class:`PixelWorldGymEnv`, a Gymnasium env, registered as ``rwdr/PixelWorld-v0`` by
-  ``import envs``.
+  ``import rwdr`` (or ``import rwdr.envs``).
 
 ## Action Space
 ``Box(-max_speed, max_speed, (2,))`` (default 0.05): the displacement of the agent. Actions outside
@@ -66,7 +66,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs.specs import dataclass_kwargs, done_spec, flag_spec
+from rwdr.envs.specs import dataclass_kwargs, done_spec, flag_spec
 
 # Guard for cell indices (in cells): the image rule's floor/ceil are meant in exact arithmetic, and
 # positions are float32.

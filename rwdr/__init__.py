@@ -22,6 +22,7 @@ import warnings
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
 warnings.filterwarnings("ignore", category=DeprecationWarning, message=r"Creating .*WeightUpdater")
 
+import rwdr.envs  # noqa: E402,F401  (registers rwdr/PixelWorld-v0 and rwdr/Tetherball-v0)
 from rwdr.objectives import REPS, RWR, make_algorithm  # noqa: E402
 from rwdr.policies import LinearGaussianHead, controller_kl, gaussian_kl, make_policy  # noqa: E402
 from rwdr.reducers import (  # noqa: E402

@@ -13,13 +13,14 @@ import inspect
 import math
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from envs.lqr import LQRParams
-from envs.pixelworld import PixelWorldParams
+from rwdr.envs.lqr import LQRParams
+from rwdr.envs.pixelworld import PixelWorldParams
 from rwdr.objectives import ADVANTAGES, DualSolverOptions
 from rwdr.objectives import ALGORITHMS as ALGORITHM_CLASSES
 from rwdr.policies import COVARIANCE_TYPES
@@ -33,6 +34,13 @@ ALGORITHMS = tuple(ALGORITHM_CLASSES)
 BASELINES = ("none", "ddpg")
 
 
+def conf_dir() -> Path:
+    """The Hydra config folder: ``rwdr/conf`` in an installed package (``conf/`` is mapped
+    there), the repository's ``conf/`` in a checkout."""
+    installed = Path(__file__).resolve().parent / "conf"
+    return installed if installed.is_dir() else Path(__file__).resolve().parents[1] / "conf"
+
+
 class ConfigError(ValueError):
     """A config value outside what is allowed; the message names the key."""
 
@@ -41,7 +49,7 @@ class ConfigError(ValueError):
 class TaskConf:
     name: str = MISSING
     episodes: int = MISSING  # episodes per iteration
-    horizon: int = MISSING  # steps per episode (learning and evaluation)
+    horizon: int | None = MISSING  # steps per episode (learning and evaluation); gym: None ok
 
 
 @dataclass
@@ -341,9 +349,10 @@ def validate(cfg: DictConfig) -> DictConfig:
         "auto, true or false",
         compact,
     )
+    if not (cfg.task.name == "gym" and cfg.task.horizon is None):  # gym: its max_episode_steps
+        _positive(cfg, "task.horizon", integer=True)
     for key in (
         "task.episodes",
-        "task.horizon",
         "iterations",
         "eval.episodes",
         "eval.every",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -11,10 +12,10 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, StepCounter, TransformedEnv
 
-import envs  # noqa: F401  (registers rwdr/PixelWorld-v0)
-from envs.lqr import LQRParams, RedundantLQREnv
-from envs.pixelworld import PixelWorldEnv, PixelWorldParams
+import rwdr.envs  # noqa: F401  (registers rwdr/PixelWorld-v0)
 from rwdr.config import ConfigError
+from rwdr.envs.lqr import LQRParams, RedundantLQREnv
+from rwdr.envs.pixelworld import PixelWorldEnv, PixelWorldParams
 
 
 @dataclass
@@ -84,9 +85,30 @@ def _make_gymnasium(env_id: str, horizon: int, kwargs: dict) -> gym.Env:
         raise ConfigError(f"task.id={env_id!r} cannot be made by Gymnasium: {first_line}") from None
 
 
+def gym_horizon(env_id: str, horizon: int | None, kwargs: dict) -> int:
+    """``task.horizon``, or the env's ``max_episode_steps`` when it is None; a horizon shorter
+    than the env's own limit is said on stderr (it truncates every episode)."""
+    limit = _make_gymnasium(env_id, None, kwargs).spec.max_episode_steps
+    if horizon is None:
+        if limit is None:
+            raise ConfigError(
+                f"task.horizon=None is not allowed for task.id={env_id!r}: the env has no "
+                "max_episode_steps, so set task.horizon"
+            )
+        return int(limit)
+    if limit is not None and horizon < limit:
+        print(
+            f"rwdr: task.horizon={horizon} truncates {env_id}'s episodes (its max_episode_steps "
+            f"is {limit})",
+            file=sys.stderr,
+        )
+    return int(horizon)
+
+
 def _gymnasium(cfg: DictConfig, device) -> Task:
     kwargs = OmegaConf.to_container(cfg.kwargs)
-    probe = _make_gymnasium(cfg.id, cfg.horizon, kwargs)
+    horizon = gym_horizon(cfg.id, cfg.horizon, kwargs)
+    probe = _make_gymnasium(cfg.id, horizon, kwargs)
     for name, space in (("observation", probe.observation_space), ("action", probe.action_space)):
         if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
             raise ConfigError(
@@ -98,7 +120,7 @@ def _gymnasium(cfg: DictConfig, device) -> Task:
 
     def make_env(batch: int, seed: int) -> EnvBase:
         vector = gym.vector.SyncVectorEnv(
-            [lambda: _make_gymnasium(cfg.id, cfg.horizon, kwargs)] * batch,
+            [lambda: _make_gymnasium(cfg.id, horizon, kwargs)] * batch,
             autoreset_mode=gym.vector.AutoresetMode.DISABLED,
         )
         env = TransformedEnv(GymWrapper(vector, device=device), StepCounter())
@@ -113,15 +135,15 @@ def _gymnasium(cfg: DictConfig, device) -> Task:
         n_features=n_features,
         n_actions=n_actions,
         episodes=cfg.episodes,
-        horizon=cfg.horizon,
+        horizon=horizon,
     )
 
 
 def _tetherball(cfg: DictConfig, device) -> Task:
-    from envs.tetherball.batched import TetherballBatchEnv  # imports MuJoCo
-    from envs.tetherball.model import TetherballParams
-    from envs.tetherball.planner import InterceptPlanner, demonstrations
-    from envs.tetherball.sim import TetherballSimulator
+    from rwdr.envs.tetherball.batched import TetherballBatchEnv  # imports MuJoCo
+    from rwdr.envs.tetherball.model import TetherballParams
+    from rwdr.envs.tetherball.planner import InterceptPlanner, demonstrations
+    from rwdr.envs.tetherball.sim import TetherballSimulator
 
     try:
         params = TetherballParams.from_kwargs(**OmegaConf.to_container(cfg.params))

@@ -38,7 +38,13 @@ from rwdr.checkpoint import (
     latest_checkpoint,
     load_checkpoint,
 )
-from rwdr.config import ConfigError, check_overrides_apply, register_configs, validate
+from rwdr.config import (
+    ConfigError,
+    check_overrides_apply,
+    conf_dir,
+    register_configs,
+    validate,
+)
 from rwdr.errors import (
     EXIT_CONFIG_ERROR,
     EXIT_RUN_ERROR,
@@ -194,7 +200,7 @@ def fail(run_dir: Path, message: str, code: int) -> None:
 
 
 # an absolute path: the same folder whether this module runs as __main__ or is imported
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+CONF_DIR = str(conf_dir())
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")

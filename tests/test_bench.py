@@ -6,10 +6,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from envs.pixelworld import PixelWorldDynamics
 from rwdr import bench
 from rwdr.bench.collection import raw_rollout, sequential_policy
 from rwdr.bench.sweep import TrialCost
+from rwdr.envs.pixelworld import PixelWorldDynamics
 from rwdr.policies import LinearGaussianHead, make_policy
 from rwdr.reducers import make_reducer
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from envs.tetherball.dmp import DMP
-from envs.tetherball.imitation import fit_demonstrations, regress_policy
+from rwdr.envs.tetherball.dmp import DMP
+from rwdr.envs.tetherball.imitation import fit_demonstrations, regress_policy
 
 J, NB = 4, 6
 

@@ -13,8 +13,8 @@ from gymnasium.utils.env_checker import check_env
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-import envs
-from envs.pixelworld import PixelWorldEnv, PixelWorldGymEnv, PixelWorldParams, row_seeds
+import rwdr.envs
+from rwdr.envs.pixelworld import PixelWorldEnv, PixelWorldGymEnv, PixelWorldParams, row_seeds
 
 ROOT = Path(__file__).resolve().parents[1]
 COIN, GOAL = np.array([0.2, 0.1]), np.array([0.9, 0.8])
@@ -323,4 +323,4 @@ def test_info_and_keys_carry_state_and_events():
     td = PixelWorldEnv(batch_size=2, seed=0).rollout(2)
     for key in ("state", "coin_collected", "delivered", "bumped", "step_count"):
         assert ("next", key) in td.keys(True)
-    assert envs.PixelWorldEnv is PixelWorldEnv
+    assert rwdr.envs.PixelWorldEnv is PixelWorldEnv

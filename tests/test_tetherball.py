@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import envs  # noqa: F401  (registers rwdr/Tetherball-v0)
-from envs.tetherball import CONTEXT_NAMES, TetherballEnv, TetherballParams, TetherballSimulator
-from envs.tetherball.planner import InterceptPlanner, demo_weights, demonstrations
-from envs.tetherball.sim import StartState
+import rwdr.envs  # noqa: F401  (registers rwdr/Tetherball-v0)
+from rwdr.envs.tetherball import CONTEXT_NAMES, TetherballEnv, TetherballParams, TetherballSimulator
+from rwdr.envs.tetherball.planner import InterceptPlanner, demo_weights, demonstrations
+from rwdr.envs.tetherball.sim import StartState
 
 FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
@@ -45,6 +45,8 @@ def test_gymnasium_check_env_and_spaces():
     check_env(env, skip_render_check=True)
     assert env.observation_space.shape == (20,) and env.observation_space.dtype == np.float32
     assert env.action_space.shape == (24,) and env.action_space.dtype == np.float32
+    assert (env.action_space.low == -1).all() and (env.action_space.high == 1).all()
+    np.testing.assert_array_equal(env.dmp_weights(np.full(24, 2.0)), np.full(24, 2e5))
     assert len(CONTEXT_NAMES) == 20 and len(set(CONTEXT_NAMES)) == 20
     obs, _ = env.reset(seed=0)
     assert env.observation_space.contains(obs)
@@ -115,7 +117,7 @@ def test_same_seed_same_result():
         obs, info = env.reset(seed=seed)
         return obs, info["state"], env.step(action)
 
-    action = np.random.default_rng(1).normal(0.0, 300.0, 24).astype(np.float32)
+    action = np.random.default_rng(1).normal(0.0, 300.0 / 2e5, 24).astype(np.float32)
     a, b = turn(5, action), turn(5, action)
     np.testing.assert_array_equal(a[0], b[0])
     np.testing.assert_array_equal(a[1], b[1])
@@ -138,11 +140,13 @@ def test_batch_equals_single_env(sim, planner):
             demo_weights(planner, planner.plan(states[3]), states[3]),
         ]
     )
+    normalised = actions / env.params.max_weight  # the Gymnasium env's action space
+    actions = np.stack([env.dmp_weights(a) for a in normalised])
     rewards, infos = sim.simulate(states, actions, nthread=2)
     assert infos["hit"][0] and not infos["hit"][1]
     for i in range(len(states)):
         env.reset(options={"state": states[i]})
-        _, r, terminated, _, info = env.step(actions[i])
+        _, r, terminated, _, info = env.step(normalised[i])
         assert terminated
         assert r == rewards[i]
         for key, value in infos.items():

@@ -6,8 +6,8 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from envs.lqr import LQRParams, RedundantLQREnv
 from rwdr.builders import EVAL_SEED_OFFSET
+from rwdr.envs.lqr import LQRParams, RedundantLQREnv
 from rwdr.recorder import BASE_COLUMNS
 from rwdr.refit import first_episode_mask, returns_to_go, time_features
 from rwdr.train import run
@@ -268,3 +268,22 @@ def test_hooks_register_the_log_before_the_checkpoint():
     checkpointer = Checkpointer.__new__(Checkpointer)
     register_hooks(trainer, log, checkpointer)
     assert order == [("post_steps_log", IterationLog), ("post_steps_log", Checkpointer)]
+
+
+def test_gym_horizon_defaults_to_the_envs_limit_and_says_when_it_truncates(capsys):
+    from rwdr.config import ConfigError
+    from rwdr.tasks import gym_horizon
+
+    assert gym_horizon("MountainCarContinuous-v0", None, {}) == 999
+    assert capsys.readouterr().err == ""
+    assert gym_horizon("MountainCarContinuous-v0", 200, {}) == 200
+    assert "task.horizon=200 truncates MountainCarContinuous-v0" in capsys.readouterr().err
+    assert gym_horizon("Pendulum-v1", 300, {}) == 300  # longer than the limit: no truncation
+    assert capsys.readouterr().err == ""
+    import gymnasium
+
+    gymnasium.register(
+        "rwdr_tests/Unlimited-v0", entry_point="gymnasium.envs.classic_control:PendulumEnv"
+    )
+    with pytest.raises(ConfigError, match="no max_episode_steps"):
+        gym_horizon("rwdr_tests/Unlimited-v0", None, {})

@@ -8,4 +8,4 @@ name: gym
 id: Pendulum-v1
 kwargs: {}
 episodes: 25           # episodes per iteration
-horizon: 200           # steps per episode (also truncates the env)
+horizon: null          # steps per episode; null: the env's max_episode_steps (shorter truncates it)

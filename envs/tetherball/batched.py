@@ -2,8 +2,9 @@
 
 ``reset`` draws B incoming balls and returns their 20-variable contexts; ``step`` takes B x 24
 DMP weights, simulates the B turns on ``mujoco.rollout``'s threads and ends every row
-(``terminated``). The rules and the reward are :class:`envs.tetherball.sim.TetherballSimulator`'s
-(the Gymnasium env's docstring states them); this view only batches them for a Collector.
+(``terminated``). The rules and the reward are
+:class:`rwdr.envs.tetherball.sim.TetherballSimulator`'s (the Gymnasium env's docstring states
+them); this view only batches them for a Collector.
 Numerically unstable turns keep the simulator's reward (NaN by default) and set ``unstable``;
 the trainer leaves them out of the fit and counts them.
 """
@@ -18,9 +19,9 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs.specs import done_spec, flag_spec
-from envs.tetherball.model import TetherballParams
-from envs.tetherball.sim import TetherballSimulator
+from rwdr.envs.specs import done_spec, flag_spec
+from rwdr.envs.tetherball.model import TetherballParams
+from rwdr.envs.tetherball.sim import TetherballSimulator
 
 FLAGS = ("returned", "hit", "unstable", "pole_hit")
 

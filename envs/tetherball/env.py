@@ -8,8 +8,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from envs.tetherball.model import TetherballParams
-from envs.tetherball.sim import CONTEXT_NAMES, TetherballSimulator
+from rwdr.envs.tetherball.model import TetherballParams
+from rwdr.envs.tetherball.sim import CONTEXT_NAMES, TetherballSimulator
 
 __all__ = ["TetherballEnv"]
 
@@ -34,8 +34,10 @@ class TetherballEnv(gym.Env):
     sends it counter-clockwise into the opponent's half.
 
     ## Action Space
-    ``Box(-max_weight, max_weight, (24,), float32)`` (``max_weight`` 2e5, a numerical guard;
-    actions outside are clipped): the weights of a discrete DMP (:class:`envs.tetherball.dmp.DMP`,
+    ``Box(-1, 1, (24,), float32)``, normalised as Gymnasium recommends: the env multiplies the
+    action (clipped to [-1, 1]) by ``max_weight`` (2e5, a numerical guard) to get the weights
+    (:meth:`dmp_weights`; rwdr's trainer drives the simulator in weight units directly) of a
+    discrete DMP (:class:`rwdr.envs.tetherball.dmp.DMP`,
     the formulation of ``movement_primitives``) with 6 basis functions per joint, joint-major
     (``action.reshape(4, 6)[j, b]``; joints yaw, shoulder, elbow, wrist). The DMP starts at the
     arm's joint positions at rest, its goal is the start plus ``goal_offset`` (default 0: the arm
@@ -102,11 +104,11 @@ class TetherballEnv(gym.Env):
 
     ## Arguments
     ``TetherballEnv(render_mode=None, width=640, height=480, camera="side", nthread=1,
-    **params)``: ``params`` are fields of :class:`envs.tetherball.model.TetherballParams`
+    **params)``: ``params`` are fields of :class:`rwdr.envs.tetherball.model.TetherballParams`
     (every constant of the game). ``render_mode="rgb_array"`` renders with MuJoCo's
     ``Renderer`` (set ``MUJOCO_GL=egl`` on a machine without a display): after ``reset`` the start,
     after ``step`` the end of the turn; :meth:`render_turn` gives frames along the turn.
-    Many turns at once: :class:`envs.tetherball.sim.TetherballSimulator` (``mujoco.rollout`` on
+    Many turns at once: :class:`rwdr.envs.tetherball.sim.TetherballSimulator` (``mujoco.rollout`` on
     threads), the code path this env calls with a batch of one.
     """
 
@@ -128,8 +130,7 @@ class TetherballEnv(gym.Env):
         self.render_mode = render_mode
         self.width, self.height, self.camera = int(width), int(height), camera
         self.nthread = int(nthread)
-        m = np.float32(self.params.max_weight)
-        self.action_space = gym.spaces.Box(-m, m, (self.sim.action_dim,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (self.sim.action_dim,), np.float32)
         low, high = self.sim.context_bounds()
         self.observation_space = gym.spaces.Box(
             low.astype(np.float32), high.astype(np.float32), dtype=np.float32
@@ -186,7 +187,7 @@ class TetherballEnv(gym.Env):
             )
         rewards, info_b = self.sim.simulate(
             self._state[None],
-            a[None].astype(np.float64),
+            self.dmp_weights(a)[None],
             nthread=self.nthread,
             return_trajectory=self.render_mode is not None,
         )
@@ -202,6 +203,13 @@ class TetherballEnv(gym.Env):
                 else (int(v) if value.dtype.kind == "i" else float(v))
             )
         return self._context.copy(), float(rewards[0]), True, False, info
+
+    def dmp_weights(self, action) -> np.ndarray:
+        """The DMP weights of a normalised action: clipped to [-1, 1], times ``max_weight``."""
+        a = np.asarray(action, dtype=np.float64)
+        if not np.isfinite(a).all():
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        return np.clip(a, -1.0, 1.0) * self.params.max_weight
 
     # ----------------------------------------------------------------------------- render
     def _render_state(self, state: np.ndarray) -> np.ndarray:

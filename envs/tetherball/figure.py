@@ -1,4 +1,4 @@
-"""Picture of a planner's hit: ``python -m envs.tetherball.figure [PATH] [--seed S]``.
+"""Picture of a planner's hit: ``python -m rwdr.envs.tetherball.figure [PATH] [--seed S]``.
 
 Draws a turn, plays the scripted planner's swing through its DMP imitation and saves three
 frames (approach, hit, return) side by side to ``docs/figures/tetherball_hit.png`` by default.
@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.tetherball.env import TetherballEnv
-from envs.tetherball.planner import InterceptPlanner, demo_weights
+from rwdr.envs.tetherball.env import TetherballEnv
+from rwdr.envs.tetherball.planner import InterceptPlanner, demo_weights
 
 
 def hit_frames(seed: int = 3, width: int = 640, height: int = 480) -> tuple[list, dict]:

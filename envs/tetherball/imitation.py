@@ -2,7 +2,7 @@
 
 The paper initialises ``pi(theta | s) = N(k + K phi(s), Sigma)`` (full covariance) from 20
 demonstrations in random contexts: each demonstration's DMP weights ``theta_i`` are fitted
-(:func:`fit_demonstrations`, :meth:`envs.tetherball.dmp.DMP.imitate`), then regressed on the
+(:func:`fit_demonstrations`, :meth:`rwdr.envs.tetherball.dmp.DMP.imitate`), then regressed on the
 contexts ``s_i`` (:func:`regress_policy`).
 
 Choices of :func:`regress_policy` (the same conventions as the controller's weighted ML refit,
@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from envs.tetherball.dmp import DMP
+from rwdr.envs.tetherball.dmp import DMP
 
 __all__ = ["fit_demonstrations", "regress_policy"]
 

@@ -94,14 +94,15 @@ class TetherballParams:
     servo_force: tuple[float, float, float, float] = (150.0, 150.0, 80.0, 20.0)  # |torque| max
     # ready posture: the paddle folded back near the base, out of the ball's path
     home_qpos: tuple[float, float, float, float] = (-0.4, 1.0, -2.5, 0.0)
-    # --- DMP: joint targets of one turn (envs.tetherball.dmp) -----------------------------
+    # --- DMP: joint targets of one turn (rwdr.envs.tetherball.dmp) -----------------------------
     n_basis: int = 6  # basis functions per joint: 4 x 6 = 24 action parameters
     dmp_execution_time: float = 1.2  # the DMP's duration; targets are held afterwards
     dmp_dt: float = 0.01  # DMP grid; an integer multiple of ``timestep``
     # goal of the DMP = start joint positions + this offset (0: back to the ready posture)
     goal_offset: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     # action box |DMP weight| <= max_weight (clipped): a numerical guard, not a physical limit
-    # (imitated swings reach ~8e4 on the last basis functions, where the phase is ~0.01)
+    # (imitated swings reach ~8e4 on the last basis functions, where the phase is ~0.01); the
+    # Gymnasium env's normalised action [-1, 1] is scaled by it
     max_weight: float = 2e5
     # --- starting state (the ball after the opponent's hit) --------------------------------
     start_azimuth: tuple[float, float] = (1.75, 2.6)  # ball azimuth, the opponent's half

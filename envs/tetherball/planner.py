@@ -17,7 +17,7 @@ Given the starting state of a turn, :class:`InterceptPlanner`
    from MuJoCo's inverse dynamics of the arm, so that the servos track the plan.
 
 :meth:`InterceptPlanner.plan` returns the targets ``[n_dmp_steps, 4]`` (the trajectory a DMP
-imitates); :func:`demo_weights` fits the DMP weights (:meth:`envs.tetherball.dmp.DMP.imitate`).
+imitates); :func:`demo_weights` fits the DMP weights (:meth:`rwdr.envs.tetherball.dmp.DMP.imitate`).
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from envs.tetherball.model import TetherballParams
-from envs.tetherball.sim import TetherballSimulator
+from rwdr.envs.tetherball.model import TetherballParams
+from rwdr.envs.tetherball.sim import TetherballSimulator
 
 __all__ = [
     "InterceptPlanner",

@@ -1,8 +1,9 @@
 """Batched tetherball turns: starting states, contexts, DMP targets and ``mujoco.rollout``.
 
 :class:`TetherballSimulator` holds the only implementation of the game's rules. The Gymnasium
-env (:mod:`envs.tetherball.env`) calls it with a batch of one, so a batch equals a loop of single
-episodes (tested). See :class:`envs.tetherball.env.TetherballEnv` for the rules in words.
+env (:mod:`rwdr.envs.tetherball.env`) calls it with a batch of one, so a batch equals a loop of
+single episodes (tested). See :class:`rwdr.envs.tetherball.env.TetherballEnv` for the rules in
+words.
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ import mujoco
 import mujoco.rollout
 import numpy as np
 
-from envs.tetherball.dmp import DMP
-from envs.tetherball.model import TetherballModel, TetherballParams
+from rwdr.envs.tetherball.dmp import DMP
+from rwdr.envs.tetherball.model import TetherballModel, TetherballParams
 
 __all__ = ["CONTEXT_NAMES", "StartState", "TetherballSimulator"]
 

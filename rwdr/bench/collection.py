@@ -14,7 +14,6 @@ from tensordict.nn import (
 from torchrl.collectors import Collector
 from torchrl.modules import IndependentNormal
 
-from envs.pixelworld import PixelWorldDynamics, PixelWorldEnv, row_seeds
 from rwdr.bench.common import (
     Section,
     Sizes,
@@ -29,6 +28,7 @@ from rwdr.bench.common import (
 from rwdr.builders import (
     make_collector,
 )
+from rwdr.envs.pixelworld import PixelWorldDynamics, PixelWorldEnv, row_seeds
 from rwdr.policies import LinearGaussianHead, make_policy
 from rwdr.refit import episode_batch
 

@@ -11,15 +11,16 @@ from pathlib import Path
 
 from hydra import compose, initialize_config_dir
 
-from envs.pixelworld import PixelWorldEnv
 from rwdr.builders import (
     make_collector,
 )
+from rwdr.config import conf_dir
+from rwdr.envs.pixelworld import PixelWorldEnv
 from rwdr.policies import LinearGaussianHead, make_policy
 from rwdr.reducers import ReturnWeightedPCA, make_reducer
 
 ROOT = Path(__file__).resolve().parents[2]
-CONF = ROOT / "conf"
+CONF = conf_dir()
 METHODS = ("none", "pre_pca", "cmi", "pca", "rwpca", "ddpg")
 SUCCESS_KEYS = {"coin_rate": "coin_collected", "delivery_rate": "delivered"}
 

@@ -7,7 +7,7 @@ from rwdr.bench.common import Section, Sizes, table, yes_no
 
 # ------------------------------------------------------------------------- 5. batched env
 def item_env(sizes: Sizes, repeats: int) -> Section:
-    from envs.bench import gymnasium_rate, torchrl_rate
+    from rwdr.envs.bench import gymnasium_rate, torchrl_rate
 
     rows, ratios = [], {}
     for batch in sizes.env_batches:
@@ -29,7 +29,7 @@ def item_env(sizes: Sizes, repeats: int) -> Section:
     body = [
         "Random in-box actions, finished rows reset, a step is one env transition (a vector "
         f"step of B envs counts B); median of {repeats} windows of {sizes.env_seconds:g} s per "
-        "cell (`envs.bench`, also `make bench-env`).",
+        "cell (`rwdr.envs.bench`, also `make bench-env`).",
         "",
         *table(["item", "measured", "baseline", "ratio", "target", "met?"], rows),
     ]

@@ -7,7 +7,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import method_colors, method_linestyles, primary_rate, rate_label, sort_methods
+from .common import (
+    ReportError,
+    method_colors,
+    method_linestyles,
+    primary_rate,
+    rate_label,
+    sort_methods,
+)
 from .metrics import aggregate_curves
 from .runs import Run, detect_rates
 
@@ -36,8 +43,13 @@ def plot_curves(
     """Fig. 4/5: noise-free return, reduced dimension and the primary success rate (when
     recorded; ``success``, default ``primary_rate`` of the runs' rates) against iteration,
     mean ± std over runs, one line per method. Writes PNG and PDF."""
-    from matplotlib.figure import Figure  # no pyplot: no global backend state (Agg by default)
-    from matplotlib.ticker import MaxNLocator
+    try:
+        from matplotlib.figure import Figure  # no pyplot: no global backend state (Agg)
+        from matplotlib.ticker import MaxNLocator
+    except ImportError as error:
+        raise ReportError(
+            "the figures need matplotlib: pip install 'rwdr[report]' (make installs it)"
+        ) from error
 
     panels = figure_panels(groups, success)
     fig = Figure(figsize=(5.0 * len(panels), 3.8), layout="constrained")

@@ -1,0 +1,5 @@
+"""``python -m rwdr.bench``."""
+
+from rwdr.bench import main
+
+main()

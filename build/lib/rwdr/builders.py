@@ -1,0 +1,197 @@
+"""The objects a run is built from, from its config: one place for train, the DDPG baseline and
+the bench (the seed offsets, the controller head, the trust region, the collector, the reducer
+with its pretraining, the imitation start and the algorithm's options)."""
+
+from __future__ import annotations
+
+import random
+import sys
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl.collectors import Collector
+from tqdm.auto import tqdm
+
+from rwdr.contextual import ContextualRefitStepper, EpisodeWindow
+from rwdr.objectives import DualSolverOptions
+from rwdr.policies import LinearGaussianHead, make_policy
+from rwdr.recorder import TensorBoard
+from rwdr.reducers import Identity, Standardized, make_reducer
+from rwdr.refit import RefitStepper, first_episode_mask
+from rwdr.tasks import Task
+from rwdr.trust_region import TrustRegion
+
+EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never share a random stream with training
+PRETRAIN_SEED_OFFSET = 2_000_003
+DEMONSTRATION_SEED_OFFSET = 3_000_003
+STANDARDIZE_SEED_OFFSET = 4_000_003
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def make_head(cfg: DictConfig, n_features: int, n_actions: int) -> LinearGaussianHead:
+    return LinearGaussianHead(
+        n_features,
+        n_actions,
+        covariance=cfg.policy.covariance,
+        init_std=cfg.policy.init_std,
+        ridge=cfg.policy.ridge,
+        min_std=cfg.policy.min_std,
+    )
+
+
+def make_trust_region(cfg: DictConfig) -> TrustRegion | None:
+    """The refit's trust region (``policy.trust_region``), or None for the paper's plain refit."""
+    p = cfg.policy
+    if not p.trust_region:
+        return None
+    return TrustRegion(p.kl_bound, p.max_entropy_drop, p.projection_ridge)
+
+
+def make_collector(env, policy, frames_per_batch: int) -> Collector:
+    """The Collector of one batch per iteration; each row starts a fresh episode every batch.
+
+    The refit keeps each row's first episode. ``device=env.device`` puts policy, env and
+    storage on one device: left unset, the Collector copies its carrier tensordict to the env's
+    device on every step (``.to(cpu)`` of ~20 entries, even on the CPU). ``return_same_td``
+    yields the Collector's own buffer instead of a clone of it (one 60 MB copy per pixelworld
+    batch): every consumer here (the refit, DDPG's replay buffer) copies the samples it keeps
+    before the next batch overwrites the buffer.
+    """
+    return Collector(
+        env,
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=-1,
+        device=env.device,
+        reset_at_each_iter=True,
+        track_traj_ids=False,
+        return_same_td=True,
+        auto_register_policy_transforms=False,
+    )
+
+
+def initial_controller_observations(cfg: DictConfig, task: Task, n_samples: int):
+    """Observations of the initial controller (zero mean, identity covariance), ``n_samples``
+    rows in all, as an iterator of [n_i, m] chunks (one per collected batch: pre-PCA's 500,000
+    pixel rows are never held at once)."""
+    if task.initial_observations is not None:  # contexts: drawn without simulating
+        yield task.initial_observations(n_samples, cfg.seed + PRETRAIN_SEED_OFFSET)
+        return
+    env = task.make_env(task.episodes, cfg.seed + PRETRAIN_SEED_OFFSET)
+    head = make_head(cfg, task.n_features, task.n_actions)
+    policy = make_policy(Identity(task.n_features), head, return_log_prob=False)
+    collector = make_collector(env, policy, task.episodes * task.horizon)
+    bar = tqdm(
+        total=n_samples,
+        desc="pre_pca samples",
+        unit="obs",
+        disable=not cfg.log.progress,
+        file=sys.stderr,
+    )
+    remaining = n_samples
+    try:
+        for batch in collector:
+            valid = first_episode_mask(batch.get(("next", "done")).squeeze(-1))
+            observations = batch.get("observation")[valid][:remaining]  # a copy
+            remaining -= observations.shape[0]
+            bar.update(observations.shape[0])
+            yield observations
+            if remaining <= 0:
+                break
+    finally:
+        bar.close()
+        collector.shutdown()
+
+
+def build_reducer(cfg: DictConfig, task: Task, pretrain: bool = True) -> torch.nn.Module:
+    """The configured reducer (each class takes the options of the flat config it knows).
+
+    ``pretrain=False`` skips pre_pca's pretraining (a resumed run loads the fitted state).
+    """
+    options = OmegaConf.to_container(cfg.reducer)
+    name = options.pop("name")
+    pretrain_samples = options.pop("pretrain_samples")
+    # dims_rule=controller: the kept subspace carries the controller within this KL
+    options["controller_kl"] = options.pop("controller_kl_fraction") * cfg.policy.kl_bound
+    reducer = make_reducer(name, task.n_features, strict=False, seed=cfg.seed, **options)
+    if task.initial_observations is not None and cfg.task.get("standardize", False):
+        # contexts: standardised before any reducer, with the start distribution's statistics
+        sample = task.initial_observations(
+            cfg.task.standardize_samples, cfg.seed + STANDARDIZE_SEED_OFFSET
+        )
+        reducer = Standardized.from_sample(reducer, sample)
+    if name == "pre_pca" and pretrain:
+        samples = pretrain_samples or task.episodes * task.horizon
+        reducer.pretrain_streamed(initial_controller_observations(cfg, task, samples))
+    return reducer
+
+
+def imitation_start(cfg: DictConfig, task: Task, reducer, head: LinearGaussianHead) -> None:
+    """Contextual tasks: pi(theta | s) regressed on demonstrations (paper Sec. IV-B).
+
+    Weighted ML with uniform weights on the reduced contexts gives k, K and the residual Sigma
+    (about 0 with 20 demos for 20+ features); Sigma is then widened by ``task.exploration`` times
+    the demos' per-parameter standard deviation, squared, so that REPS has something to weigh.
+    """
+    contexts, actions = task.demonstrations(cfg.seed + DEMONSTRATION_SEED_OFFSET)
+    features = reducer(contexts)
+    head.fit(features, actions, torch.ones(actions.shape[0], device=actions.device))
+    spread = actions.std(0, correction=0) * cfg.task.exploration
+    head.set_covariance(head.covariance_matrix + torch.diag(spread**2))
+
+
+def make_components_drawer(task: Task, reducer, tensorboard: TensorBoard, shown: int):
+    if task.image_shape is None or tensorboard is None:
+        return None
+
+    def draw(step: int) -> None:
+        components = getattr(reducer, "components", None)  # [m, n] for the linear reducers
+        pixels = task.image_shape[0] * task.image_shape[1]
+        if components is not None and components.ndim == 2 and components.shape[0] == pixels:
+            tensorboard.components(components[:, :shown], task.image_shape, step)
+
+    return draw
+
+
+def algorithm_options(cfg: DictConfig) -> dict:
+    a = cfg.algo
+    if a.name == "rwr":
+        return dict(beta=a.beta)
+    return dict(
+        epsilon=a.epsilon,
+        advantage=a.advantage,
+        ridge=a.ridge,
+        standardize=a.standardize,
+        solver=DualSolverOptions(**a.solver),
+    )
+
+
+def make_stepper(cfg: DictConfig, task: Task, algorithm, reducer, head) -> RefitStepper:
+    """The refit of Algorithm 1 as the Trainer's optimisation step: the contextual one (with
+    its episode window) for one-step tasks, the step-based one otherwise."""
+    if task.keep_episodes is not None:  # contextual episodic: one step per episode
+        return ContextualRefitStepper(
+            algorithm,
+            reducer,
+            head,
+            EpisodeWindow(task.keep_episodes),
+            task.success_keys,
+            task.exclude_key,
+            trust_region=make_trust_region(cfg),
+            min_window=cfg.task.min_window,
+        )
+    return RefitStepper(
+        algorithm,
+        reducer,
+        head,
+        task.horizon,
+        task.success_keys,
+        use_time_features=cfg.algo.time_features,
+        trust_region=make_trust_region(cfg),
+    )

@@ -1,0 +1,61 @@
+# rwdr: REPS / RWR with return-weighted dimensionality reduction (Parisi et al., IROS 2017).
+#   python -m rwdr.train task=pixelworld reducer=rwpca algo=reps seed=0
+# Groups: task (pixelworld gym lqr tetherball), reducer (none pca rwpca kpca pre_pca cmi), algo (reps rwr),
+# baseline (none ddpg), method (Fig. 4 presets). Every constant is here or in a group file, never in code.
+defaults:
+  - base_config
+  - _self_
+  - reducer: rwpca
+  - algo: reps
+  - baseline: none
+  - task: pixelworld   # last: a task may set other groups' values (tetherball: algo.epsilon)
+
+seed: 0
+device: cpu            # cpu | cuda[:N]
+# torch CPU threads: per-step ops gain nothing from more, and OpenMP threads stall on a shared
+# machine (docs/method.md, "Defaults"). Sweeps run one job per core.
+threads: 1
+iterations: 50         # at most (fewer with stop_on_convergence)
+kl_stop: 0.1           # docs/method.md, Algorithm 1 step 7: KL(pi_new || pi_old) averaged over the batch's states
+# Off by default: the controller KL is small long before the return stops climbing
+# (docs/method.md, "Defaults").
+stop_on_convergence: false
+skip_finished: false   # sweeps: a run folder with summary.json is not run again
+resume: false          # continue from the run folder's checkpoint.pt (written every iteration)
+
+policy:
+  covariance: diag     # pixelworld: diagonal (paper)
+  init_std: 1.0        # zero mean, identity covariance (paper)
+  ridge: 1.0e-8        # weighted least squares, relative to the trace
+  min_std: 1.0e-6
+  # Trust-region refit (docs/method.md): the weighted-ML refit is moved back towards the old
+  # controller until the mean KL(new || old) over the batch's states is at most kl_bound.
+  # false: the paper's plain refit (REPS bounds only its sample weights).
+  trust_region: true
+  kl_bound: ${algo.epsilon}
+  max_entropy_drop: null   # nats per iteration (MORE's entropy bound); null: off
+  projection_ridge: 1.0e-10  # old controller regressed on the new features, relative ridge
+
+eval:
+  episodes: 1000       # noise-free controller (paper)
+  every: 5             # iterations; the last one is always evaluated
+  at_start: true       # row 0 of metrics.csv: the start controller, before any refit
+
+log:
+  tensorboard: true
+  components_every: 5  # leading components as images (image tasks)
+  components_shown: 8
+  progress: true
+
+hydra:
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [seed, resume, skip_finished, log.progress]
+  run:
+    dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}_${task.name}_${reducer.name}_${algo.name}_s${seed}
+  sweep:
+    dir: outputs/multirun/${now:%Y-%m-%d_%H-%M-%S}
+    # <the overrides>/seed=<k>, e.g. reducer=pca/seed=0 (rwdr.config.job_subdir)
+    subdir: ${rwdr_job_subdir:${hydra.job.override_dirname},${seed}}

@@ -1,0 +1,8 @@
+# No reduction: phi~ = phi (the paper's "vanilla").
+defaults:
+  - base_reducer
+  - _self_
+
+name: none
+explained_variance: 0.99
+dims_rule: threshold

@@ -1,0 +1,11 @@
+# Any Gymnasium env with Box observations and actions: task=gym task.id=Pendulum-v1
+# ("module:Id" ids are imported by Gymnasium itself). Observations are the features phi(x).
+defaults:
+  - base_gym
+  - _self_
+
+name: gym
+id: Pendulum-v1
+kwargs: {}
+episodes: 25           # episodes per iteration
+horizon: 200           # steps per episode (also truncates the env)

@@ -1,0 +1,120 @@
+"""Tetherball as a batched TorchRL env: B turns at once, one step per turn.
+
+``reset`` draws B incoming balls and returns their 20-variable contexts; ``step`` takes B x 24
+DMP weights, simulates the B turns on ``mujoco.rollout``'s threads and ends every row
+(``terminated``). The rules and the reward are :class:`rwdr.envs.tetherball.sim.TetherballSimulator`'s
+(the Gymnasium env's docstring states them); this view only batches them for a Collector.
+Numerically unstable turns keep the simulator's reward (NaN by default) and set ``unstable``;
+the trainer leaves them out of the fit and counts them.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from rwdr.envs.specs import done_spec, flag_spec
+from rwdr.envs.tetherball.model import TetherballParams
+from rwdr.envs.tetherball.sim import TetherballSimulator
+
+FLAGS = ("returned", "hit", "unstable", "pole_hit")
+
+
+class TetherballBatchEnv(EnvBase):
+    """B tetherball turns (contextual episodic: observation = context, action = DMP weights).
+
+    Args:
+        batch: turns per step (B).
+        params: the game (default :class:`TetherballParams`).
+        seed: seed of the turns' random stream.
+        nthread: threads of ``mujoco.rollout``.
+    """
+
+    def __init__(
+        self,
+        batch: int,
+        params: TetherballParams | None = None,
+        seed: int | None = None,
+        nthread: int = 1,
+        device="cpu",
+    ):
+        super().__init__(batch_size=torch.Size([batch]), device=device)
+        self.simulator = TetherballSimulator(params)
+        self.nthread = nthread
+        bs, sim = self.batch_size, self.simulator
+        low, high = (torch.as_tensor(b, dtype=torch.float32) for b in sim.context_bounds())
+        limit = sim.params.max_weight
+        self.observation_spec = Composite(
+            observation=Bounded(low.expand(*bs, -1), high.expand(*bs, -1), device=self.device),
+            **{flag: flag_spec(bs, self.device) for flag in FLAGS},
+            shape=bs,
+            device=self.device,
+        )
+        self.action_spec = Bounded(-limit, limit, shape=(*bs, sim.action_dim), device=self.device)
+        self.reward_spec = Unbounded(shape=(*bs, 1), device=self.device)
+        self.done_spec = done_spec(bs, self.device)
+        self._set_seed(seed)
+        self._contexts = np.zeros((batch, sim.context_dim))
+        self._states = np.zeros((batch, sim.nstate))
+
+    def _set_seed(self, seed: int | None):
+        self._rng = np.random.default_rng(seed)
+
+    def rng_state(self) -> list[str]:
+        """The turns' generator state (as JSON: checkpoints hold only plain values)."""
+        return [json.dumps(self._rng.bit_generator.state)]
+
+    def set_rng_state(self, states: list[str]) -> None:
+        (state,) = states
+        self._rng.bit_generator.state = json.loads(state)
+
+    def _flags(self, info: dict | None = None) -> dict[str, torch.Tensor]:
+        b = self.batch_size[0]
+        out = {}
+        for flag in FLAGS:
+            value = np.zeros(b, dtype=bool) if info is None else np.asarray(info[flag], bool)
+            out[flag] = torch.as_tensor(value, device=self.device).reshape(b, 1)
+        return out
+
+    def _observation(self) -> torch.Tensor:
+        return torch.as_tensor(self._contexts, dtype=torch.float32, device=self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        b = self.batch_size[0]
+        rows = np.arange(b)
+        if tensordict is not None and "_reset" in tensordict.keys():
+            rows = np.flatnonzero(tensordict.get("_reset").reshape(b).cpu().numpy())
+        if rows.size:
+            contexts, states, _ = self.simulator.reset_batch(self._rng, rows.size)
+            self._contexts[rows], self._states[rows] = contexts, states
+        zeros = torch.zeros(b, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(
+            observation=self._observation(),
+            done=zeros,
+            terminated=zeros.clone(),
+            truncated=zeros.clone(),
+            **self._flags(),
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        actions = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
+        rewards, info = self.simulator.simulate(self._states, actions, nthread=self.nthread)
+        b = self.batch_size[0]
+        ones = torch.ones(b, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(
+            observation=self._observation(),
+            reward=torch.as_tensor(rewards, dtype=torch.float32, device=self.device).reshape(b, 1),
+            done=ones,
+            terminated=ones.clone(),
+            truncated=torch.zeros_like(ones),
+            **self._flags(info),
+            batch_size=self.batch_size,
+            device=self.device,
+        )

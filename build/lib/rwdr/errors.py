@@ -1,0 +1,100 @@
+"""One-line errors for bad invocations (unknown key, wrong type, unknown option, bad value).
+
+Hydra prints config errors over several lines (the message, ``full_key``, ``object_type``, a
+hint about ``HYDRA_FULL_ERROR``). :func:`report_config_errors` condenses Hydra's, OmegaConf's and
+rwdr's own :class:`~rwdr.config.ConfigError` to one line on stderr and exits with status 2. Any
+other exception keeps its traceback. ``HYDRA_FULL_ERROR=1`` restores Hydra's own reporting.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+from collections.abc import Iterator
+
+from hydra.errors import HydraException
+from omegaconf.errors import OmegaConfBaseException
+
+from rwdr.config import ConfigError
+
+EXIT_CONFIG_ERROR = 2
+EXIT_RUN_ERROR = 3  # the run itself stopped (non-finite data); outputs so far are kept
+_NOISE = (
+    "full_key:",
+    "object_type=",
+    "reference_type=",
+    "provider=",
+    "set the environment",
+    "to append to your config",
+    "config search path",
+    "hydra.",
+)
+
+
+def one_line(error: BaseException) -> str:
+    """The informative lines of a (possibly chained) config error, joined on one line."""
+    messages = []
+    while error is not None:
+        messages.append(str(error))
+        error = error.__cause__
+    parts, options, listing = [], [], False
+    for line in "\n".join(messages).splitlines():
+        text = line.strip()
+        if not text or text.lower().startswith(_NOISE):
+            continue
+        if text.startswith("Available options in"):
+            listing = True
+            continue
+        if listing and line.startswith(("\t", " ")):
+            if not text.startswith("base_"):  # schemas, not options a user picks
+                options.append(text)
+            continue
+        listing = False
+        if text not in parts:
+            parts.append(text.rstrip("."))
+    if options:
+        parts.append("available: " + ", ".join(options))
+    return "; ".join(parts)
+
+
+class RunFailed(RuntimeError):
+    """A sweep job that stopped with a one-line reason (already printed and in error.txt)."""
+
+    def __init__(self, message: str, code: int = EXIT_RUN_ERROR):
+        super().__init__(message)
+        self.code = code
+
+
+def exit_with(error: BaseException | str, code: int = EXIT_CONFIG_ERROR) -> None:
+    message = error if isinstance(error, str) else one_line(error)
+    print(f"rwdr: error: {message}", file=sys.stderr)
+    sys.exit(code)
+
+
+def _condensing_run_and_report(func):
+    try:
+        return func()
+    except RunFailed as error:  # a sweep's failed job, re-raised by Hydra after the others ran
+        exit_with(f"{error} (the sweep's other jobs ran)", error.code)
+    except (ConfigError, HydraException, OmegaConfBaseException) as error:
+        exit_with(error)
+    except OSError as error:  # e.g. an output folder that cannot be made or written
+        where = f"cannot write {error.filename}: " if error.filename else ""
+        exit_with(f"{where}{error.strerror or error}")
+
+
+@contextlib.contextmanager
+def report_config_errors() -> Iterator[None]:
+    """Route Hydra's error reporting through :func:`one_line` (unless HYDRA_FULL_ERROR=1)."""
+    if os.environ.get("HYDRA_FULL_ERROR") == "1":
+        yield
+        return
+    import hydra._internal.utils as hydra_utils  # Hydra's reporter; private, checked by a test
+
+    original = hydra_utils.run_and_report
+    hydra_utils.run_and_report = _condensing_run_and_report
+    try:
+        yield
+    finally:
+        hydra_utils.run_and_report = original

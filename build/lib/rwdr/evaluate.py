@@ -1,0 +1,61 @@
+"""Noise-free evaluation: batched episodes of the mean action, returns and success rates."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+_STEP_KEYS = ("reward", "done", "terminated", "truncated")
+
+
+@torch.no_grad()
+def evaluate(
+    env: EnvBase,
+    policy: TensorDictModuleBase,
+    horizon: int,
+    success_keys: dict[str, str] | None = None,
+    exclude_key: str | None = None,
+) -> dict[str, float]:
+    """One episode per env row with the deterministic (mean) action.
+
+    Steps are not stored (1000 x 1000 pixel frames would not fit): returns and per-episode
+    success flags (``any`` of each key in ``success_keys`` before the episode ended) are summed
+    on the fly. Episodes flagged by ``exclude_key`` are left out of the return (not the rates).
+    Returns ``{"return": mean, "return_std": std, <metric>: rate, ...}``.
+    """
+    success_keys = success_keys or {}
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset()
+        rows = td.batch_size[0]
+        total = torch.zeros(rows, device=td.device)
+        alive = torch.ones(rows, dtype=torch.bool, device=td.device)
+        hits = {name: torch.zeros_like(alive) for name in success_keys}
+        excluded = torch.zeros_like(alive)
+        for _ in range(horizon):
+            td = env.step(policy(td))
+            nxt: TensorDictBase = td.get("next")
+            total += torch.where(alive, nxt.get("reward").reshape(rows), 0.0)
+            for name, key in success_keys.items():
+                hits[name] |= alive & nxt.get(key).reshape(rows)
+            if exclude_key is not None:
+                excluded |= alive & nxt.get(exclude_key).reshape(rows)
+            alive &= ~nxt.get("done").reshape(rows)
+            if not alive.any():
+                break
+            td = nxt.exclude(*_STEP_KEYS)
+    if exclude_key is not None:  # e.g. unstable turns: their rate is a success key, not a return
+        total = total[~excluded]
+    result = {"return": total.mean().item(), "return_std": total.std(correction=0).item()}
+    result.update({name: hit.float().mean().item() for name, hit in hits.items()})
+    return result
+
+
+def evaluation_columns(evaluation: dict[str, float]) -> dict[str, float]:
+    """:func:`evaluate`'s result as metrics.csv columns: ``eval_return``, ``eval_<metric>``."""
+    return {
+        "eval_return" if key == "return" else f"eval_{key}": value
+        for key, value in evaluation.items()
+    }

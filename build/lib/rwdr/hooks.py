@@ -1,0 +1,143 @@
+"""What runs after each refit, as TorchRL trainer hooks.
+
+:class:`IterationLog` (at ``post_steps_log``): evaluation when due, the metrics.csv row,
+TensorBoard, the progress bar and the convergence stop. :func:`register_hooks` registers it and
+the checkpointer in the one order that makes a resume exact.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import TYPE_CHECKING
+
+from tensordict import TensorDictBase
+from torchrl.trainers import Trainer, TrainerHookBase
+
+from rwdr.evaluate import evaluation_columns
+from rwdr.recorder import namespaced_scalars
+
+if TYPE_CHECKING:
+    from rwdr.checkpoint import Checkpointer
+    from rwdr.refit import RefitStepper
+
+
+class IterationLog(TrainerHookBase):
+    """After each refit: evaluate when due, write the row, update the bar, stop on convergence."""
+
+    def __init__(
+        self,
+        stepper: RefitStepper,
+        evaluator,
+        recorder,
+        config,
+        progress=None,
+        tensorboard=None,
+        components=None,
+    ):
+        self.stepper = stepper
+        self.evaluator = evaluator  # () -> dict of eval metrics
+        self.recorder = recorder  # MetricsCSV
+        self.config = config
+        self.progress = progress
+        self.tensorboard = tensorboard
+        self.components = components  # (step) -> None, draws the reducer's components
+        self.iteration = 0
+        self.env_steps = 0
+        self.episodes = 0
+        self.converged = False
+        self.eval_history: list[float] = []
+        self.last_row: dict = {}
+        self.start_row: dict = {}  # row 0 (evaluate_start), when written
+        self._clock = time.perf_counter()
+
+    def __call__(self, batch: TensorDictBase | None = None):
+        trainer: Trainer = self._trainer
+        self.iteration += 1
+        last = self.stepper.last
+        self.env_steps += batch.numel()
+        self.episodes += last["n_episodes"]
+        kl = last.get("kl", math.nan)
+        converged = (
+            self.config.stop_on_convergence and math.isfinite(kl) and kl < self.config.kl_stop
+        )
+        final = converged or self.iteration >= self.config.iterations
+        row = {
+            "iteration": self.iteration,
+            "env_steps": self.env_steps,
+            "episodes": self.episodes,
+            **last,
+        }
+        if self.iteration % self.config.eval.every == 0 or final:
+            row.update(self._evaluation())
+            self.eval_history.append(row["eval_return"])
+        row["seconds"] = time.perf_counter() - self._clock
+        self._clock = time.perf_counter()
+        self.recorder.write(row)
+        self.last_row = row
+        if self.tensorboard is not None:
+            self._log_tensorboard(row)
+        if self.progress is not None:
+            self.progress.update(1)
+            self.progress.set_postfix(
+                ret=f"{row['train_return']:.1f}", dims=row["dims"], kl=f"{kl:.3g}", refresh=False
+            )
+        if converged:
+            self.converged = True
+            trainer.request_stop(f"controller KL {kl:.3g} < {self.config.kl_stop}")
+        elif self.iteration >= self.config.iterations:
+            trainer.request_stop("iterations done")
+
+    def evaluate_start(self, dims: int | None) -> dict:
+        """Row 0: the controller before any refit, evaluated, so every curve shows its start."""
+        row = {"iteration": 0, "env_steps": 0, "episodes": 0, "dims": dims}
+        row.update(self._evaluation())
+        row["seconds"] = time.perf_counter() - self._clock
+        self._clock = time.perf_counter()
+        self.recorder.write(row)
+        self.start_row = row
+        if self.tensorboard is not None:
+            self.tensorboard.scalars(namespaced_scalars(row, ["dims"]), 0)
+        return row
+
+    def _evaluation(self) -> dict:
+        return evaluation_columns(self.evaluator())
+
+    def _log_tensorboard(self, row: dict) -> None:
+        step = row["env_steps"]
+        train_keys = ["dims", "eta", "kl", "sample_kl", "ess", "skipped", "samples"]
+        train_keys += ["kl_fit", "tr_step", "tr_infeasible", "log_det_sigma"]
+        train_keys += [k for k in row if k.startswith("train_")]
+        scalars = namespaced_scalars(row, train_keys)
+        self.tensorboard.scalars(scalars, step)
+        every = self.config.log.components_every
+        if self.components is not None and (self.iteration == 1 or self.iteration % every == 0):
+            self.components(step)
+
+    def register(self, trainer: Trainer, name: str = "iteration_log"):
+        self._trainer = trainer
+        trainer.register_op("post_steps_log", self)
+        trainer.register_module(name, self)
+
+    def state_dict(self):
+        return {
+            "iteration": self.iteration,
+            "env_steps": self.env_steps,
+            "episodes": self.episodes,
+            "converged": self.converged,
+            "eval_history": list(self.eval_history),
+            "last_row": dict(self.last_row),
+            "start_row": dict(self.start_row),
+        }
+
+    def load_state_dict(self, state_dict):
+        for key, value in state_dict.items():
+            setattr(self, key, value)
+
+
+def register_hooks(trainer: Trainer, log: IterationLog, checkpointer: Checkpointer) -> None:
+    """The iteration's log, then its checkpoint, both at ``post_steps_log``: the checkpoint
+    must hold the iteration whose metrics.csv row was just written, or a resume would write
+    that row twice (or lose it)."""
+    log.register(trainer)
+    checkpointer.register(trainer)

@@ -1,0 +1,479 @@
+"""What every reducer shares: argument checks, covariances, the eigenproblem, the dimension
+rules, the base classes and the identity (``reducer=none``)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from rwdr.linalg import as_float64, column_means, gram_matrix, scaled_rows, symmetric_eigh
+
+WEIGHTINGS = ("rows", "cov")
+# relative diagonal loading of the components' Gram matrix in controller_dims: components with
+# no variance in the batch are zero columns, and the loading keeps the factor defined
+CONTROLLER_GRAM_JITTER = 1e-12
+# Standardized: a feature whose spread is below this fraction of the largest keeps scale 1
+STANDARDIZE_MIN_STD = 1e-9
+DIMS_RULES = ("threshold", "monotone", "controller")
+
+
+# --------------------------------------------------------------------------------------------
+# Argument checks: clear errors that name the argument and what is allowed.
+# --------------------------------------------------------------------------------------------
+
+
+def _check_choice(name: str, value: str, allowed: tuple[str, ...]) -> str:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(allowed)}; got {value!r}")
+    return value
+
+
+def _check_fraction(name: str, value: float) -> float:
+    if not (isinstance(value, int | float) and 0.0 < value <= 1.0):
+        raise ValueError(f"{name} must be a fraction in (0, 1]; got {value!r}")
+    return float(value)
+
+
+def _check_positive_int(name: str, value: int | None, allow_none: bool = True) -> int | None:
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        allowed = "a positive integer or None" if allow_none else "a positive integer"
+        raise ValueError(f"{name} must be {allowed}; got {value!r}")
+    return value
+
+
+def _check_features(
+    features: Tensor, n_features: int | None, check_finite: bool = True, float64: bool = True
+) -> Tensor:
+    """An [N, m] batch (N >= 1) whose m matches the reducer's, as float64.
+
+    ``check_finite=False`` leaves the NaN/inf check to the caller (the eigen reducers check
+    their covariance instead, which is far smaller and inherits any NaN or inf).
+    ``float64=False`` keeps floating inputs in their dtype (integers still become float64), for
+    callers whose first step makes a new float64 array anyway (rwPCA's D Phi)."""
+    if not isinstance(features, Tensor) or features.dim() != 2:
+        shape = tuple(features.shape) if isinstance(features, Tensor) else type(features)
+        raise ValueError(f"features must be a 2-D tensor [N, m]; got {shape}")
+    if features.shape[0] < 1:
+        raise ValueError("features must hold at least one sample (N >= 1)")
+    if n_features is not None and features.shape[1] != n_features:
+        raise ValueError(
+            f"features must have n_features={n_features} columns; got {tuple(features.shape)}"
+        )
+    features = features.detach()
+    if float64 or not features.is_floating_point():
+        features = as_float64(features)
+    if check_finite:
+        _require_finite(features)
+    return features
+
+
+def _require_finite(*tensors: Tensor) -> None:
+    if not all(bool(torch.isfinite(t).all()) for t in tensors):
+        raise ValueError("features must be finite (found NaN or inf)")
+
+
+def _check_sample_vector(name: str, values: Tensor, n_samples: int, device) -> Tensor:
+    """A finite [N] vector (weights or returns), as float64 on the features' device."""
+    if not isinstance(values, Tensor) or values.shape != (n_samples,):
+        shape = tuple(values.shape) if isinstance(values, Tensor) else type(values)
+        raise ValueError(f"{name} must be a tensor of shape [N]=({n_samples},); got {shape}")
+    values = values.detach().to(device=device, dtype=torch.float64)
+    if not torch.isfinite(values).all():
+        raise ValueError(f"{name} must be finite (found NaN or inf)")
+    return values
+
+
+def _check_weights(weights: Tensor | None, n_samples: int, device) -> Tensor | None:
+    """Non-negative weights with a positive sum, rescaled to mean 1 (scale-invariance)."""
+    if weights is None:
+        return None
+    weights = _check_sample_vector("weights", weights, n_samples, device)
+    if (weights < 0).any():
+        raise ValueError("weights must be non-negative")
+    total = weights.sum()
+    if total <= 0:
+        raise ValueError("weights must have a positive sum")
+    # Mean 1: uniform weights become exactly 1.0, so they reproduce unweighted PCA bit for bit.
+    return weights / (total / n_samples)
+
+
+# --------------------------------------------------------------------------------------------
+# Covariances (float64). Sample covariance divides by N - 1 like scikit-learn.
+# --------------------------------------------------------------------------------------------
+
+
+def sample_covariance(rows: Tensor, overwrite: bool = False) -> Tensor:
+    """Unbiased covariance of the rows of ``rows`` [N, m]; zero for a single sample.
+
+    ``overwrite=True`` centres ``rows`` in place (for a temporary: at N = 25,000, m = 441 a
+    fresh centred copy costs about as much as a quarter of the product that follows).
+    """
+    mean = rows.mean(dim=0)
+    centred = rows.sub_(mean) if overwrite else rows - mean
+    return gram_matrix(centred) / max(rows.shape[0] - 1, 1)
+
+
+def streamed_covariance(chunks, n_features: int | None = None) -> tuple[Tensor, Tensor, int]:
+    """(unbiased covariance, mean, N) of the rows of an iterable of [n_i, m] chunks, in float64.
+
+    For samples too many to hold in float64 at once (pre-PCA: 500,000 x 441 pixels would take
+    1.8 GB, and their centred copy as much again). Each chunk is centred on the first chunk's
+    mean ``c`` before its product is accumulated, and the exact correction
+    ``Cov = (sum (x - c)(x - c)^T - N (mu - c)(mu - c)^T) / (N - 1)`` removes the shift; with
+    ``c`` near ``mu`` the subtraction loses nothing that matters (the identity is exact, the
+    correction term small).
+    """
+    shift = total = products = None
+    count = 0
+    for chunk in chunks:
+        rows = _check_features(chunk, n_features, check_finite=False)
+        n_features = rows.shape[1]
+        if shift is None:
+            shift = rows.mean(dim=0)
+            total = torch.zeros_like(shift)
+            products = torch.zeros(n_features, n_features, dtype=rows.dtype, device=rows.device)
+        # centre in place only a private float64 copy, never the caller's tensor
+        centred = rows - shift if rows.data_ptr() == chunk.data_ptr() else rows.sub_(shift)
+        total += centred.sum(dim=0)
+        products += gram_matrix(centred)
+        count += rows.shape[0]
+    if count == 0:
+        raise ValueError("streamed_covariance got no samples")
+    offset = total / count
+    covariance = (products - count * torch.outer(offset, offset)) / max(count - 1, 1)
+    return covariance, shift + offset, count
+
+
+def row_weighted_covariance(features: Tensor, weights: Tensor | None) -> Tensor:
+    """The paper's Cov(D Phi): the covariance of the rows d_i * phi_i, in float64."""
+    if weights is None:
+        return sample_covariance(as_float64(features))
+    return sample_covariance(scaled_rows(features, weights), overwrite=True)
+
+
+def weighted_mean(features: Tensor, weights: Tensor | None) -> Tensor:
+    if weights is None:
+        return features.mean(dim=0)
+    return weights @ features / weights.sum()
+
+
+def weighted_covariance(features: Tensor, weights: Tensor | None, mean: Tensor) -> Tensor:
+    """sum_i d_i (phi_i - mu)(phi_i - mu)^T / sum_i d_i (the biased weighted covariance)."""
+    if weights is None:
+        weights = torch.ones(features.shape[0], dtype=features.dtype, device=features.device)
+    scaled = (features - mean) * torch.sqrt(weights / weights.sum())[:, None]
+    return gram_matrix(scaled)
+
+
+# --------------------------------------------------------------------------------------------
+# Eigen-decomposition and the dimension rule.
+# --------------------------------------------------------------------------------------------
+
+
+def fix_signs(vectors: Tensor) -> Tensor:
+    """Flip each column so that its largest-magnitude entry is positive (deterministic)."""
+    largest = vectors.abs().argmax(dim=0)
+    signs = torch.sign(vectors[largest, torch.arange(vectors.shape[1], device=vectors.device)])
+    return vectors * torch.where(signs == 0, torch.ones_like(signs), signs)
+
+
+def sorted_eigh(covariance: Tensor) -> tuple[Tensor, Tensor]:
+    """Eigenvalues (descending, clamped at 0) and sign-fixed eigenvectors of a symmetric matrix."""
+    symmetric = (covariance + covariance.T) / 2  # round-off can break exact symmetry
+    eigenvalues, eigenvectors = symmetric_eigh(symmetric)
+    eigenvalues = eigenvalues.flip(0).clamp(min=0.0)
+    return eigenvalues, fix_signs(eigenvectors.flip(1))
+
+
+def count_components(
+    eigenvalues: Tensor, explained_variance: float, eigenvalue_tolerance: float
+) -> int:
+    """Smallest n whose leading eigenvalues explain ``explained_variance`` of the total.
+
+    With ``explained_variance == 1`` it counts the eigenvalues above ``eigenvalue_tolerance``
+    times the largest (round-off never counts as variance). Always at least 1.
+    """
+    total = eigenvalues.sum()
+    if total <= 0:  # constant data or a single sample: no direction explains anything
+        return 1
+    if explained_variance >= 1.0:
+        return max(1, int((eigenvalues > eigenvalue_tolerance * eigenvalues[0]).sum()))
+    cumulative = torch.cumsum(eigenvalues, dim=0) / total
+    return min(int((cumulative < explained_variance).sum()) + 1, eigenvalues.shape[0])
+
+
+def explained_variance_ratios(eigenvalues: Tensor) -> Tensor:
+    total = eigenvalues.sum()
+    return eigenvalues / total if total > 0 else torch.zeros_like(eigenvalues)
+
+
+def controller_dims(
+    rows: Tensor, components: Tensor, controller_means: Tensor, tolerance: float
+) -> int:
+    """Smallest n whose leading ``components`` [d, d] still carry the controller (the rule
+    ``dims_rule="controller"``, docs/method.md "Dimension rules").
+
+    ``controller_means`` [N, a] are the controller's means on the states of ``rows`` [N, d],
+    whitened by its Sigma. Regressed on ``[1, rows @ components[:, :n]]`` (what a controller on
+    the n reduced features can express), their residual r costs the KL
+    ``0.5 mean_i |r_i|^2``; the n returned is the smallest whose KL is within ``tolerance``
+    (``d`` if none is). All prefixes come from one Cholesky factor of the components' Gram
+    matrix: forward substitution is Gram-Schmidt in the components' order.
+    """
+    centred = as_float64(rows) - column_means(rows)  # the constant column takes the means
+    targets = controller_means.to(torch.float64)
+    targets = targets - targets.mean(0)
+    basis = components.to(torch.float64)
+    gram = basis.T @ gram_matrix(centred) @ basis
+    jitter = CONTROLLER_GRAM_JITTER * float(gram.diagonal().max().clamp_min(1e-300))
+    factor, _ = torch.linalg.cholesky_ex(gram + jitter * torch.eye(gram.shape[0]).to(gram))
+    coordinates = torch.linalg.solve_triangular(
+        factor, basis.T @ (centred.T @ targets), upper=False
+    )
+    explained = coordinates.pow(2).sum(-1).cumsum(0)
+    kl = 0.5 * (targets.pow(2).sum() - explained) / rows.shape[0]
+    within = (kl <= tolerance).nonzero()
+    return int(within[0]) + 1 if within.numel() else basis.shape[1]
+
+
+# --------------------------------------------------------------------------------------------
+# Base classes.
+# --------------------------------------------------------------------------------------------
+
+
+class _Reducer(nn.Module):
+    """Common plumbing: input casting, buffer replacement, state-dict loading with new shapes."""
+
+    def _store(self, name: str, value: Tensor) -> None:
+        """Replace buffer ``name`` (new shape allowed), keeping its device and, for floating
+        buffers, its dtype (so ``.to(torch.float64)`` survives later fits)."""
+        current = self._buffers[name]
+        dtype = current.dtype if current.is_floating_point() else value.dtype
+        self._buffers[name] = value.detach().to(device=current.device, dtype=dtype).clone()
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # The stored n (or landmark count, or k) may differ from ours: resize before copying,
+        # in the stored memory layout (a transposed layout changes matmul rounding, and a
+        # resumed run must compute bit for bit what the uninterrupted one did).
+        for name, current in self._buffers.items():
+            stored = state_dict.get(prefix + name)
+            if current is None or not isinstance(stored, Tensor):
+                continue
+            if stored.shape != current.shape or stored.stride() != current.stride():
+                self._buffers[name] = torch.empty_strided(
+                    stored.shape, stored.stride(), dtype=current.dtype, device=current.device
+                )
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def affine_map(self) -> tuple[Tensor, Tensor] | None:
+        """``(A [m, n], b [n])`` with ``self(phi) == phi @ A + b`` up to rounding, or ``None``
+        when the reduction is not affine or its input width is not known yet.
+
+        The controller composes it with its own linear map, so that acting costs one [m, a]
+        product per step instead of the [m, n] projection (see ``LinearGaussianPolicy``).
+        """
+        return None
+
+    def _as_floating(self, features: Tensor, reference: Tensor) -> Tensor:
+        """Integer inputs (e.g. raw pixels) become the buffers' dtype; floats keep theirs."""
+        return features if features.is_floating_point() else features.to(reference.dtype)
+
+    def _check_input_width(self, features: Tensor) -> None:
+        if self.n_features is not None and features.shape[-1] != self.n_features:
+            raise ValueError(
+                f"features must have n_features={self.n_features} in the last dimension; "
+                f"got {tuple(features.shape)}"
+            )
+
+
+class Identity(_Reducer):
+    """phi~ = phi (the paper's vanilla setting, ``reducer=none``); ``fit`` is a no-op.
+
+    >>> import torch
+    >>> from rwdr.reducers import Identity
+    >>> reducer = Identity(n_features=4)
+    >>> reducer.fit(torch.randn(10, 4)) is reducer, reducer.n_components
+    (True, 4)
+    """
+
+    def __init__(self, n_features: int | None = None):
+        super().__init__()
+        self.n_features = _check_positive_int("n_features", n_features)
+
+    @property
+    def n_components(self) -> int | None:
+        return self.n_features
+
+    def fit(self, features: Tensor, weights: Tensor | None = None, returns: Tensor | None = None):
+        if not isinstance(features, Tensor) or features.dim() != 2:
+            shape = tuple(features.shape) if isinstance(features, Tensor) else type(features)
+            raise ValueError(f"features must be a 2-D tensor [N, m]; got {shape}")
+        if self.n_features is None:
+            self.n_features = features.shape[1]
+        self._check_input_width(features)
+        return self
+
+    def forward(self, features: Tensor) -> Tensor:
+        self._check_input_width(features)
+        return features
+
+    def affine_map(self) -> tuple[Tensor, Tensor] | None:
+        if self.n_features is None:
+            return None
+        return torch.eye(self.n_features), torch.zeros(self.n_features)
+
+
+class _EigenReducer(_Reducer):
+    """Linear projection phi~(x) = T_n^T (z(x) - mu) from an eigenproblem on a batch.
+
+    ``z`` is the identity for the PCA family and the kernel map for :class:`KernelRWPCA`.
+    Subclasses say which covariance (``_covariance_and_mean``) and which lift (``_lift``).
+    Buffers: ``mean`` [d], ``components`` [d, n], ``explained_variance`` [n] (eigenvalues in
+    the covariance's units), ``explained_variance_ratio`` [n], ``fitted`` (bool).
+    """
+
+    def __init__(
+        self,
+        n_features: int | None = None,
+        explained_variance: float = 0.99,
+        dims_rule: str = "threshold",
+        max_components: int | None = None,
+        eigenvalue_tolerance: float = 1e-10,
+        controller_kl: float = 0.1,
+    ):
+        super().__init__()
+        if not (isinstance(controller_kl, int | float) and controller_kl > 0):
+            raise ValueError(f"controller_kl must be a positive number; got {controller_kl!r}")
+        self.controller_kl = float(controller_kl)
+        self.explained_variance_threshold = _check_fraction(
+            "explained_variance", explained_variance
+        )
+        self.dims_rule = _check_choice("dims_rule", dims_rule, DIMS_RULES)
+        self.max_components = _check_positive_int("max_components", max_components)
+        self.eigenvalue_tolerance = float(eigenvalue_tolerance)
+        n_features = _check_positive_int("n_features", n_features)
+        size = n_features or 0
+        # Before the first fit: the identity (mean 0, components eye(m)), n == m.
+        self.register_buffer("mean", torch.zeros(size))
+        self.register_buffer("components", torch.eye(size))
+        self.register_buffer("explained_variance", torch.zeros(0))
+        self.register_buffer("explained_variance_ratio", torch.zeros(0))
+        self.register_buffer("fitted", torch.tensor(False))
+
+    # -- shape-derived properties (no device synchronisation in forward) --
+
+    @property
+    def n_features(self) -> int | None:
+        return self.components.shape[0] or None
+
+    @property
+    def n_components(self) -> int | None:
+        return self.components.shape[1] or None
+
+    # -- the fit, shared by all eigen reducers --
+
+    @torch.no_grad()
+    def fit(
+        self,
+        features: Tensor,
+        weights: Tensor | None = None,
+        returns: Tensor | None = None,
+        controller_means: Tensor | None = None,
+    ):
+        """Refit on a batch. ``controller_means`` [N, a]: the current controller's means on
+        these states, whitened by its Sigma (``rwdr.trust_region.whitened_means``); read by
+        ``dims_rule="controller"`` only (without them that rule is the threshold rule)."""
+        features = _check_features(
+            features, self.n_features, check_finite=False, float64=self._fit_needs_float64
+        )
+        weights = _check_weights(weights, features.shape[0], features.device)
+        rows, weights, lift_state = self._lift_for_fit(features, weights)
+        covariance, mean = self._covariance_and_mean(rows, weights)
+        if self.dims_rule != "controller":
+            controller_means = None
+        elif controller_means is not None and (
+            controller_means.ndim != 2 or controller_means.shape[0] != rows.shape[0]
+        ):
+            raise ValueError(
+                f"controller_means must be [N, a] with N={rows.shape[0]}; "
+                f"got {tuple(controller_means.shape)}"
+            )
+        return self._fit_moments(covariance, mean, lift_state, rows, controller_means)
+
+    def _fit_moments(
+        self,
+        covariance: Tensor,
+        mean: Tensor,
+        lift_state: dict | None = None,
+        rows: Tensor | None = None,
+        controller_means: Tensor | None = None,
+    ):
+        """Eigen-decompose ``covariance`` and store the leading components and ``mean``."""
+        _require_finite(covariance, mean)
+        lift_state = lift_state or {}
+        eigenvalues, eigenvectors = sorted_eigh(covariance)
+        floor = 1
+        if controller_means is not None:
+            floor = controller_dims(rows, eigenvectors, controller_means, self.controller_kl)
+        n = self._choose_n(eigenvalues, floor)
+        for name, value in lift_state.items():
+            self._store(name, value)
+        self._store("mean", mean)
+        self._store("components", eigenvectors[:, :n])
+        self._store("explained_variance", eigenvalues[:n])
+        self._store("explained_variance_ratio", explained_variance_ratios(eigenvalues)[:n])
+        self._store("fitted", torch.tensor(True))
+        return self
+
+    def _choose_n(self, eigenvalues: Tensor, floor: int = 1) -> int:
+        """The threshold rule; ``monotone`` never goes below the previous fit's n;
+        ``controller`` never below ``floor``, the n that still carries the controller."""
+        n = count_components(
+            eigenvalues, self.explained_variance_threshold, self.eigenvalue_tolerance
+        )
+        if self.dims_rule == "monotone" and bool(self.fitted):
+            n = max(n, self.components.shape[1])
+        n = max(n, floor)
+        if self.max_components is not None:
+            n = min(n, self.max_components)
+        return max(1, min(n, eigenvalues.shape[0]))
+
+    # whether fit hands _lift_for_fit float64 features; False: floats keep their dtype
+    _fit_needs_float64 = True
+
+    @property
+    def _has_nonlinear_lift(self) -> bool:
+        """Whether a subclass lifts the features before the projection (kernel rwPCA)."""
+        return type(self)._lift is not _EigenReducer._lift
+
+    def _lift_for_fit(self, features: Tensor, weights: Tensor | None):
+        """(rows of the eigenproblem, their weights, extra buffers to store with the fit)."""
+        return features, weights, {}
+
+    def _lift(self, features: Tensor) -> Tensor:
+        return features
+
+    def _covariance_and_mean(self, rows: Tensor, weights: Tensor | None):
+        raise NotImplementedError
+
+    def forward(self, features: Tensor) -> Tensor:
+        if self.n_features is None:  # never fitted, width unknown: the identity
+            return features
+        self._check_input_width(features)
+        features = self._as_floating(features, self.components)
+        lifted = self._lift(features)
+        mean = self.mean.to(lifted.dtype)
+        return (lifted - mean) @ self.components.to(lifted.dtype)
+
+    def affine_map(self) -> tuple[Tensor, Tensor] | None:
+        if self.n_features is None or self._has_nonlinear_lift:
+            return None  # unsized, or a non-linear lift (kernel rwPCA)
+        return self.components, -(self.mean @ self.components)
+
+    def extra_repr(self) -> str:
+        return (
+            f"n_features={self.n_features}, n_components={self.n_components}, "
+            f"explained_variance={self.explained_variance_threshold}, dims_rule={self.dims_rule}"
+        )

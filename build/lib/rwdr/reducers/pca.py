@@ -1,0 +1,153 @@
+"""The PCA family: PCA of each batch, return-weighted PCA (the paper) and PCA fitted once."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from rwdr.reducers.base import (
+    WEIGHTINGS,
+    _check_choice,
+    _EigenReducer,
+    column_means,
+    row_weighted_covariance,
+    sample_covariance,
+    streamed_covariance,
+    weighted_covariance,
+    weighted_mean,
+)
+
+# --------------------------------------------------------------------------------------------
+# PCA family.
+# --------------------------------------------------------------------------------------------
+
+
+class PCA(_EigenReducer):
+    """Uniform-weight PCA of the batch, refit at every call (``reducer=pca``).
+
+    Equals scikit-learn's ``PCA`` (components up to sign, explained variance, and the n it
+    picks for ``n_components=explained_variance``). ``weights`` and ``returns`` are checked
+    but ignored. mu is the batch mean.
+
+    >>> import torch
+    >>> from rwdr.reducers import PCA
+    >>> _ = torch.manual_seed(0)
+    >>> phi = torch.randn(200, 2) @ torch.randn(2, 6)     # 2 latent dims in 6 features
+    >>> PCA(explained_variance=0.99).fit(phi).n_components
+    2
+    """
+
+    def _covariance_and_mean(self, rows: Tensor, weights: Tensor | None):
+        return sample_covariance(rows), rows.mean(dim=0)
+
+
+class ReturnWeightedPCA(_EigenReducer):
+    """Return-weighted PCA (rwPCA, paper Sec. III-B, ``reducer=rwpca``).
+
+    ``weighting="rows"`` (the paper): eigenproblem Cov(D Phi) T = lambda T, D = diag(d), i.e.
+    the unbiased covariance of the rows d_i * phi_i. mu is the plain batch mean of Phi, so the
+    batch's reduced features are centred and uniform weights give PCA exactly. Note that
+    Cov(D Phi) depends on where the origin of phi lies: with peaked weights it approaches
+    the second moment of the high-weight rows about the origin.
+
+    ``weighting="cov"``: the weighted covariance sum_i d_i (phi_i - mu_d)(phi_i - mu_d)^T /
+    sum_i d_i with mu = mu_d = sum_i d_i phi_i / sum_i d_i, the weighted mean.
+
+    Either is invariant to the scale of d (weights are rescaled to mean 1 first).
+    phi~(x) = T_n^T (phi(x) - mu); n by the explained-variance rule (see ``dims_rule``).
+
+    Args:
+        n_features: m; ``None`` = taken from the first fit.
+        explained_variance: fraction in (0, 1] of the (weighted) variance kept.
+        weighting: ``"rows"`` or ``"cov"``.
+        dims_rule: ``"threshold"`` (plain rule), ``"monotone"`` (n never falls below the
+            previous fit's n) or ``"controller"`` (n never below what carries the controller
+            whose whitened means ``fit`` gets as ``controller_means``; see ``controller_dims``).
+        controller_kl: the KL (nats) within which ``"controller"`` must carry it.
+        max_components: upper bound on n (``None`` = m).
+        eigenvalue_tolerance: eigenvalues below this fraction of the largest count as zero
+            when ``explained_variance == 1``.
+
+    >>> import torch
+    >>> from rwdr.reducers import ReturnWeightedPCA
+    >>> _ = torch.manual_seed(0)
+    >>> phi = torch.randn(500, 3) @ torch.randn(3, 20)    # 3 latent dims in 20 features
+    >>> d = torch.rand(500)                                # sample weights, any scale
+    >>> reducer = ReturnWeightedPCA(explained_variance=0.99).fit(phi, d)
+    >>> isinstance(reducer, ReturnWeightedPCA), reducer.n_features, reducer.n_components
+    (True, 20, 3)
+    >>> reducer(phi).shape
+    torch.Size([500, 3])
+    """
+
+    def __init__(
+        self,
+        n_features: int | None = None,
+        explained_variance: float = 0.99,
+        weighting: str = "rows",
+        dims_rule: str = "threshold",
+        max_components: int | None = None,
+        eigenvalue_tolerance: float = 1e-10,
+        controller_kl: float = 0.1,
+    ):
+        super().__init__(
+            n_features,
+            explained_variance,
+            dims_rule,
+            max_components,
+            eigenvalue_tolerance,
+            controller_kl=controller_kl,
+        )
+        self.weighting = _check_choice("weighting", weighting, WEIGHTINGS)
+
+    @property
+    def _fit_needs_float64(self) -> bool:  # D Phi is made in float64 from any float dtype
+        return self.weighting != "rows" or self._has_nonlinear_lift
+
+    def _covariance_and_mean(self, rows: Tensor, weights: Tensor | None):
+        if self.weighting == "rows":
+            return row_weighted_covariance(rows, weights), column_means(rows)
+        mean = weighted_mean(rows, weights)
+        return weighted_covariance(rows, weights, mean), mean
+
+    def extra_repr(self) -> str:
+        return f"{super().extra_repr()}, weighting={self.weighting}"
+
+
+class PrePCA(PCA):
+    """PCA fitted once, then frozen (``reducer=pre_pca``: paper, on samples of the initial
+    random controller).
+
+    The first ``fit`` (or an explicit :meth:`pretrain`) fits; later ``fit`` calls return
+    ``self`` unchanged. The frozen state is the ``fitted`` buffer, so it survives state_dict.
+
+    >>> import torch
+    >>> from rwdr.reducers import PrePCA
+    >>> reducer = PrePCA(n_features=5).pretrain(torch.randn(100, 5))
+    >>> before = reducer.components.clone()
+    >>> bool(torch.equal(reducer.fit(torch.randn(100, 5) * 7).components, before))
+    True
+    """
+
+    def pretrain(self, features: Tensor) -> PrePCA:
+        """Fit on ``features`` now (even when already fitted) and freeze."""
+        return super().fit(features)
+
+    @torch.no_grad()
+    def pretrain_streamed(self, chunks) -> PrePCA:
+        """:meth:`pretrain` on the rows of an iterable of [n_i, m] chunks, never holding them
+        all (see :func:`streamed_covariance`); equal to :meth:`pretrain` on their concatenation
+        up to float rounding."""
+        covariance, mean, _ = streamed_covariance(chunks, self.n_features)
+        return self._fit_moments(covariance, mean)
+
+    def fit(
+        self,
+        features: Tensor,
+        weights: Tensor | None = None,
+        returns: Tensor | None = None,
+        controller_means: Tensor | None = None,
+    ):
+        if bool(self.fitted):
+            return self
+        return super().fit(features, weights, returns, controller_means)

@@ -1,0 +1,220 @@
+"""Algorithm 1, steps 2-6, for step-based tasks (``docs/method.md``, "Algorithm 1").
+
+:class:`RefitStepper` is the TorchRL Trainer's optimisation step, a closed-form update with no
+optimiser. Read :meth:`RefitStepper._refit` top to bottom: the batch's first episodes, the REPS
+or RWR weights, then :meth:`RefitStepper._refit_controller`: the reducer on the weighted
+samples, the weighted-ML controller refit on the reduced features, and its projection into the
+trust region. The refit happens in place, so the collector samples the new controller in the
+next batch. ``rwdr.contextual`` does the same for one-step (contextual episodic) tasks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.trainers import OptimizationStepper, Trainer
+
+from rwdr.policies import LinearGaussianHead, controller_kl
+from rwdr.trust_region import TrustRegion, whitened_means
+
+
+def first_episode_mask(done: torch.Tensor) -> torch.Tensor:
+    """[B, T] bool: the steps of each row's first episode (rows start a fresh episode)."""
+    done = done.long()
+    return (done.cumsum(-1) - done) == 0
+
+
+def returns_to_go(reward: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """[B, T] undiscounted Monte-Carlo return from each step to the end of its episode."""
+    masked = torch.where(valid, reward, torch.zeros_like(reward))
+    return masked.flip(-1).cumsum(-1).flip(-1)
+
+
+def time_features(step: torch.Tensor, horizon: int) -> torch.Tensor:
+    """[N, 3]: t/T, (t/T)^2, (t/T)^3: V must see the time (docs/method.md, "Hazards")."""
+    tau = step.float().reshape(-1, 1) / horizon
+    return torch.cat([tau, tau**2, tau**3], -1)
+
+
+@dataclass
+class EpisodeBatch:
+    """The flat samples of one iteration's first episodes, and per-episode statistics."""
+
+    samples: TensorDictBase  # [N]: observation, action, next/*, return_to_go, step_count
+    episode_returns: torch.Tensor  # [episodes]
+    successes: dict[str, float] = field(default_factory=dict)  # train success rates
+
+
+def episode_batch(batch: TensorDictBase, success_keys: dict[str, str]) -> EpisodeBatch:
+    """[B, T] collector batch -> the first episode of each row, flattened."""
+    done = batch.get(("next", "done")).squeeze(-1)
+    valid = first_episode_mask(done)
+    reward = batch.get(("next", "reward")).squeeze(-1)
+    batch = batch.clone(False)
+    rtg = returns_to_go(reward, valid)
+    batch.set("return_to_go", rtg.unsqueeze(-1))
+    successes = {
+        name: (batch.get(("next", key)).squeeze(-1) & valid).any(-1).float().mean().item()
+        for name, key in success_keys.items()
+    }
+    return EpisodeBatch(samples=batch[valid], episode_returns=rtg[:, 0], successes=successes)
+
+
+class NonFiniteBatchError(RuntimeError):
+    """A collected batch with NaN or infinite rewards or observations: the run must stop."""
+
+
+def check_finite_batch(samples: TensorDictBase, iteration: int) -> None:
+    for key in ("observation", ("next", "reward"), ("next", "observation")):
+        values = samples.get(key)
+        if torch.isfinite(values.sum()):  # a NaN or inf entry makes the sum non-finite
+            continue
+        bad = int((~torch.isfinite(values)).sum())
+        if bad:
+            name = key if isinstance(key, str) else "/".join(key)
+            raise NonFiniteBatchError(
+                f"iteration {iteration}: {bad} non-finite values in {name!r} of the collected "
+                "batch; the run stopped before the refit"
+            )
+
+
+class RefitStepper(OptimizationStepper):
+    """Algorithm 1, steps 2-6: weights, reducer refit, weighted-ML controller refit."""
+
+    def __init__(
+        self,
+        algorithm,
+        reducer: torch.nn.Module,
+        head: LinearGaussianHead,
+        horizon: int,
+        success_keys: dict[str, str],
+        use_time_features: bool,
+        trust_region: TrustRegion | None = None,
+    ):
+        self.algorithm = algorithm
+        self.trust_region = trust_region  # None: the paper's plain weighted-ML refit
+        self.reducer = reducer
+        self.head = head
+        self.horizon = horizon
+        self.success_keys = success_keys
+        self.use_time_features = use_time_features
+        self.skipped_total = 0
+        self.iterations_done = 0
+        self.last: dict[str, float] = {}
+
+    def _value_features(self, observation, step, reduced=None) -> torch.Tensor:
+        """psi = [phi~(x), time features]; ``reduced`` = phi~(x) when already computed."""
+        psi = self.reducer(observation) if reduced is None else reduced
+        if self.use_time_features:
+            psi = torch.cat([psi, time_features(step, self.horizon).to(psi)], -1)
+        return psi
+
+    def step(self, trainer: Trainer, batch: TensorDictBase) -> TensorDictBase:
+        with torch.no_grad():
+            return self._refit(batch)
+
+    def _refit(self, batch: TensorDictBase) -> TensorDictBase:
+        episodes = episode_batch(batch, self.success_keys)
+        samples = episodes.samples
+        self.iterations_done += 1
+        check_finite_batch(samples, self.iterations_done)
+        phi, step = samples.get("observation"), samples.get("step_count")
+        reduced = self.reducer(phi)  # also the old controller's features in the KL
+        dual_input = TensorDict(
+            psi=self._value_features(phi, step, reduced),
+            return_to_go=samples.get("return_to_go"),
+            next=TensorDict(
+                psi=self._value_features(samples.get(("next", "observation")), step + 1),
+                reward=samples.get(("next", "reward")),
+                terminated=samples.get(("next", "terminated")),
+                batch_size=samples.batch_size,
+            ),
+            batch_size=samples.batch_size,
+        )
+        with torch.enable_grad():  # the dual is minimised by L-BFGS with autograd
+            result = self.algorithm(dual_input)
+        rates = {f"train_{k}": v for k, v in episodes.successes.items()}
+        self._record(result, episodes.episode_returns, samples.numel(), rates)
+        returns = samples.get("return_to_go").squeeze(-1)
+        return self._refit_controller(result, phi, samples.get("action"), returns, reduced)
+
+    def _record(self, result, episode_returns, n_samples: int, rates: dict) -> None:
+        """The iteration's training diagnostics (the metrics row's train and dual columns)."""
+        self.last = {
+            "train_return": episode_returns.mean().item(),
+            "n_episodes": episode_returns.numel(),
+            "samples": n_samples,
+            "eta": float(result["eta"]),
+            "sample_kl": float(result["kl"]),
+            "ess": float(result["ess"]),
+            **rates,
+        }
+
+    def _refit_controller(self, result, phi, actions, returns, reduced=None) -> TensorDictBase:
+        """Algorithm 1, steps 5-6: the reducer on the weighted samples, then the controller,
+        projected into the trust region KL(new || old) <= bound when one is set.
+
+        ``reduced`` = phi~(phi) under the reducer before its refit, when already computed.
+        """
+        weights = result["weights"]
+        if bool(result["skipped"]) or not torch.isfinite(weights).all():
+            return self._skip()
+
+        old_head = self.head.snapshot()
+        old_features = self.reducer(phi) if reduced is None else reduced
+        old_reducer_state = {k: v.clone() for k, v in self.reducer.state_dict().items()}
+        if getattr(self.reducer, "dims_rule", None) == "controller":
+            controller = whitened_means(old_head, old_features)
+            self.reducer.fit(phi, weights, returns=returns, controller_means=controller)
+        else:
+            self.reducer.fit(phi, weights, returns=returns)
+        features = self.reducer(phi)
+        fit = self.head.fit(features, actions, weights)
+        if fit.get("skipped", False):
+            self.reducer.load_state_dict(old_reducer_state)
+            return self._skip()
+        if self.trust_region is None:
+            kl = kl_fit = float(controller_kl(self.head, features, old_head, old_features))
+            step, infeasible = 1.0, 0
+        else:
+            projection = self.trust_region.apply(self.head, features, old_head, old_features)
+            kl, kl_fit = projection.kl, projection.kl_fit
+            step, infeasible = projection.alpha, int(not projection.feasible)
+        self.last.update(
+            kl=kl,
+            kl_fit=kl_fit,
+            tr_step=step,
+            tr_infeasible=infeasible,
+            log_det_sigma=self.head.log_det_covariance,
+            dims=self.reducer.n_components,
+            skipped=0,
+        )
+        return TensorDict(kl=torch.as_tensor(kl), eta=torch.as_tensor(self.last["eta"]))
+
+    def _skip(self) -> TensorDictBase:
+        """Non-finite weights or fit: keep the controller (the guard) and count it."""
+        self.skipped_total += 1
+        return self._controller_kept(skipped=1)
+
+    def _controller_kept(self, skipped: int) -> TensorDictBase:
+        """The row's refit columns for an iteration that leaves the controller as it was."""
+        self.last.update(
+            kl=math.nan,
+            kl_fit=math.nan,
+            tr_step=math.nan,
+            tr_infeasible=0,
+            log_det_sigma=self.head.log_det_covariance,
+            dims=self.reducer.n_components,
+            skipped=skipped,
+        )
+        return TensorDict(kl=torch.as_tensor(math.nan), eta=torch.as_tensor(math.nan))
+
+    def state_dict(self):
+        return {"skipped_total": self.skipped_total, "iterations_done": self.iterations_done}
+
+    def load_state_dict(self, state_dict):
+        self.skipped_total = state_dict.get("skipped_total", 0)
+        self.iterations_done = state_dict.get("iterations_done", 0)

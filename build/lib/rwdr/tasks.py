@@ -1,0 +1,159 @@
+"""Config -> batched TorchRL env: the one place tasks are made (pixelworld, lqr, Gymnasium)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, StepCounter, TransformedEnv
+
+import rwdr.envs  # noqa: F401  (registers rwdr/PixelWorld-v0)
+from rwdr.config import ConfigError
+from rwdr.envs.lqr import LQRParams, RedundantLQREnv
+from rwdr.envs.pixelworld import PixelWorldEnv, PixelWorldParams
+
+
+@dataclass
+class Task:
+    """What the trainer needs to know about a task."""
+
+    name: str
+    make_env: Callable[[int, int], EnvBase]  # (batch size, seed) -> env with batch_size [B]
+    n_features: int
+    n_actions: int
+    episodes: int
+    horizon: int
+    success_keys: dict[str, str] = field(default_factory=dict)  # metric -> per-step bool key
+    image_shape: tuple[int, int] | None = None  # features drawn as images in TensorBoard
+    # contextual episodic tasks (one step per episode; the refit keeps the last keep_episodes)
+    keep_episodes: int | None = None
+    # rows flagged by this key (e.g. numerically unstable turns) are left out of fits and returns
+    exclude_key: str | None = None
+    # (n, seed) -> [n, m] observations of the initial controller, where a task can draw them
+    # without simulating (contexts); otherwise they are collected
+    initial_observations: Callable[[int, int], torch.Tensor] | None = None
+    # seed -> (observations [N, m], actions [N, a]): demonstrations for an imitation start
+    demonstrations: Callable[[int], tuple[torch.Tensor, torch.Tensor]] | None = None
+
+
+def make_task(cfg: DictConfig, device: torch.device) -> Task:
+    maker = {
+        "pixelworld": _pixelworld,
+        "lqr": _lqr,
+        "gym": _gymnasium,
+        "tetherball": _tetherball,
+    }[cfg.name]
+    return maker(cfg, device)
+
+
+def _pixelworld(cfg: DictConfig, device) -> Task:
+    params = PixelWorldParams.from_mapping(OmegaConf.to_container(cfg))
+    return Task(
+        name="pixelworld",
+        make_env=lambda batch, seed: PixelWorldEnv(batch, params, device=device, seed=seed),
+        n_features=params.n_features,
+        n_actions=2,
+        episodes=cfg.episodes,
+        horizon=params.horizon,
+        success_keys={"coin_rate": "coin_collected", "delivery_rate": "delivered"},
+        image_shape=(params.grid_size, params.grid_size),
+    )
+
+
+def _lqr(cfg: DictConfig, device) -> Task:
+    params = LQRParams.from_mapping(OmegaConf.to_container(cfg))
+    return Task(
+        name="lqr",
+        make_env=lambda batch, seed: RedundantLQREnv(batch, params, device=device, seed=seed),
+        n_features=params.n_features,
+        n_actions=params.action_dim,
+        episodes=cfg.episodes,
+        horizon=params.horizon,
+    )
+
+
+def _make_gymnasium(env_id: str, horizon: int, kwargs: dict) -> gym.Env:
+    try:
+        return gym.make(env_id, max_episode_steps=horizon, **kwargs)
+    except (gym.error.Error, ModuleNotFoundError, ImportError, AttributeError, TypeError) as error:
+        first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error)
+        raise ConfigError(f"task.id={env_id!r} cannot be made by Gymnasium: {first_line}") from None
+
+
+def _gymnasium(cfg: DictConfig, device) -> Task:
+    kwargs = OmegaConf.to_container(cfg.kwargs)
+    probe = _make_gymnasium(cfg.id, cfg.horizon, kwargs)
+    for name, space in (("observation", probe.observation_space), ("action", probe.action_space)):
+        if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+            raise ConfigError(
+                f"task.id={cfg.id!r} has a {type(space).__name__}{getattr(space, 'shape', '')} "
+                f"{name} space; rwdr needs flat Box observations and actions"
+            )
+    n_features, n_actions = probe.observation_space.shape[0], probe.action_space.shape[0]
+    probe.close()
+
+    def make_env(batch: int, seed: int) -> EnvBase:
+        vector = gym.vector.SyncVectorEnv(
+            [lambda: _make_gymnasium(cfg.id, cfg.horizon, kwargs)] * batch,
+            autoreset_mode=gym.vector.AutoresetMode.DISABLED,
+        )
+        env = TransformedEnv(GymWrapper(vector, device=device), StepCounter())
+        if np.dtype(probe.observation_space.dtype) == np.float64:
+            env.append_transform(DoubleToFloat())
+        env.set_seed(seed)
+        return env
+
+    return Task(
+        name=f"gym:{cfg.id}",
+        make_env=make_env,
+        n_features=n_features,
+        n_actions=n_actions,
+        episodes=cfg.episodes,
+        horizon=cfg.horizon,
+    )
+
+
+def _tetherball(cfg: DictConfig, device) -> Task:
+    from rwdr.envs.tetherball.batched import TetherballBatchEnv  # imports MuJoCo
+    from rwdr.envs.tetherball.model import TetherballParams
+    from rwdr.envs.tetherball.planner import InterceptPlanner, demonstrations
+    from rwdr.envs.tetherball.sim import TetherballSimulator
+
+    try:
+        params = TetherballParams.from_kwargs(**OmegaConf.to_container(cfg.params))
+    except (TypeError, ValueError) as error:
+        raise ConfigError(f"task.params: {error}") from None
+
+    def make_env(batch: int, seed: int) -> EnvBase:
+        return TetherballBatchEnv(batch, params, seed=seed, nthread=cfg.nthread, device=device)
+
+    def initial_observations(n: int, seed: int) -> torch.Tensor:
+        simulator = TetherballSimulator(params)
+        contexts, _, _ = simulator.reset_batch(np.random.default_rng(seed), n)
+        return torch.as_tensor(contexts, dtype=torch.float32, device=device)
+
+    def imitation_demonstrations(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+        demos = demonstrations(
+            InterceptPlanner(params), np.random.default_rng(seed), cfg.demonstrations
+        )
+        as_tensor = lambda x: torch.as_tensor(x, dtype=torch.float32, device=device)  # noqa: E731
+        return as_tensor(demos["contexts"]), as_tensor(demos["weights"])
+
+    simulator = TetherballSimulator(params)
+    return Task(
+        name="tetherball",
+        make_env=make_env,
+        n_features=simulator.context_dim,
+        n_actions=simulator.action_dim,
+        episodes=cfg.episodes,
+        horizon=1,
+        success_keys={"return_rate": "returned", "hit_rate": "hit", "unstable_rate": "unstable"},
+        keep_episodes=cfg.keep_episodes,
+        exclude_key="unstable",
+        initial_observations=initial_observations,
+        demonstrations=imitation_demonstrations,
+    )

@@ -1,0 +1,237 @@
+"""``python -m rwdr.train task=pixelworld reducer=rwpca algo=reps seed=0``
+
+Algorithm 1 of Parisi et al. (IROS 2017) on a TorchRL Trainer: a Collector samples the
+stochastic linear-Gaussian controller on the batched task env, and the refit hook computes
+REPS/RWR weights, refits the reducer on the complete features and refits the controller by
+weighted maximum likelihood on the reduced ones. Outputs go to the run's Hydra folder.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
+from omegaconf import DictConfig
+from threadpoolctl import threadpool_limits
+from torchrl.trainers import Trainer
+
+from rwdr.builders import (
+    EVAL_SEED_OFFSET,
+    algorithm_options,
+    build_reducer,
+    imitation_start,
+    make_collector,
+    make_components_drawer,
+    make_head,
+    make_stepper,
+    seed_everything,
+)
+from rwdr.checkpoint import (
+    Checkpointer,
+    CheckpointError,
+    check_same_run,
+    latest_checkpoint,
+    load_checkpoint,
+)
+from rwdr.config import (
+    ConfigError,
+    check_overrides_apply,
+    conf_dir,
+    register_configs,
+    validate,
+)
+from rwdr.errors import (
+    EXIT_CONFIG_ERROR,
+    EXIT_RUN_ERROR,
+    RunFailed,
+    exit_with,
+    one_line,
+    report_config_errors,
+)
+from rwdr.evaluate import evaluate
+from rwdr.hooks import IterationLog, register_hooks
+from rwdr.objectives import make_algorithm
+from rwdr.policies import make_policy
+from rwdr.recorder import open_run_outputs, write_summary
+from rwdr.refit import NonFiniteBatchError
+from rwdr.tasks import make_task
+
+register_configs()
+
+
+def resume_point(cfg: DictConfig, run_dir: Path) -> dict | None:
+    """The checkpoint to continue from (``resume=true``), checked to belong to this config."""
+    path = latest_checkpoint(run_dir) if cfg.resume else None
+    if path is None:
+        if cfg.resume:
+            print(f"rwdr: no checkpoint in {run_dir}: starting from iteration 1", file=sys.stderr)
+        return None
+    checkpoint = load_checkpoint(path)
+    check_same_run(path, checkpoint["config"], cfg)
+    print(f"rwdr: resuming {run_dir} after iteration {checkpoint['iteration']}", file=sys.stderr)
+    return checkpoint
+
+
+def run(cfg: DictConfig, run_dir: Path) -> dict:
+    validate(cfg)
+    if HydraConfig.initialized():
+        check_overrides_apply(cfg, list(HydraConfig.get().overrides.task))
+    start = time.perf_counter()
+    torch.set_num_threads(cfg.threads)
+    threadpool_limits(cfg.threads)  # numpy's BLAS too (the reducers' Gram matrix runs there)
+    seed_everything(cfg.seed)
+    device = torch.device(cfg.device)
+    task = make_task(cfg.task, device)
+    if cfg.baseline.name == "ddpg":
+        from rwdr.baselines.ddpg import run_ddpg
+
+        if cfg.resume:  # its replay buffer (up to 1e6 frames) is not checkpointed
+            print("rwdr: baseline=ddpg does not resume: starting over", file=sys.stderr)
+        return run_ddpg(cfg, task, run_dir)
+
+    checkpoint = resume_point(cfg, run_dir)
+    reducer = build_reducer(cfg, task, pretrain=checkpoint is None).to(device)
+    head = make_head(cfg, reducer.n_components, task.n_actions).to(device)
+    policy = make_policy(reducer, head, return_log_prob=False)  # the refit needs no log-prob
+    algorithm = make_algorithm(cfg.algo.name, **algorithm_options(cfg))
+
+    train_env = task.make_env(task.episodes, cfg.seed)
+    eval_env = task.make_env(cfg.eval.episodes, cfg.seed + EVAL_SEED_OFFSET)
+    frames = task.episodes * task.horizon
+    collector = make_collector(train_env, policy, frames)
+    stepper = make_stepper(cfg, task, algorithm, reducer, head)
+    if task.demonstrations is not None and checkpoint is None:
+        imitation_start(cfg, task, reducer, head)
+    done = checkpoint["iteration"] if checkpoint is not None else 0
+    trainer = Trainer(
+        collector=collector,
+        total_frames=max(cfg.iterations - done, 0) * frames,
+        frame_skip=1,
+        optim_steps_per_batch=1,
+        loss_module=algorithm,
+        optimizer=None,
+        optimization_stepper=stepper,
+        progress_bar=False,
+        logger=None,
+    )
+
+    resumed_at = checkpoint["modules"]["log"] if checkpoint else None
+    metrics, tensorboard, progress = open_run_outputs(
+        run_dir,
+        cfg,
+        list(task.success_keys),
+        f"{task.name} {cfg.reducer.name}/{cfg.algo.name}",
+        resumed_at=resumed_at,
+    )
+    log = IterationLog(
+        stepper,
+        evaluator=lambda: evaluate(
+            eval_env, policy, task.horizon, task.success_keys, task.exclude_key
+        ),
+        recorder=metrics,
+        config=cfg,
+        progress=progress,
+        tensorboard=tensorboard,
+        components=make_components_drawer(task, reducer, tensorboard, cfg.log.components_shown),
+    )
+    checkpointer = Checkpointer(
+        run_dir,
+        cfg,
+        modules={"reducer": reducer, "head": head, "stepper": stepper, "log": log},
+        envs={"train": train_env, "eval": eval_env},
+        log=log,
+    )
+    register_hooks(trainer, log, checkpointer)
+    try:
+        if checkpoint is not None:  # after the collector's first reset, which it discards
+            unrestored = checkpointer.restore(checkpoint)
+            if unrestored:
+                print(
+                    f"rwdr: the {' and '.join(unrestored)} env of task {task.name} keeps no "
+                    "random state: the resumed run is not bit-identical to an uninterrupted one",
+                    file=sys.stderr,
+                )
+        if checkpoint is None and cfg.eval.at_start:
+            log.evaluate_start(reducer.n_components)
+        if log.iteration < cfg.iterations and not log.converged:
+            trainer.train()
+    finally:
+        progress.close()
+        metrics.close()
+
+    history = log.eval_history
+    summary = {
+        "start_eval_return": log.start_row.get("eval_return"),
+        "final_eval_return": history[-1] if history else None,
+        "best_eval_return": max(history) if history else None,
+        "dims": reducer.n_components,
+        "iterations": log.iteration,
+        "env_steps": log.env_steps,
+        "converged": log.converged,
+        "skipped": stepper.skipped_total,
+        "wall_seconds": time.perf_counter() - start,
+        **{f"final_eval_{k}": log.last_row.get(f"eval_{k}") for k in task.success_keys},
+    }
+    if tensorboard is not None:
+        tensorboard.close({k: v for k, v in summary.items() if isinstance(v, float)})
+    write_summary(run_dir / "summary.json", summary, cfg)
+    return summary
+
+
+ERROR_FILE = "error.txt"  # a failed run's one-line reason, read by rwdr.report
+
+
+def fail(run_dir: Path, message: str, code: int) -> None:
+    """Stop this job with one line, written to ``error.txt`` too (the run's outputs stay).
+
+    In a multirun the job raises instead of exiting: Hydra marks it failed and the other jobs
+    of the sweep finish (a ``sys.exit`` inside a joblib worker would end them all).
+    """
+    (run_dir / ERROR_FILE).write_text(message + "\n")
+    if HydraConfig.get().mode == RunMode.MULTIRUN:
+        print(f"rwdr: error: {message}", file=sys.stderr)
+        raise RunFailed(message, code)
+    exit_with(message, code)
+
+
+# an absolute path: the same folder whether this module runs as __main__ or is imported
+CONF_DIR = str(conf_dir())
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
+def main(cfg: DictConfig) -> float | None:
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    if cfg.skip_finished and (run_dir / "summary.json").exists():
+        print(f"rwdr: {run_dir} is finished (summary.json exists): skipped")
+        return None
+    (run_dir / ERROR_FILE).unlink(missing_ok=True)
+    try:
+        summary = run(cfg, run_dir)
+    except (ConfigError, CheckpointError) as error:  # one line: Hydra would add a second
+        fail(run_dir, one_line(error), EXIT_CONFIG_ERROR)
+    except NonFiniteBatchError as error:
+        kept = latest_checkpoint(run_dir)
+        fail(run_dir, f"{error}; last good checkpoint kept: {kept or 'none yet'}", EXIT_RUN_ERROR)
+    print(
+        f"rwdr: done in {summary['wall_seconds']:.0f} s, final eval return "
+        f"{summary['final_eval_return']}, dims {summary['dims']}\n"
+        f"  metrics:     {run_dir / 'metrics.csv'}\n"
+        f"  summary:     {run_dir / 'summary.json'}\n"
+        f"  tensorboard: tensorboard --logdir {run_dir / 'tensorboard'}"
+    )
+    return summary["final_eval_return"]
+
+
+def cli() -> None:
+    """``python -m rwdr.train``: config errors become one line on stderr and exit status 2."""
+    with report_config_errors():
+        main()
+
+
+if __name__ == "__main__":
+    cli()
