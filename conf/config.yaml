@@ -9,6 +9,8 @@ defaults:
   - algo: reps
   - baseline: none
   - task: pixelworld   # last: a task may set other groups' values (tetherball: algo.epsilon)
+  # rwdr prints its few lines to stderr and writes its results to files: no empty train.log
+  - override hydra/job_logging: stdout
 
 seed: 0
 device: cpu            # cpu | cuda[:N]
@@ -43,7 +45,7 @@ eval:
 
 log:
   tensorboard: true
-  components_every: 5  # leading components as images (image tasks)
+  components_every: 5  # leading components as images (image tasks) at every evaluation, and also every this many iterations (0: evaluations only)
   components_shown: 8
   progress: true
 

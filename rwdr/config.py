@@ -161,7 +161,7 @@ class EvalConf:
 @dataclass
 class LogConf:
     tensorboard: bool = True
-    components_every: int = 5  # iterations between component images (image tasks)
+    components_every: int = 5  # component images also every this many iterations (0: at evals)
     components_shown: int = 8
     progress: bool = True
 
@@ -313,6 +313,13 @@ def inapplicable_overrides(cfg: DictConfig, overrides: list[str]) -> dict[str, s
             used = ", ".join(sorted(allowed - {"name"})) or "none"
             found[override] = f"{key} does not apply to {group}={name} (its keys: {used})"
     return found
+
+
+def command_line_overrides() -> list[str]:
+    """This job's command-line overrides (``key=value``), or none outside a Hydra run."""
+    from hydra.core.hydra_config import HydraConfig
+
+    return list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
 
 
 def check_overrides_apply(cfg: DictConfig, overrides: list[str]) -> None:

@@ -68,7 +68,8 @@ class IterationLog(TrainerHookBase):
             "episodes": self.episodes,
             **last,
         }
-        if self.iteration % self.config.eval.every == 0 or final:
+        evaluated = self.iteration % self.config.eval.every == 0 or final
+        if evaluated:
             row.update(self._evaluation())
             self.eval_history.append(row["eval_return"])
         row["seconds"] = time.perf_counter() - self._clock
@@ -76,7 +77,7 @@ class IterationLog(TrainerHookBase):
         self.recorder.write(row)
         self.last_row = row
         if self.tensorboard is not None:
-            self._log_tensorboard(row)
+            self._log_tensorboard(row, evaluated)
         if self.progress is not None:
             self.progress.update(1)
             self.progress.set_postfix(
@@ -97,21 +98,29 @@ class IterationLog(TrainerHookBase):
         self.recorder.write(row)
         self.start_row = row
         if self.tensorboard is not None:
-            self.tensorboard.scalars(namespaced_scalars(row, ["dims"]), 0)
+            self.tensorboard.scalars(namespaced_scalars(row), 0)
+            if self.components is not None:
+                self.components(0)
         return row
 
     def _evaluation(self) -> dict:
         return evaluation_columns(self.evaluator())
 
-    def _log_tensorboard(self, row: dict) -> None:
+    def _log_tensorboard(self, row: dict, evaluated: bool) -> None:
         step = row["env_steps"]
-        train_keys = ["dims", "eta", "kl", "sample_kl", "ess", "skipped", "samples"]
-        train_keys += ["kl_fit", "tr_step", "tr_infeasible", "log_det_sigma"]
-        train_keys += [k for k in row if k.startswith("train_")]
-        scalars = namespaced_scalars(row, train_keys)
-        self.tensorboard.scalars(scalars, step)
-        every = self.config.log.components_every
-        if self.components is not None and (self.iteration == 1 or self.iteration % every == 0):
+        self.tensorboard.scalars(namespaced_scalars(row), step)
+        weights = self.stepper.last_weights
+        self.tensorboard.histograms(
+            {
+                # d_i / mean(d): 1 for a uniform weighting, so that iterations compare
+                "reps/weights": None if weights is None else weights / weights.mean(),
+                "controller/std": self.stepper.head.covariance_matrix.diagonal().sqrt(),
+            },
+            step,
+        )
+        every = self.config.log.components_every  # 0: at the evaluations only
+        extra = every > 0 and self.iteration % every == 0
+        if self.components is not None and (evaluated or extra or self.iteration == 1):
             self.components(step)
 
     def register(self, trainer: Trainer, name: str = "iteration_log"):

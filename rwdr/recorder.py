@@ -124,15 +124,57 @@ def write_summary(path: Path, summary: dict[str, Any], config: DictConfig) -> No
     tmp.replace(path)
 
 
-def namespaced_scalars(row: dict[str, Any], train_keys) -> dict[str, Any]:
-    """A metrics row as TensorBoard scalars: ``train_keys`` under train/, eval_* under eval/,
-    the iteration's wall time under time/."""
-    scalars = {f"train/{k.removeprefix('train_')}": row[k] for k in train_keys if k in row}
-    scalars.update(
-        {f"eval/{k.removeprefix('eval_')}": v for k, v in row.items() if k.startswith("eval_")}
-    )
-    scalars["time/iteration_seconds"] = row["seconds"]
+# TensorBoard sections of the metrics columns that are not results (eval_*, train_*)
+TAG_SECTIONS = {
+    "eta": "reps",
+    "sample_kl": "reps",
+    "ess": "reps",
+    "skipped": "reps",
+    "samples": "reps",
+    "kl": "controller",
+    "kl_fit": "controller",
+    "tr_step": "controller",
+    "tr_infeasible": "controller",
+    "log_det_sigma": "controller",
+    "dims": "reducer",
+    "seconds": "time",
+}
+# the results a run is judged by: the hparams plugin's metrics (with the eval/ success rates)
+RESULT_TAGS = ("eval/return", "train/return")
+
+
+def namespaced_scalars(row: dict[str, Any], sections: dict[str, str] | None = None) -> dict:
+    """A metrics row as TensorBoard scalars: the results under eval/ and train/ (returns and
+    success rates), the dual under reps/, the refit under controller/, the dimension under
+    reducer/, the wall time under time/ (``sections`` adds or overrides column -> section)."""
+    sections = {**TAG_SECTIONS, **(sections or {})}
+    scalars = {}
+    for key, value in row.items():
+        if key.startswith("eval_"):
+            scalars[f"eval/{key.removeprefix('eval_')}"] = value
+        elif key.startswith("train_"):
+            scalars[f"train/{key.removeprefix('train_')}"] = value
+        elif key in sections:
+            name = "iteration_seconds" if key == "seconds" else key
+            scalars[f"{sections[key]}/{name}"] = value
     return scalars
+
+
+def run_hparams(config: DictConfig, overrides: list[str]) -> dict[str, Any]:
+    """The keys that identify a run (task, reducer, algo, baseline, method, seed) and every key
+    the command line set, as TensorBoard hparams (scalars; lists as strings)."""
+    flat = flatten(OmegaConf.to_container(config, resolve=True))
+    keys = ["task.name", "reducer.name", "algo.name", "baseline.name", "method", "seed"]
+    for override in overrides:
+        key = override.split("=", 1)[0].lstrip("+~")
+        group_choice = f"{key}.name"
+        keys.append(group_choice if group_choice in flat else key)
+    chosen = {}
+    for key in dict.fromkeys(keys):
+        if key in flat:
+            value = flat[key]
+            chosen[key] = value if isinstance(value, (int, float, str, bool)) else str(value)
+    return chosen
 
 
 def open_run_outputs(
@@ -142,6 +184,7 @@ def open_run_outputs(
     description: str,
     extra_columns=(),
     resumed_at: dict | None = None,
+    overrides: list[str] = (),
 ):
     """metrics.csv, TensorBoard (when ``log.tensorboard``) and the progress bar of one run.
 
@@ -157,7 +200,13 @@ def open_run_outputs(
     tensorboard = None
     if config.log.tensorboard:
         purge = resumed_at["env_steps"] + 1 if resumed_at else None
-        tensorboard = TensorBoard(run_dir / "tensorboard", config, purge_step=purge)
+        tensorboard = TensorBoard(
+            run_dir / "tensorboard",
+            config,
+            purge_step=purge,
+            hparams=run_hparams(config, list(overrides)),
+            metrics=[*RESULT_TAGS, *(f"eval/{name}" for name in success_names)],
+        )
     progress = tqdm(
         total=config.iterations,
         initial=resumed_at.get("iteration", 0),
@@ -170,32 +219,78 @@ def open_run_outputs(
 
 
 class TensorBoard:
-    """Scalars under train/, eval/, time/; hyperparameters as a table; components as images."""
+    """Scalars by section (:func:`namespaced_scalars`), the run's hparams from its start,
+    the full config as a table, component images and histograms."""
 
-    def __init__(self, log_dir: Path, config: DictConfig, purge_step: int | None = None):
+    def __init__(
+        self,
+        log_dir: Path,
+        config: DictConfig,
+        purge_step: int | None = None,
+        hparams: dict[str, Any] | None = None,
+        metrics: list[str] = RESULT_TAGS,
+    ):
         from torch.utils.tensorboard import SummaryWriter
+        from torch.utils.tensorboard.summary import hparams as hparams_summaries
 
         # purge_step: a resumed run hides the events an earlier attempt wrote past its checkpoint
         self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step)
         flat = flatten(OmegaConf.to_container(config, resolve=True))
         rows = "\n".join(f"|{k}|{v}|" for k, v in flat.items())
         self.writer.add_text("hyperparameters", f"|parameter|value|\n|-|-|\n{rows}")
-        self._hparams = flat
+        # the hparams plugin's experiment and session start, written first, so that a killed
+        # run is listed too; the plugin reads the metrics from this run's scalars
+        experiment, start, self._end = hparams_summaries(hparams or {}, dict.fromkeys(metrics, 0.0))
+        file_writer = self.writer._get_file_writer()
+        file_writer.add_summary(experiment)
+        file_writer.add_summary(start)
 
     def scalars(self, values: dict[str, float], step: int) -> None:
         for name, value in values.items():
             if value is not None and not (isinstance(value, float) and math.isnan(value)):
                 self.writer.add_scalar(name, value, step)
 
-    def components(self, components: torch.Tensor, shape: tuple[int, int], step: int) -> None:
-        """Columns of ``components`` [m, n] as images of ``shape``, each scaled to [0, 1]."""
-        images = components.T.reshape(-1, 1, *shape).float()
-        low = images.amin(dim=(1, 2, 3), keepdim=True)
-        high = images.amax(dim=(1, 2, 3), keepdim=True)
-        images = (images - low) / (high - low).clamp_min(1e-12)
-        self.writer.add_images("reducer/components", images.flip(-2), step)  # y up
+    def histograms(self, values: dict[str, torch.Tensor], step: int) -> None:
+        for name, value in values.items():
+            if value is not None and value.numel() and bool(torch.isfinite(value).all()):
+                self.writer.add_histogram(name, value.detach().double().cpu(), step)
 
-    def close(self, final: dict[str, float]) -> None:
-        metrics = {f"hparam/{k}": v for k, v in final.items() if v is not None}
-        self.writer.add_hparams(self._hparams, metrics, run_name=".")
+    def components(self, components: torch.Tensor, shape: tuple[int, int], step: int) -> None:
+        """The first columns of ``components`` [m, n] as a labelled grid of ``shape`` images,
+        one diverging colour scale per component (white 0, red +, blue -, sign kept)."""
+        self.writer.add_image("reducer/components", component_grid(components, shape), step)
+
+    def close(self) -> None:
+        self.writer._get_file_writer().add_summary(self._end)
         self.writer.close()
+
+
+def component_grid(components: torch.Tensor, shape: tuple[int, int], scale: int = 6):
+    """RGB image [3, H, W] of the components (columns) as ``shape`` images, y up, each scaled
+    to its largest |value| (red +, blue -), 2-pixel gaps, a row of marks above each image that
+    counts its rank (1 mark = the first component)."""
+    images = components.T.reshape(-1, *shape).double().flip(-2)  # [k, h, w], y up
+    peak = images.abs().amax(dim=(1, 2), keepdim=True).clamp_min(1e-12)
+    v = (images / peak).clamp(-1, 1)
+    white = torch.ones(3, 1, 1, dtype=torch.float64)
+    red = torch.tensor([0.70, 0.09, 0.17], dtype=torch.float64)[:, None, None]
+    blue = torch.tensor([0.13, 0.40, 0.67], dtype=torch.float64)[:, None, None]
+    k, h, w = v.shape
+    cols = min(k, 4)
+    rows = -(-k // cols)
+    label = 3 * scale // 2  # the rank marks' strip
+    gap = 2
+    cell_h, cell_w = h * scale + label, w * scale
+    grid = torch.ones(3, rows * (cell_h + gap) + gap, cols * (cell_w + gap) + gap)
+    for i in range(k):
+        pos, neg = v[i].clamp(min=0), (-v[i]).clamp(min=0)
+        rgb = white - pos * (white - red) - neg * (white - blue)  # [3, h, w]
+        rgb = rgb.repeat_interleave(scale, 1).repeat_interleave(scale, 2)
+        top = gap + (i // cols) * (cell_h + gap)
+        left = gap + (i % cols) * (cell_w + gap)
+        for mark in range(i + 1):  # rank marks: short dark bars, 5 to a group
+            x = left + 1 + mark * (scale // 2 + 1) + (mark // 5) * scale
+            if x + scale // 2 <= left + cell_w:
+                grid[:, top + 1 : top + label - 2, x : x + max(scale // 2, 1)] = 0.2
+        grid[:, top + label : top + cell_h, left : left + cell_w] = rgb.float()
+    return grid

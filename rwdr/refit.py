@@ -104,6 +104,7 @@ class RefitStepper(OptimizationStepper):
         self.skipped_total = 0
         self.iterations_done = 0
         self.last: dict[str, float] = {}
+        self.last_weights: torch.Tensor | None = None  # the last refit's sample weights
 
     def _value_features(self, observation, step, reduced=None) -> torch.Tensor:
         """psi = [phi~(x), time features]; ``reduced`` = phi~(x) when already computed."""
@@ -160,6 +161,7 @@ class RefitStepper(OptimizationStepper):
         ``reduced`` = phi~(phi) under the reducer before its refit, when already computed.
         """
         weights = result["weights"]
+        self.last_weights = weights
         if bool(result["skipped"]) or not torch.isfinite(weights).all():
             return self._skip()
 

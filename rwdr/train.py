@@ -41,6 +41,7 @@ from rwdr.checkpoint import (
 from rwdr.config import (
     ConfigError,
     check_overrides_apply,
+    command_line_overrides,
     conf_dir,
     register_configs,
     validate,
@@ -79,8 +80,7 @@ def resume_point(cfg: DictConfig, run_dir: Path) -> dict | None:
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     validate(cfg)
-    if HydraConfig.initialized():
-        check_overrides_apply(cfg, list(HydraConfig.get().overrides.task))
+    check_overrides_apply(cfg, command_line_overrides())
     start = time.perf_counter()
     torch.set_num_threads(cfg.threads)
     threadpool_limits(cfg.threads)  # numpy's BLAS too (the reducers' Gram matrix runs there)
@@ -127,6 +127,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         list(task.success_keys),
         f"{task.name} {cfg.reducer.name}/{cfg.algo.name}",
         resumed_at=resumed_at,
+        overrides=command_line_overrides(),
     )
     log = IterationLog(
         stepper,
@@ -178,7 +179,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         **{f"final_eval_{k}": log.last_row.get(f"eval_{k}") for k in task.success_keys},
     }
     if tensorboard is not None:
-        tensorboard.close({k: v for k, v in summary.items() if isinstance(v, float)})
+        tensorboard.close()
     write_summary(run_dir / "summary.json", summary, cfg)
     return summary
 

@@ -152,8 +152,8 @@ def test_tiny_run_writes_metrics_summary_and_tensorboard(tmp_path):
     scalars = set(events.Tags()["scalars"])
     assert {
         "train/return",
-        "train/critic_loss",
-        "train/q_initial",
+        "ddpg/critic_loss",
+        "ddpg/q_initial",
         "eval/return",
         "eval/delivery_rate",
         "time/iteration_seconds",

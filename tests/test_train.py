@@ -94,6 +94,7 @@ def test_every_reducer_and_algo_writes_its_files(sweep, reducer, algo):
     assert summary["iterations"] == 2 and summary["env_steps"] == 240
     assert summary["final_eval_return"] == pytest.approx(float(rows[-1]["eval_return"]), rel=1e-5)
     assert list((run_dir / "tensorboard").glob("events.out.tfevents.*"))
+    assert not list(run_dir.glob("*.log"))  # Hydra's job log would stay empty: not written
 
 
 def test_reducers_change_the_dimension_where_they_should(sweep):
@@ -105,19 +106,57 @@ def test_reducers_change_the_dimension_where_they_should(sweep):
 def test_tensorboard_has_scalars_hparams_and_component_images(sweep):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    events = EventAccumulator(str(sweep / "reps-rwpca" / "tensorboard"))
+    folder = sweep / "reps-rwpca" / "tensorboard"
+    events = EventAccumulator(str(folder), size_guidance={"images": 0})
     events.Reload()
     scalars = set(events.Tags()["scalars"])
     assert {
         "train/return",
-        "train/dims",
+        "train/delivery_rate",
         "eval/return",
         "eval/delivery_rate",
+        "reps/eta",
+        "reps/ess",
+        "controller/kl",
+        "controller/tr_step",
+        "reducer/dims",
         "time/iteration_seconds",
     } <= scalars
-    assert "reducer/components" in events.Tags()["images"]
+    assert not any(tag.startswith("train/") and tag[6:] in ("eta", "kl", "dims") for tag in scalars)
+    assert {"reps/weights", "controller/std"} <= set(events.Tags()["histograms"])
     assert [e.step for e in events.Scalars("train/return")] == [120, 240]
+    # components at the start and at both evaluations, as one RGB grid each
+    assert [e.step for e in events.Images("reducer/components")] == [0, 120, 240]
     assert any("hyperparameters" in tag for tag in events.Tags()["tensors"])
+
+    # the hparams plugin's records come first (a killed run has them), with the run's identity
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    (path,) = folder.glob("events.out.tfevents.*")
+    tags = [v.tag for e in EventFileLoader(str(path)).Load() for v in e.summary.value]
+    assert tags.index("_hparams_/session_start_info") < tags.index("train/return")
+    start = next(
+        v
+        for e in EventFileLoader(str(path)).Load()
+        for v in e.summary.value
+        if v.tag == "_hparams_/session_start_info"
+    )
+    data = plugin_data_pb2.HParamsPluginData.FromString(start.metadata.plugin_data.content)
+    hparams = {
+        k: v.string_value or v.number_value for k, v in data.session_start_info.hparams.items()
+    }
+    assert hparams["reducer.name"] == "rwpca" and hparams["algo.name"] == "reps"
+    assert hparams["task.episodes"] == 4.0  # an overridden key
+    experiment = next(
+        v
+        for e in EventFileLoader(str(path)).Load()
+        for v in e.summary.value
+        if v.tag == "_hparams_/experiment"
+    )
+    info = plugin_data_pb2.HParamsPluginData.FromString(experiment.metadata.plugin_data.content)
+    metric_tags = {m.name.tag for m in info.experiment.metric_infos}
+    assert {"eval/return", "eval/delivery_rate", "eval/coin_rate"} <= metric_tags
 
 
 def test_gymnasium_task_runs(tmp_path):

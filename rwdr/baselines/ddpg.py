@@ -54,7 +54,7 @@ from torchrl.modules import Actor, OrnsteinUhlenbeckProcessModule, ValueOperator
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
 from rwdr.builders import EVAL_SEED_OFFSET, make_collector
-from rwdr.config import ConfigError
+from rwdr.config import ConfigError, command_line_overrides
 from rwdr.evaluate import evaluate, evaluation_columns
 from rwdr.recorder import namespaced_scalars, open_run_outputs, write_summary
 from rwdr.refit import episode_batch, first_episode_mask
@@ -320,8 +320,8 @@ def critic_check(agent: DDPGAgent, batch: TensorDictBase, gamma: float) -> dict[
 
 
 def _tensorboard_scalars(row: dict, success_names: list[str]) -> dict[str, float]:
-    train_keys = ["train_return", "dims", *[f"train_{k}" for k in success_names], *DDPG_COLUMNS]
-    scalars = namespaced_scalars(row, [k for k in train_keys if k != "update_seconds"])
+    sections = {k: "ddpg" for k in DDPG_COLUMNS if k != "update_seconds"}
+    scalars = namespaced_scalars(row, sections)
     scalars["time/update_seconds"] = row["update_seconds"]
     if row["updates"]:
         scalars["time/seconds_per_update"] = row["update_seconds"] / row["updates"]
@@ -361,7 +361,12 @@ def run_ddpg(cfg: DictConfig, task: Task, run_dir: Path) -> dict:
     success_names = list(task.success_keys)
 
     metrics, tensorboard, progress = open_run_outputs(
-        run_dir, cfg, success_names, f"{task.name} ddpg", DDPG_COLUMNS
+        run_dir,
+        cfg,
+        success_names,
+        f"{task.name} ddpg",
+        DDPG_COLUMNS,
+        overrides=command_line_overrides(),
     )
     env_steps = episodes_seen = updates_total = 0
     update_seconds_total = 0.0
@@ -453,6 +458,6 @@ def run_ddpg(cfg: DictConfig, task: Task, run_dir: Path) -> dict:
         },
     }
     if tensorboard is not None:
-        tensorboard.close({k: v for k, v in summary.items() if isinstance(v, float)})
+        tensorboard.close()
     write_summary(run_dir / "summary.json", summary, cfg)
     return summary
