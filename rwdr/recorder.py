@@ -267,8 +267,8 @@ class TensorBoard:
 
 def component_grid(components: torch.Tensor, shape: tuple[int, int], scale: int = 6):
     """RGB image [3, H, W] of the components (columns) as ``shape`` images, y up, each scaled
-    to its largest |value| (red +, blue -), 2-pixel gaps, a row of marks above each image that
-    counts its rank (1 mark = the first component)."""
+    to its largest |value| (red +, blue -), grey 2-pixel gaps, a row of marks above each image
+    that counts its rank (1 mark = the first component, in groups of 5)."""
     images = components.T.reshape(-1, *shape).double().flip(-2)  # [k, h, w], y up
     peak = images.abs().amax(dim=(1, 2), keepdim=True).clamp_min(1e-12)
     v = (images / peak).clamp(-1, 1)
@@ -281,13 +281,14 @@ def component_grid(components: torch.Tensor, shape: tuple[int, int], scale: int 
     label = 3 * scale // 2  # the rank marks' strip
     gap = 2
     cell_h, cell_w = h * scale + label, w * scale
-    grid = torch.ones(3, rows * (cell_h + gap) + gap, cols * (cell_w + gap) + gap)
+    grid = torch.full((3, rows * (cell_h + gap) + gap, cols * (cell_w + gap) + gap), 0.6)
     for i in range(k):
         pos, neg = v[i].clamp(min=0), (-v[i]).clamp(min=0)
         rgb = white - pos * (white - red) - neg * (white - blue)  # [3, h, w]
         rgb = rgb.repeat_interleave(scale, 1).repeat_interleave(scale, 2)
         top = gap + (i // cols) * (cell_h + gap)
         left = gap + (i % cols) * (cell_w + gap)
+        grid[:, top : top + label, left : left + cell_w] = 1.0
         for mark in range(i + 1):  # rank marks: short dark bars, 5 to a group
             x = left + 1 + mark * (scale // 2 + 1) + (mark // 5) * scale
             if x + scale // 2 <= left + cell_w:
