@@ -27,6 +27,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q $(ARGS)
 
 test-slow: $(STAMP)
+	$(PY) -m pip install -q -c constraints.txt -e '.[stats]'  # rliable, the report's reference
 	$(PY) -m pytest -q -m slow $(ARGS)
 
 lint: $(STAMP)

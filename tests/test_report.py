@@ -424,7 +424,14 @@ def tetherball(tmp_path) -> Path:
 
 
 def tb_rows(text: str) -> tuple[list[str], dict[str, list[str]]]:
-    lines = [line for line in text.splitlines() if line.startswith("|")]
+    """The first table of table.md (the per-method one): its header and rows."""
+    all_lines = text.splitlines()
+    first = next(i for i, line in enumerate(all_lines) if line.startswith("|"))
+    lines = []
+    for line in all_lines[first:]:
+        if not line.startswith("|"):
+            break
+        lines.append(line)
     header = [c.strip() for c in lines[0].strip().strip("|").split("|")]
     rows = {}
     for line in lines[2:]:
@@ -627,3 +634,53 @@ def test_folder_named_methods_keep_their_names_and_custom_is_not_a_method(tmp_pa
     runs = report.discover_runs(root)
     assert sorted(r.method for r in runs) == ["pca_plain", "pca_trust_region", "rwpca"]
     assert not any(r.notes for r in runs), [r.notes for r in runs]
+
+
+# ------------------------------------------------------------------ probability of improvement
+def test_probability_of_improvement_is_the_mann_whitney_statistic():
+    x, y = np.array([3.0, 1.0, 2.0, 2.0]), np.array([0.0, 2.0, 5.0])
+    u = stats.mannwhitneyu(x, y, alternative="greater").statistic  # ties count one half
+    assert report.probability_of_improvement(x, y) == pytest.approx(u / (x.size * y.size))
+    assert report.probability_of_improvement(x, x) == 0.5
+    assert report.probability_of_improvement([5.0], [1.0, 2.0]) == 1.0
+    low, high = report.probability_of_improvement_ci(x, y, reps=500, seed=1)
+    assert 0.0 <= low <= report.probability_of_improvement(x, y) <= high <= 1.0
+    assert report.probability_of_improvement_ci(x, y, reps=500, seed=1) == (low, high)
+
+
+def test_table_reports_rwpca_against_every_other_method(sweep):
+    report.build_report(sweep, out=sweep / "out", reps=200)
+    table = (sweep / "out" / "table.md").read_text()
+    rows = {
+        line.split("|")[1].strip(): line for line in table.splitlines() if line.startswith("| P(")
+    }
+    assert set(rows) == {"P(rwpca > pca)", "P(rwpca > cmi)", "P(rwpca > ddpg)"}
+    finals = {m: [v[0] for v in FINALS[m].values()] for m in ("rwpca", "pca")}
+    expected = report.probability_of_improvement(finals["rwpca"], finals["pca"])
+    assert f"| {expected:.2f} [" in rows["P(rwpca > pca)"]
+
+
+@pytest.mark.slow  # needs rliable (the stats extra, which make test-slow installs)
+def test_iqm_bootstrap_and_improvement_agree_with_rliable():
+    from rliable import library as rly
+    from rliable import metrics as rly_metrics
+
+    rng = np.random.default_rng(3)
+    x, y = rng.normal(1.0, 1.0, 12), rng.normal(0.5, 1.5, 9)
+    assert report.iqm(x) == pytest.approx(rly_metrics.aggregate_iqm(x[:, None]), rel=1e-12)
+    assert report.probability_of_improvement(x, y) == pytest.approx(
+        rly_metrics.probability_of_improvement(x[:, None], y[:, None]), rel=1e-12
+    )
+    reps = 20000  # both CIs are Monte-Carlo estimates: they agree to their sampling error
+    _, theirs = rly.get_interval_estimates(
+        {"x": x[:, None]}, lambda s: np.array([rly_metrics.aggregate_iqm(s)]), reps=reps
+    )
+    ours = report.stratified_bootstrap_ci(x, report.iqm, reps=reps)
+    np.testing.assert_allclose(ours, theirs["x"][:, 0], atol=0.03 * np.ptp(x))
+    _, theirs = rly.get_interval_estimates(
+        {"pair": (x[:, None], y[:, None])},
+        lambda a, b: np.array([rly_metrics.probability_of_improvement(a, b)]),
+        reps=4000,
+    )
+    ours = report.probability_of_improvement_ci(x, y, reps=4000)
+    np.testing.assert_allclose(ours, theirs["pair"][:, 0], atol=0.03)

@@ -37,9 +37,12 @@ Definitions:
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+
+import numpy as np
 
 from .analysis import MethodStats, Unstable, method_stats, problems, unstable_turns
 from .common import (
@@ -57,7 +60,16 @@ from .common import (
     sort_methods,
     sort_rates,
 )
-from .metrics import Curve, aggregate_curves, iqm, mean_std, stratified_bootstrap_ci, trim_mean
+from .metrics import (
+    Curve,
+    aggregate_curves,
+    iqm,
+    mean_std,
+    probability_of_improvement,
+    probability_of_improvement_ci,
+    stratified_bootstrap_ci,
+    trim_mean,
+)
 from .plots import figure_panels, plot_curves
 from .runs import Run, detect_rates, discover_runs, load_run, read_metrics, read_summary
 from .tables import markdown_table, write_final_scores
@@ -96,6 +108,8 @@ __all__ = [
     "read_summary",
     "sort_methods",
     "sort_rates",
+    "probability_of_improvement",
+    "probability_of_improvement_ci",
     "stratified_bootstrap_ci",
     "trim_mean",
     "unstable_turns",
@@ -113,6 +127,7 @@ def build_report(
     bootstrap_seed: int = DEFAULT_BOOTSTRAP_SEED,
     include_incomplete: bool = False,
     success: str | None = None,
+    improvement_of: str = "rwpca",
 ) -> list[Path]:
     """Read ``sweep`` and write the figure, table.md and final_scores.csv into ``out``.
 
@@ -162,6 +177,9 @@ def build_report(
         if any(r.finished or include_incomplete for r in rs)
     }
     paths = plot_curves(plotted, out, title, success=success)
+    improvements = probabilities_of_improvement(
+        by_method, improvement_of, reps=reps, seed=bootstrap_seed
+    )
     table = out / "table.md"
     text = markdown_table(
         stats,
@@ -172,12 +190,37 @@ def build_report(
         rates=rates,
         success=success,
         unstable=unstable_turns(runs),
+        improvements=improvements,
     )
     table.write_text(text)
     scores = out / "final_scores.csv"
     ordered = [r for m in names for r in sorted(by_method[m], key=_seed_key)]
     write_final_scores(scores, ordered, rates)
     return [*paths, table, scores]
+
+
+def probabilities_of_improvement(
+    by_method: dict[str, list[Run]], of: str, reps: int, seed: int
+) -> list[tuple[str, str, float, tuple[float, float]]]:
+    """(of, other, P(of > other), 95% CI) on the finished runs' final returns, for every other
+    method with finished runs; none when ``of`` has no finished run."""
+
+    def finals(runs):
+        values = [r.final("final_eval_return", "eval_return") for r in runs if r.finished]
+        return np.array([v for v in values if math.isfinite(v)])
+
+    mine = finals(by_method.get(of, []))
+    if not mine.size:
+        return []
+    out = []
+    for method, runs in by_method.items():
+        theirs = finals(runs)
+        if method == of or not theirs.size:
+            continue
+        p = probability_of_improvement(mine, theirs)
+        ci = probability_of_improvement_ci(mine, theirs, reps=reps, seed=seed)
+        out.append((of, method, p, ci))
+    return out
 
 
 def normalise_rate(name: str) -> str:
@@ -222,6 +265,13 @@ def _parser() -> argparse.ArgumentParser:
         help="primary success rate for the figure and the IQM column, e.g. return_rate "
         "(default: the first found of delivery_rate, return_rate, any other)",
     )
+    p.add_argument(
+        "--improvement-of",
+        type=str,
+        default="rwpca",
+        metavar="METHOD",
+        help="the table's P(METHOD > other) on the final return, for every other method",
+    )
     return p
 
 
@@ -243,6 +293,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             bootstrap_seed=args.bootstrap_seed,
             include_incomplete=args.include_incomplete,
             success=args.success,
+            improvement_of=args.improvement_of,
         )
     except ReportError as error:
         print(f"rwdr.report: error: {error}", file=sys.stderr)

@@ -64,6 +64,38 @@ def stratified_bootstrap_ci(
     return float(low), float(high)
 
 
+def probability_of_improvement(x, y) -> float:
+    """P(X > Y) + P(X = Y) / 2 for a run X of one method and a run Y of another, over all pairs
+    of their scores [runs] (the Mann-Whitney U statistic over n_x n_y; rliable
+    ``probability_of_improvement`` for one task)."""
+    x, y = np.asarray(x, dtype=float).ravel(), np.asarray(y, dtype=float).ravel()
+    if not (x.size and y.size):
+        return math.nan
+    greater = (x[:, None] > y[None, :]).mean()
+    equal = (x[:, None] == y[None, :]).mean()
+    return float(greater + 0.5 * equal)
+
+
+def probability_of_improvement_ci(
+    x, y, reps: int = DEFAULT_REPS, size: float = 0.95, seed: int = DEFAULT_BOOTSTRAP_SEED
+) -> tuple[float, float]:
+    """Percentile bootstrap CI of :func:`probability_of_improvement`, resampling each method's
+    runs separately (rliable's stratified bootstrap of the pair, one task)."""
+    x, y = np.asarray(x, dtype=float).ravel(), np.asarray(y, dtype=float).ravel()
+    rng = np.random.default_rng(seed)
+    stats = np.array(
+        [
+            probability_of_improvement(
+                x[rng.integers(0, x.size, x.size)], y[rng.integers(0, y.size, y.size)]
+            )
+            for _ in range(reps)
+        ]
+    )
+    tail = 100.0 * (1.0 - size) / 2.0
+    low, high = np.percentile(stats, [tail, 100.0 - tail])
+    return float(low), float(high)
+
+
 def mean_std(values) -> tuple[float, float, int]:
     """Mean and standard deviation (numpy, ddof=0) of the finite values, and their count."""
     x = np.asarray(values, dtype=float)

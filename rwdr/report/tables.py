@@ -45,6 +45,7 @@ def markdown_table(
     rates: Sequence[str] | None = None,
     success: str | None = None,
     unstable: Unstable | None = None,
+    improvements: Sequence[tuple[str, str, float, tuple[float, float]]] = (),
 ) -> str:
     """The table: return, its IQM, one column per success rate, dims, then the IQM of the
     primary success rate. ``rates`` / ``success`` default to the first stats' own."""
@@ -81,6 +82,19 @@ def markdown_table(
             f"IQM final {rate_label(success)} (the primary success rate, `--success`): the "
             f"same IQM and bootstrap over the final {rate_label(success)}s.",
         ]
+    if improvements:
+        lines += [
+            "",
+            "Probability of improvement on the final return: P(a run of the first method ends "
+            "higher than a run of the second), ties counting half (rliable's, one task), with "
+            f"its 95% percentile bootstrap CI (each method's seeds resampled; {reps} "
+            "resamples). An interval that holds 0.5 does not tell the two apart.",
+            "",
+            "| comparison | P(improvement) [95% CI] |",
+            "|---|---:|",
+        ]
+        for a, b, p, ci in improvements:
+            lines.append(f"| P({a} > {b}) | {_iqm_cell(p, ci, 2)} |")
     if unstable is not None:
         lines += ["", *_unstable_lines(unstable)]
     lines += [
