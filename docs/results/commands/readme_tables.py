@@ -12,6 +12,8 @@ in README.md; NAME picks the generator below, ARGS are its arguments:
   (``SWEEP/<method>/seed=<k>/``): the start (row 0), the final return rate, its IQM with the
   stratified-bootstrap 95% CI (rwdr.report's), the worst evaluation after iteration 50, the
   largest controller KL, the final dims, and the paper's numbers.
+- ``improvement DIR_A DIR_B``: P(a run in DIR_A ends higher than one in DIR_B) on the final
+  return and on the final delivery rate, with rwdr.report's 95% bootstrap CIs.
 - ``include PATH``: the file verbatim (a table that rwdr.report wrote).
 """
 
@@ -29,7 +31,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(ROOT))
 
-from rwdr.report import discover_runs, iqm, stratified_bootstrap_ci  # noqa: E402
+from rwdr.report import (  # noqa: E402
+    discover_runs,
+    iqm,
+    probability_of_improvement,
+    probability_of_improvement_ci,
+    stratified_bootstrap_ci,
+)
 
 README = ROOT / "README.md"
 BLOCK = re.compile(
@@ -118,13 +126,39 @@ def fig5(sweep: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+# ------------------------------------------------------------------------------ improvement
+def improvement(dir_a: str, dir_b: str) -> str:
+    def finals(folder: str, key: str, column: str):
+        runs = [r for r in discover_runs(ROOT / folder) if r.finished]
+        return np.array([r.final(key, column) for r in runs])
+
+    lines = [
+        f"| P(`{dir_a}` > `{dir_b}`) | runs | P(improvement) [95% CI] |",
+        "|---|---:|---:|",
+    ]
+    for label, key, column in (
+        ("final return", "final_eval_return", "eval_return"),
+        ("final delivery rate", "final_eval_delivery_rate", "eval_delivery_rate"),
+    ):
+        a, b = finals(dir_a, key, column), finals(dir_b, key, column)
+        p = probability_of_improvement(a, b)
+        low, high = probability_of_improvement_ci(a, b, **BOOTSTRAP)
+        lines.append(f"| {label} | {a.size} vs {b.size} | {p:.2f} [{low:.2f}, {high:.2f}] |")
+    return "\n".join(lines) + "\n"
+
+
 # ------------------------------------------------------------------------------------ include
 def include(path: str) -> str:
     text = (ROOT / path).read_text()
     return text if text.endswith("\n") else text + "\n"
 
 
-GENERATORS = {"make_train": make_train, "fig5": fig5, "include": include}
+GENERATORS = {
+    "make_train": make_train,
+    "fig5": fig5,
+    "improvement": improvement,
+    "include": include,
+}
 
 
 def render(text: str) -> str:
