@@ -47,6 +47,8 @@ log:
   tensorboard: true
   components_every: 5  # leading components as images (image tasks) at every evaluation, and also every this many iterations (0: evaluations only)
   components_shown: 8
+  video_every: 2        # image tasks: one noise-free evaluation episode as a TensorBoard filmstrip every 2nd evaluation (0: off)
+  video_frames: 16
   progress: true
 
 hydra:

@@ -14,6 +14,7 @@ from torchrl.collectors import Collector
 from tqdm.auto import tqdm
 
 from rwdr.contextual import ContextualRefitStepper, EpisodeWindow
+from rwdr.evaluate import episode_observations
 from rwdr.objectives import DualSolverOptions
 from rwdr.policies import LinearGaussianHead, make_policy
 from rwdr.recorder import TensorBoard
@@ -23,6 +24,7 @@ from rwdr.tasks import Task
 from rwdr.trust_region import TrustRegion
 
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes never share a random stream with training
+EPISODE_SEED_OFFSET = 3_000_017  # the TensorBoard episode: its own stream, the runs' unchanged
 PRETRAIN_SEED_OFFSET = 2_000_003
 DEMONSTRATION_SEED_OFFSET = 3_000_003
 STANDARDIZE_SEED_OFFSET = 4_000_003
@@ -155,6 +157,20 @@ def make_components_drawer(task: Task, reducer, tensorboard: TensorBoard, shown:
         pixels = task.image_shape[0] * task.image_shape[1]
         if components is not None and components.ndim == 2 and components.shape[0] == pixels:
             tensorboard.components(components[:, :shown], task.image_shape, step)
+
+    return draw
+
+
+def make_episode_drawer(cfg: DictConfig, task: Task, policy, tensorboard: TensorBoard):
+    """Every ``log.video_every`` evaluations, one noise-free evaluation episode of an image task
+    as a TensorBoard filmstrip (``log.video_frames`` frames); None when off or not drawable."""
+    if task.image_shape is None or tensorboard is None or cfg.log.video_every <= 0:
+        return None
+    env = task.make_env(1, cfg.seed + EPISODE_SEED_OFFSET)
+
+    def draw(step: int) -> None:
+        observations = episode_observations(env, policy, task.horizon)
+        tensorboard.episode(observations, task.image_shape, step, cfg.log.video_frames)
 
     return draw
 

@@ -163,6 +163,8 @@ class LogConf:
     tensorboard: bool = True
     components_every: int = 5  # component images also every this many iterations (0: at evals)
     components_shown: int = 8
+    video_every: int = 2  # evaluations between filmstrips of an evaluation episode (0: off)
+    video_frames: int = 16
     progress: bool = True
 
 
@@ -377,6 +379,10 @@ def validate(cfg: DictConfig) -> DictConfig:
         cfg.policy.projection_ridge,
     )
     _positive(cfg, "reducer.controller_kl_fraction")
+    _positive(cfg, "log.video_frames", integer=True)
+    for key in ("log.video_every", "log.components_every", "log.components_shown"):
+        value = OmegaConf.select(cfg, key)
+        _require(value >= 0, key, "an integer >= 0 (0: off)", value)
     ev = cfg.reducer.explained_variance
     _require(0 < ev <= 1, "reducer.explained_variance", "a fraction in (0, 1]", ev)
     _require(cfg.algo.ridge >= 0, "algo.ridge", "a number >= 0", cfg.algo.ridge)

@@ -59,3 +59,20 @@ def evaluation_columns(evaluation: dict[str, float]) -> dict[str, float]:
         "eval_return" if key == "return" else f"eval_{key}": value
         for key, value in evaluation.items()
     }
+
+
+@torch.no_grad()
+def episode_observations(env: EnvBase, policy: TensorDictModuleBase, horizon: int) -> torch.Tensor:
+    """The observations [T, n] of one noise-free episode of row 0 (until it ends)."""
+    frames = []
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset()
+        frames.append(td.get("observation")[0].clone())
+        for _ in range(horizon):
+            td = env.step(policy(td))
+            nxt: TensorDictBase = td.get("next")
+            frames.append(nxt.get("observation")[0].clone())
+            if bool(nxt.get("done").reshape(-1)[0]):
+                break
+            td = nxt.exclude(*_STEP_KEYS)
+    return torch.stack(frames)

@@ -34,6 +34,7 @@ class IterationLog(TrainerHookBase):
         progress=None,
         tensorboard=None,
         components=None,
+        episode=None,
     ):
         self.stepper = stepper
         self.evaluator = evaluator  # () -> dict of eval metrics
@@ -42,6 +43,7 @@ class IterationLog(TrainerHookBase):
         self.progress = progress
         self.tensorboard = tensorboard
         self.components = components  # (step) -> None, draws the reducer's components
+        self.episode = episode  # (step) -> None, draws an evaluation episode
         self.iteration = 0
         self.env_steps = 0
         self.episodes = 0
@@ -122,6 +124,9 @@ class IterationLog(TrainerHookBase):
         extra = every > 0 and self.iteration % every == 0
         if self.components is not None and (evaluated or extra or self.iteration == 1):
             self.components(step)
+        video_every = self.config.log.video_every
+        if self.episode is not None and evaluated and len(self.eval_history) % video_every == 0:
+            self.episode(step)
 
     def register(self, trainer: Trainer, name: str = "iteration_log"):
         self._trainer = trainer

@@ -27,6 +27,7 @@ from rwdr.builders import (
     imitation_start,
     make_collector,
     make_components_drawer,
+    make_episode_drawer,
     make_head,
     make_stepper,
     seed_everything,
@@ -139,6 +140,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         progress=progress,
         tensorboard=tensorboard,
         components=make_components_drawer(task, reducer, tensorboard, cfg.log.components_shown),
+        episode=make_episode_drawer(cfg, task, policy, tensorboard),
     )
     checkpointer = Checkpointer(
         run_dir,

@@ -271,6 +271,8 @@ CATALOGUE = [
     (["algo.solver.eta_min=0"], "algo.solver.eta_min"),
     (["algo.solver.tolerance_grad=nan"], "algo.solver.tolerance_grad"),
     (["algo.solver.maxiter=5"], "algo.solver.maxiter"),  # misspelt solver key
+    (["log.video_every=-1"], "log.video_every"),
+    (["log.video_frames=0"], "log.video_frames"),
     (["reducer=pca", "reducer.landmarks=5"], "reducer.landmarks"),  # another option's key
     (["reducer=none", "reducer.weighting=cov"], "reducer.weighting"),
     (["reducer=cmi", "reducer.dims_rule=controller"], "reducer.dims_rule"),

@@ -127,6 +127,7 @@ def test_tensorboard_has_scalars_hparams_and_component_images(sweep):
     assert [e.step for e in events.Scalars("train/return")] == [120, 240]
     # components at the start and at both evaluations, as one RGB grid each
     assert [e.step for e in events.Images("reducer/components")] == [0, 120, 240]
+    assert [e.step for e in events.Images("eval/episode")] == [240]  # every 2nd evaluation
     assert any("hyperparameters" in tag for tag in events.Tags()["tensors"])
 
     # the hparams plugin's records come first (a killed run has them), with the run's identity
