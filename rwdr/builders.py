@@ -164,13 +164,15 @@ def make_components_drawer(task: Task, reducer, tensorboard: TensorBoard, shown:
 def make_episode_drawer(cfg: DictConfig, task: Task, policy, tensorboard: TensorBoard):
     """Every ``log.video_every`` evaluations, one noise-free evaluation episode of an image task
     as a TensorBoard filmstrip (``log.video_frames`` frames); None when off or not drawable."""
-    if task.image_shape is None or tensorboard is None or cfg.log.video_every <= 0:
+    if task.render_observation is None or tensorboard is None or cfg.log.video_every <= 0:
         return None
     env = task.make_env(1, cfg.seed + EPISODE_SEED_OFFSET)
 
     def draw(step: int) -> None:
-        observations = episode_observations(env, policy, task.horizon)
-        tensorboard.episode(observations, task.image_shape, step, cfg.log.video_frames)
+        observations = episode_observations(env, policy, task.horizon).cpu().numpy()
+        picked = np.unique(np.linspace(0, len(observations) - 1, cfg.log.video_frames).round())
+        frames = [task.render_observation(observations[int(i)]) for i in picked]
+        tensorboard.episode(np.stack(frames), step)
 
     return draw
 

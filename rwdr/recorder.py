@@ -260,15 +260,9 @@ class TensorBoard:
         one diverging colour scale per component (white 0, red +, blue -, sign kept)."""
         self.writer.add_image("reducer/components", component_grid(components, shape), step)
 
-    def episode(self, observations: torch.Tensor, shape: tuple[int, int], step: int, frames: int):
-        """``frames`` evenly spaced observations [T, n] of an evaluation episode, drawn as
-        images of ``shape`` (y up), one scale for the whole episode, as a filmstrip."""
-        picked = torch.linspace(0, observations.shape[0] - 1, frames).round().long().unique()
-        images = observations[picked].reshape(-1, 1, *shape).double().flip(-2)
-        low, high = images.min(), images.max()
-        images = (images - low) / (high - low).clamp_min(1e-12)
-        images = images.repeat_interleave(4, -1).repeat_interleave(4, -2)  # 4x4 pixels a cell
-        self.writer.add_images("eval/episode", images, step)
+    def episode(self, frames, step: int) -> None:
+        """Frames [N, H, W, 3] (uint8) of an evaluation episode, as one image grid."""
+        self.writer.add_images("eval/episode", frames, step, dataformats="NHWC")
 
     def close(self) -> None:
         self.writer._get_file_writer().add_summary(self._end)

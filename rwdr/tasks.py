@@ -15,7 +15,7 @@ from torchrl.envs import DoubleToFloat, EnvBase, GymWrapper, StepCounter, Transf
 import rwdr.envs  # noqa: F401  (registers rwdr/PixelWorld-v0)
 from rwdr.config import ConfigError
 from rwdr.envs.lqr import LQRParams, RedundantLQREnv
-from rwdr.envs.pixelworld import PixelWorldEnv, PixelWorldParams
+from rwdr.envs.pixelworld import PixelWorldEnv, PixelWorldParams, image_to_rgb
 
 
 @dataclass
@@ -30,6 +30,8 @@ class Task:
     horizon: int
     success_keys: dict[str, str] = field(default_factory=dict)  # metric -> per-step bool key
     image_shape: tuple[int, int] | None = None  # features drawn as images in TensorBoard
+    # observation [n] -> RGB frame [H, W, 3] uint8, for the TensorBoard evaluation episode
+    render_observation: Callable[[np.ndarray], np.ndarray] | None = None
     # contextual episodic tasks (one step per episode; the refit keeps the last keep_episodes)
     keep_episodes: int | None = None
     # rows flagged by this key (e.g. numerically unstable turns) are left out of fits and returns
@@ -62,6 +64,9 @@ def _pixelworld(cfg: DictConfig, device) -> Task:
         horizon=params.horizon,
         success_keys={"coin_rate": "coin_collected", "delivery_rate": "delivered"},
         image_shape=(params.grid_size, params.grid_size),
+        render_observation=lambda observation: image_to_rgb(
+            observation.reshape(params.grid_size, params.grid_size), params, scale=4
+        ),
     )
 
 
