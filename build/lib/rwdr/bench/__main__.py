@@ -1,5 +1,0 @@
-"""``python -m rwdr.bench``."""
-
-from rwdr.bench import main
-
-main()

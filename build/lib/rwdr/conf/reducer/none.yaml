@@ -1,8 +1,0 @@
-# No reduction: phi~ = phi (the paper's "vanilla").
-defaults:
-  - base_reducer
-  - _self_
-
-name: none
-explained_variance: 0.99
-dims_rule: threshold
