@@ -16,51 +16,11 @@ Every REPS advantage used here is affine in the value-function parameters ``v`` 
   so ``b = J``, ``A = -psi`` and the dual's extra linear term is ``c = mean_i psi_i``.
 
 One solver, :func:`solve_reps_dual`, minimises the dual (Eq. 6) for all three forms with
-``torch.optim.LBFGS(line_search_fn="strong_wolfe")`` in float64. The measured hazards of
-docs/method.md, "Hazards" are handled as follows:
-
-* **Feature standardisation** (``standardize=True`` in the modules): before the affine terms are
-  built, every feature column is standardised to zero mean and unit (population) standard
-  deviation. The statistics are pooled over all rows the features enter the dual with (``psi``
-  and ``next psi`` for the step-based forms, the contexts for the episodic form). A column whose
-  standard deviation is zero or ``<= feature_tol * |mean|`` (default 1e-8) is constant on the
-  batch, i.e. a multiple of the constant feature, and is dropped (its coefficient is reported
-  as 0).
-  This is an invertible reparametrisation of ``V``, so without a ridge the optimal weights are
-  unchanged. ``v`` is mapped back and reported in the original feature units.
-* **Return scaling** (``scale_returns=True`` in :func:`solve_reps_dual`): ``b`` is centred and
-  divided by its population standard deviation ``s`` (``s = 1`` when ``b`` is constant to
-  ``1e-12`` relative). With ``v = s v_s`` and ``eta = s eta_s`` the dual is
-  ``g = s g_s + mean(b)``, so the optimal weights are unchanged; ``eta``, ``v`` and ``dual`` are
-  reported in the original units.
-* **Ridge**: ``ridge * |v_s[1:]|^2`` on the standardised, scaled coefficients (default 1e-3). It
-  bounds the dual below when the ``return_to_go`` dual is unbounded in ``v`` (short episodes;
-  standardisation alone does not). The constant's coefficient gets ``ridge_constant`` (default:
-  the same value); it cancels out of the ``return_to_go`` and episodic duals and only matters
-  for ``bellman`` with terminal steps (see :func:`solve_reps_dual`).
-* **eta parametrisation**: ``eta_s = eta_min + exp(min(x, log(eta_max)))`` with the free
-  variable ``x`` (in the scaled units). ``eta_min`` (1e-10) keeps ``delta/eta`` finite when the
-  KL bound is inactive (constant returns, a single sample, ``eps >= log N``); the optimiser then
-  drives ``x`` down and the weights are those of the hard maximum of ``delta``.
-* **Constant returns** (``b`` constant to ``1e-12`` relative, also without ``scale_returns``):
-  the dual's infimum lies at ``eta -> 0`` with ``v = eta w``, ``w`` minimising
-  ``c.w + log(mean_i exp(A_i w))``, whenever that minimum is ``>= -eps``: the weights are
-  ``p = softmax(A w)``, the distribution closest to uniform (in KL) that meets the dual's
-  matching constraints ``sum_i p_i A_i + c = 0`` (uniform for the episodic form; for the
-  step-based forms uniform only if ``mean psi = mean psi'``). This information projection
-  is solved directly (L-BFGS over ``w``), since at ``eta ~ eta_min`` the joint solver only
-  sees the ratio ``v/eta`` through rounding noise. If it does not converge (no finite
-  minimiser, e.g. ``bellman`` with terminal steps) or its KL exceeds ``eps``, the joint solver
-  runs as for any other batch.
-* **Solver**: L-BFGS on ``(x, u)`` with ``v = P u``, ``P`` a whitening preconditioner
-  (same minimiser, far fewer iterations with correlated features), alternated with an exact
-  1-D minimisation over eta, restarted until the gradient is below ``tolerance_grad``; a
-  restart after a round that ran out of its budget re-whitens with the Hessian at the current
-  weights (``recondition``).
-* **Guard**: if ``eta``, ``v``, the dual or any weight is not finite, or the sample KL exceeds
-  ``epsilon * (1 + max_kl_violation)`` (default 0.1, mips' ``validKL``), the result has
-  ``skipped=True`` and its weights are NaN; the caller keeps its previous controller (and counts
-  the skip). The other reported values are those of the failed attempt, for diagnostics.
+``torch.optim.LBFGS(line_search_fn="strong_wolfe")`` in float64, on standardised features and
+scaled returns with a small ridge on v, with an exact eta step between L-BFGS rounds, a direct
+information projection for constant returns, and a guard that skips weights whose KL or values
+are off. docs/method.md, "The dual's numerics", says what each of these does and why
+(standardisation and scaling leave the optimal weights unchanged; the ridge moves them slightly).
 
 Examples:
     >>> import torch
