@@ -241,6 +241,7 @@ class TensorBoard:
         # the hparams plugin's experiment and session start, written first, so that a killed
         # run is listed too; the plugin reads the metrics from this run's scalars
         experiment, start, self._end = hparams_summaries(hparams or {}, dict.fromkeys(metrics, 0.0))
+        _mark_identity(experiment)
         file_writer = self.writer._get_file_writer()
         file_writer.add_summary(experiment)
         file_writer.add_summary(start)
@@ -267,6 +268,22 @@ class TensorBoard:
     def close(self) -> None:
         self.writer._get_file_writer().add_summary(self._end)
         self.writer.close()
+
+
+# shown first (and ticked) in the hparams dashboard, which ticks the first five
+IDENTITY_HPARAMS = ("algo.name", "method", "reducer.name", "seed", "task.name")
+
+
+def _mark_identity(experiment) -> None:
+    """Flag the keys that tell runs apart (``differs``): the hparams dashboard lists and ticks
+    those first, where it would otherwise tick the first five names in alphabetical order."""
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    metadata = experiment.value[0].metadata.plugin_data
+    data = plugin_data_pb2.HParamsPluginData.FromString(metadata.content)
+    for info in data.experiment.hparam_infos:
+        info.differs = info.name in IDENTITY_HPARAMS
+    metadata.content = data.SerializeToString()
 
 
 def component_grid(components: torch.Tensor, shape: tuple[int, int], scale: int = 6):
