@@ -157,6 +157,8 @@ def test_tensorboard_has_scalars_hparams_and_component_images(sweep):
     )
     info = plugin_data_pb2.HParamsPluginData.FromString(experiment.metadata.plugin_data.content)
     metric_tags = {m.name.tag for m in info.experiment.metric_infos}
+    flagged = {i.name for i in info.experiment.hparam_infos if i.differs}  # ticked in the UI
+    assert flagged == {"algo.name", "method", "reducer.name", "seed", "task.name"}
     assert {"eval/return", "eval/delivery_rate", "eval/coin_rate"} <= metric_tags
 
 
