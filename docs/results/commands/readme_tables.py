@@ -12,8 +12,9 @@ in README.md; NAME picks the generator below, ARGS are its arguments:
   (``SWEEP/<method>/seed=<k>/``): the start (row 0), the final return rate, its IQM with the
   stratified-bootstrap 95% CI (rwdr.report's), the worst evaluation after iteration 50, the
   largest controller KL, the final dims, and the paper's numbers.
-- ``improvement DIR_A DIR_B``: P(a run in DIR_A ends higher than one in DIR_B) on the final
-  return and on the final delivery rate, with rwdr.report's 95% bootstrap CIs.
+- ``improvement DIR_A DIR_B [RATE]``: P(a run in DIR_A ends higher than one in DIR_B) on the
+  final return and on the final RATE (default delivery_rate), with rwdr.report's 95% bootstrap
+  CIs.
 - ``include PATH``: the file verbatim (a table that rwdr.report wrote).
 """
 
@@ -127,7 +128,7 @@ def fig5(sweep: str) -> str:
 
 
 # ------------------------------------------------------------------------------ improvement
-def improvement(dir_a: str, dir_b: str) -> str:
+def improvement(dir_a: str, dir_b: str, rate: str = "delivery_rate") -> str:
     def finals(folder: str, key: str, column: str):
         runs = [r for r in discover_runs(ROOT / folder) if r.finished]
         return np.array([r.final(key, column) for r in runs])
@@ -138,7 +139,7 @@ def improvement(dir_a: str, dir_b: str) -> str:
     ]
     for label, key, column in (
         ("final return", "final_eval_return", "eval_return"),
-        ("final delivery rate", "final_eval_delivery_rate", "eval_delivery_rate"),
+        (f"final {rate.replace('_', ' ')}", f"final_eval_{rate}", f"eval_{rate}"),
     ):
         a, b = finals(dir_a, key, column), finals(dir_b, key, column)
         p = probability_of_improvement(a, b)
