@@ -116,11 +116,25 @@ def _cell(value):
     return value
 
 
+def strict_json(value: Any) -> Any:
+    """``value`` with every NaN or infinite number (and tensor scalar) as JSON allows it: null
+    for a number that is missing or not finite, floats for tensors and numpy scalars."""
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json(v) for v in value]
+    if isinstance(value, (bool, str, int)) or value is None:
+        return value
+    number = float(value)
+    return number if math.isfinite(number) else None
+
+
 def write_summary(path: Path, summary: dict[str, Any], config: DictConfig) -> None:
-    """summary.json, written to a temporary file first so a kill never leaves half of it."""
+    """summary.json, strict JSON (no NaN: null), written to a temporary file first so a kill
+    never leaves half of it."""
     payload = {**summary, "config": OmegaConf.to_container(config, resolve=True)}
     tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(payload, indent=2, default=float))
+    tmp.write_text(json.dumps(strict_json(payload), indent=2, allow_nan=False))
     tmp.replace(path)
 
 

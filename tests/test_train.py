@@ -329,3 +329,19 @@ def test_gym_horizon_defaults_to_the_envs_limit_and_says_when_it_truncates(capsy
     )
     with pytest.raises(ConfigError, match="no max_episode_steps"):
         gym_horizon("rwdr_tests/Unlimited-v0", None, {})
+
+
+def test_summary_is_strict_json_with_null_for_a_missing_number(tmp_path):
+    import math
+
+    from omegaconf import OmegaConf
+
+    from rwdr.recorder import write_summary
+
+    summary = {"final_eval_return": math.nan, "best": torch.tensor(2.5), "dims": 3, "ok": True}
+    write_summary(tmp_path / "summary.json", summary, OmegaConf.create({"a": [1.0, math.inf]}))
+    text = (tmp_path / "summary.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    data = json.loads(text, parse_constant=lambda name: pytest.fail(f"non-strict {name}"))
+    assert data["final_eval_return"] is None and data["best"] == 2.5 and data["dims"] == 3
+    assert data["ok"] is True and data["config"] == {"a": [1.0, None]}
