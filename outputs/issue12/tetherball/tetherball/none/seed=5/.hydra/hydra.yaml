@@ -2,7 +2,7 @@ hydra:
   run:
     dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}_${task.name}_${reducer.name}_${algo.name}_s${seed}
   sweep:
-    dir: /work/main/outputs/issue12/tetherball/tetherball
+    dir: outputs/issue12/tetherball/tetherball
     subdir: ${method}/seed=${seed}
   launcher:
     _target_: hydra_plugins.hydra_joblib_launcher.joblib_launcher.JoblibLauncher
@@ -122,7 +122,7 @@ hydra:
   overrides:
     hydra:
     - hydra/launcher=parallel
-    - hydra.sweep.dir=/work/main/outputs/issue12/tetherball/tetherball
+    - hydra.sweep.dir=outputs/issue12/tetherball/tetherball
     - hydra.sweep.subdir="${method}/seed=${seed}"
     - hydra.mode=MULTIRUN
     task:
@@ -151,18 +151,18 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /tmp/wt12b
+    cwd: /tmp/wt12
     config_sources:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /tmp/wt12b/conf
+    - path: /tmp/wt12/conf
       schema: file
       provider: main
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/outputs/issue12/tetherball/tetherball/none/seed=5
+    output_dir: /tmp/wt12/outputs/issue12/tetherball/tetherball/none/seed=5
     choices:
       method: none
       task: tetherball

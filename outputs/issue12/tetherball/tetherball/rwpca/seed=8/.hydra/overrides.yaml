@@ -1,0 +1,8 @@
+- task=tetherball
+- task.nthread=1
+- seed=8
+- +method=rwpca
+- skip_finished=True
+- resume=True
+- log.progress=False
+- eval.every=10

@@ -1,0 +1,8 @@
+- task=tetherball_hard
+- task.nthread=1
+- seed=5
+- +method=pre_pca
+- skip_finished=True
+- resume=True
+- log.progress=False
+- eval.every=10
