@@ -1,0 +1,4 @@
+- reducer=none
+- seed=1
+- skip_finished=True
+- log.progress=False

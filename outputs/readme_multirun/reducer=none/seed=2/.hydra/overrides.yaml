@@ -1,0 +1,4 @@
+- reducer=none
+- seed=2
+- skip_finished=True
+- log.progress=False

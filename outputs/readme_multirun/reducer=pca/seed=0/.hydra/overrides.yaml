@@ -1,0 +1,4 @@
+- reducer=pca
+- seed=0
+- skip_finished=True
+- log.progress=False

@@ -1,0 +1,4 @@
+- reducer=pca
+- seed=1
+- skip_finished=True
+- log.progress=False

@@ -1,0 +1,4 @@
+- reducer=pca
+- seed=2
+- skip_finished=True
+- log.progress=False

@@ -1,0 +1,4 @@
+- reducer=rwpca
+- seed=0
+- skip_finished=True
+- log.progress=False
