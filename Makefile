@@ -23,8 +23,9 @@ TRAIN_ARGS ?= task=pixelworld reducer=rwpca algo=reps iterations=20 eval.every=5
 train: $(STAMP)
 	$(PY) -m rwdr.train $(TRAIN_ARGS) $(ARGS)
 
+# one pytest-xdist worker per core; a file's tests stay on one worker (module fixtures run once)
 test: $(STAMP)
-	$(PY) -m pytest -q $(ARGS)
+	$(PY) -m pytest -q -n auto --dist loadfile $(ARGS)
 
 test-slow: $(STAMP)
 	$(PY) -m pip install -q -c constraints.txt -e '.[stats]'  # rliable, the report's reference

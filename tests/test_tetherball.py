@@ -360,7 +360,7 @@ def test_rgb_array_rendering(planner):
     frame = env.render()
     assert frame.shape == (120, 160, 3) and frame.dtype == np.uint8 and frame.std() > 5
     w = demo_weights(planner, planner.plan(info["state"]), info["state"])
-    _, _, _, _, out = env.step(w)
+    _, _, _, _, out = env.step(w / env.params.max_weight)  # the normalised action space
     frames = env.render_turn(times=[0.0, out["t_hit"]])
     assert np.array_equal(frames[0], frame) and not np.array_equal(frames[1], frame)
     assert env.render().shape == (120, 160, 3)
