@@ -15,7 +15,14 @@ in README.md; NAME picks the generator below, ARGS are its arguments:
 - ``improvement DIR_A DIR_B [RATE]``: P(a run in DIR_A ends higher than one in DIR_B) on the
   final return and on the final RATE (default delivery_rate), with rwdr.report's 95% bootstrap
   CIs.
+- ``scores CSV RATE... [return_digits=N] [dims_digits=N]``: per method (Fig. 4's order) of an
+  rwdr.report final_scores.csv: the finished runs, the final return (mean ± std), its IQM with
+  the 95% CI, each RATE's final value (mean ± std) and the final dims.
+- ``stability ROWS_TSV``: one row per line of ROWS_TSV (``label<TAB>run folder``): the final
+  delivery rate, the worst evaluation after iteration 25 (mean ± std over runs), the IQM of the
+  final return with its 95% CI, the largest controller KL of any refit and the final dims.
 - ``include PATH``: the file verbatim (a table that rwdr.report wrote).
+- ``first_table PATH``: the first markdown table of the file (``make bench``'s summary).
 """
 
 from __future__ import annotations
@@ -148,17 +155,106 @@ def improvement(dir_a: str, dir_b: str, rate: str = "delivery_rate") -> str:
     return "\n".join(lines) + "\n"
 
 
+# ----------------------------------------------------------------------------------- scores
+SCORES_ORDER = ("none", "pre_pca", "cmi", "pca", "rwpca", "ddpg")
+
+
+def _spread(values: np.ndarray, digits: int) -> str:
+    if values.size and values.std() < 0.5 * 10**-digits:
+        return f"{values.mean():.{digits}f}"
+    return f"{values.mean():.{digits}f} ± {values.std():.{digits}f}"
+
+
+def scores(csv_path: str, *args: str) -> str:
+    options = dict(a.split("=", 1) for a in args if "=" in a)
+    rates = [a for a in args if "=" not in a]
+    digits = int(options.get("return_digits", 0))
+    dims_digits = int(options.get("dims_digits", 0))
+    with open(ROOT / csv_path) as file:
+        rows = list(csv.DictReader(file))
+    header = ["method", "finished runs", "final return", "IQM final return [95% CI]"]
+    header += [f"final {rate.replace('_', ' ')}" for rate in rates] + ["final dims"]
+    lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
+    methods = [m for m in SCORES_ORDER if any(r["method"] == m for r in rows)]
+    methods += sorted({r["method"] for r in rows} - set(methods))
+    for method in methods:
+        mine = [r for r in rows if r["method"] == method]
+
+        def column(name):
+            return np.array([float(r[name]) for r in mine if r[name] not in ("", "nan")])
+
+        returns = column("final_eval_return")
+        low, high = stratified_bootstrap_ci(returns, iqm, **BOOTSTRAP)
+        cells = [method, str(len(mine)), _spread(returns, digits)]
+        cells.append(f"{iqm(returns):.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]")
+        cells += [_spread(column(f"final_eval_{rate}"), 2) for rate in rates]
+        cells.append(_spread(column("dims"), dims_digits))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# -------------------------------------------------------------------------------- stability
+STABILITY_LATE = 25
+
+
+def stability(rows_tsv: str) -> str:
+    lines = [
+        f"| method | runs | final delivery | worst after {STABILITY_LATE} | IQM final return "
+        "[95% CI] | max KL | final dims |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for row in (ROOT / rows_tsv).read_text().splitlines():
+        if not row.strip():
+            continue
+        label, folder = row.split("\t")
+        runs = [r for r in discover_runs(ROOT / folder) if r.finished]
+        finals, worsts, returns, kls, dims = [], [], [], [], []
+        for run in runs:
+            iteration, rate = run.column("iteration"), run.column("eval_delivery_rate")
+            evaluated = np.isfinite(rate) & (iteration > 0)
+            finals.append(float(rate[evaluated][-1]))
+            late = rate[evaluated & (iteration > STABILITY_LATE)]
+            worsts.append(float(late.min()) if late.size else math.nan)
+            returns.append(run.final("final_eval_return", "eval_return"))
+            kl = run.column("kl")
+            kls.append(float(np.nanmax(kl)) if np.isfinite(kl).any() else math.nan)
+            dims.append(run.final("dims", "dims"))
+        returns = np.asarray(returns)
+        low, high = stratified_bootstrap_ci(returns, iqm, **BOOTSTRAP)
+        kl = max(kls)
+        lines.append(
+            f"| {label} | {len(runs)} | {_mean_std(finals)} | {_mean_std(worsts)} "
+            f"| {iqm(returns):.0f} [{low:.0f}, {high:.0f}] "
+            f"| {f'{kl:,.0f}' if kl >= 100 else f'{kl:.2g}'} | {_spread(np.asarray(dims), 0)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 # ------------------------------------------------------------------------------------ include
 def include(path: str) -> str:
     text = (ROOT / path).read_text()
     return text if text.endswith("\n") else text + "\n"
 
 
+def first_table(path: str) -> str:
+    lines, started = [], False
+    for line in (ROOT / path).read_text().splitlines():
+        if line.startswith("|"):
+            started = True
+            lines.append(line)
+        elif started:
+            break
+    return "\n".join(lines) + "\n"
+
+
 GENERATORS = {
     "make_train": make_train,
     "fig5": fig5,
     "improvement": improvement,
+    "scores": scores,
+    "stability": stability,
     "include": include,
+    "first_table": first_table,
 }
 
 
