@@ -180,7 +180,7 @@ def scores(csv_path: str, *args: str) -> str:
     for method in methods:
         mine = [r for r in rows if r["method"] == method]
 
-        def column(name):
+        def column(name, mine=mine):
             return np.array([float(r[name]) for r in mine if r[name] not in ("", "nan")])
 
         returns = column("final_eval_return")
