@@ -14,7 +14,6 @@ from torchrl.collectors import Collector
 from tqdm.auto import tqdm
 
 from rwdr.contextual import ContextualRefitStepper, EpisodeWindow
-from rwdr.evaluate import episode_observations
 from rwdr.objectives import DualSolverOptions
 from rwdr.policies import LinearGaussianHead, make_policy
 from rwdr.recorder import TensorBoard
@@ -162,17 +161,30 @@ def make_components_drawer(task: Task, reducer, tensorboard: TensorBoard, shown:
 
 
 def make_episode_drawer(cfg: DictConfig, task: Task, policy, tensorboard: TensorBoard):
-    """Every ``log.video_every`` evaluations, one noise-free evaluation episode of an image task
-    as a TensorBoard filmstrip (``log.video_frames`` frames); None when off or not drawable."""
-    if task.render_observation is None or tensorboard is None or cfg.log.video_every <= 0:
+    """Every ``log.video_every`` evaluations, one noise-free evaluation episode as a TensorBoard
+    filmstrip (``log.video_frames`` frames); None when off or the task draws none. Where the
+    task cannot draw (tetherball without OpenGL) it says so once and draws nothing more."""
+    if task.render_episode is None or tensorboard is None or cfg.log.video_every <= 0:
         return None
-    env = task.make_env(1, cfg.seed + EPISODE_SEED_OFFSET)
+    state = {"on": True}
 
     def draw(step: int) -> None:
-        observations = episode_observations(env, policy, task.horizon).cpu().numpy()
-        picked = np.unique(np.linspace(0, len(observations) - 1, cfg.log.video_frames).round())
-        frames = [task.render_observation(observations[int(i)]) for i in picked]
-        tensorboard.episode(np.stack(frames), step)
+        if not state["on"]:
+            return
+        try:
+            frames = task.render_episode(
+                policy, cfg.seed + EPISODE_SEED_OFFSET, cfg.log.video_frames
+            )
+        except Exception as error:  # noqa: BLE001 - a missing GL context, whatever raises it
+            state["on"] = False
+            reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error)
+            print(
+                f"rwdr: evaluation episodes are not drawn ({reason}); on a headless machine "
+                "set MUJOCO_GL=egl, or log.video_every=0",
+                file=sys.stderr,
+            )
+            return
+        tensorboard.episode(frames, step)
 
     return draw
 

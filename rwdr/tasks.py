@@ -16,6 +16,7 @@ import rwdr.envs  # noqa: F401  (registers rwdr/PixelWorld-v0)
 from rwdr.config import ConfigError
 from rwdr.envs.lqr import LQRParams, RedundantLQREnv
 from rwdr.envs.pixelworld import PixelWorldEnv, PixelWorldParams, image_to_rgb
+from rwdr.evaluate import episode_observations
 
 
 @dataclass
@@ -30,8 +31,9 @@ class Task:
     horizon: int
     success_keys: dict[str, str] = field(default_factory=dict)  # metric -> per-step bool key
     image_shape: tuple[int, int] | None = None  # features drawn as images in TensorBoard
-    # observation [n] -> RGB frame [H, W, 3] uint8, for the TensorBoard evaluation episode
-    render_observation: Callable[[np.ndarray], np.ndarray] | None = None
+    # (policy, seed, frames) -> RGB frames [N, H, W, 3] uint8 of one noise-free evaluation
+    # episode, for TensorBoard
+    render_episode: Callable[..., np.ndarray] | None = None
     # contextual episodic tasks (one step per episode; the refit keeps the last keep_episodes)
     keep_episodes: int | None = None
     # rows flagged by this key (e.g. numerically unstable turns) are left out of fits and returns
@@ -64,10 +66,19 @@ def _pixelworld(cfg: DictConfig, device) -> Task:
         horizon=params.horizon,
         success_keys={"coin_rate": "coin_collected", "delivery_rate": "delivered"},
         image_shape=(params.grid_size, params.grid_size),
-        render_observation=lambda observation: image_to_rgb(
-            observation.reshape(params.grid_size, params.grid_size), params, scale=4
+        render_episode=lambda policy, seed, frames: _pixelworld_episode(
+            params, device, policy, seed, frames
         ),
     )
+
+
+def _pixelworld_episode(params, device, policy, seed: int, frames: int) -> np.ndarray:
+    """``frames`` evenly spaced images of one noise-free episode, in the env's colours."""
+    env = PixelWorldEnv(1, params, device=device, seed=seed)
+    observations = episode_observations(env, policy, params.horizon).cpu().numpy()
+    picked = np.unique(np.linspace(0, len(observations) - 1, frames).round().astype(int))
+    shape = (params.grid_size, params.grid_size)
+    return np.stack([image_to_rgb(observations[i].reshape(shape), params, scale=4) for i in picked])
 
 
 def _lqr(cfg: DictConfig, device) -> Task:
@@ -183,4 +194,31 @@ def _tetherball(cfg: DictConfig, device) -> Task:
         exclude_key="unstable",
         initial_observations=initial_observations,
         demonstrations=imitation_demonstrations,
+        render_episode=lambda policy, seed, frames: _tetherball_turn(
+            cfg, device, policy, seed, frames
+        ),
     )
+
+
+def _tetherball_turn(cfg: DictConfig, device, policy, seed: int, frames: int) -> np.ndarray:
+    """``frames`` evenly spaced pictures of one turn of the noise-free controller, through
+    MuJoCo's renderer (needs an OpenGL context: MUJOCO_GL=egl on a headless machine)."""
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from rwdr.envs.tetherball.env import TetherballEnv
+
+    env = TetherballEnv(
+        render_mode="rgb_array", width=320, height=240, **OmegaConf.to_container(cfg.params)
+    )
+    try:
+        context, _ = env.reset(seed=seed)
+        observation = torch.as_tensor(context, device=device)[None]
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            td = policy(TensorDict(observation=observation, batch_size=[1]))
+        weights = td.get("action")[0].double().cpu().numpy()
+        env.step(weights / env.params.max_weight)  # the Gymnasium env's normalised actions
+        times = np.linspace(0.0, env.turn_seconds, frames)
+        return np.stack(env.render_turn(times=times))
+    finally:
+        env.close()

@@ -160,3 +160,20 @@ def test_first_tetherball_refit_keeps_the_imitation_start(tmp_path):
     assert all(r["kl"] == "" for r in rows[:-1]) and rows[-1]["kl"] != ""  # waited, then refit
     before, after = float(start["eval_return_rate"]), float(rows[-1]["eval_return_rate"])
     assert after >= before - 0.05, (before, after)
+
+
+def test_tetherball_evaluation_turn_is_drawn_or_said_once(tmp_path):
+    """With an OpenGL context the turn is a TensorBoard filmstrip; without one, one line says
+    so and the run goes on (a fresh interpreter: a failed GL start can spoil a process's next)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    overrides = [*TINY_TETHERBALL, "iterations=2", "eval.every=1", "log.video_every=1"]
+    result = rwdr_train(*overrides, "log.video_frames=3", f"hydra.run.dir={tmp_path}")
+    events = EventAccumulator(str(tmp_path / "tensorboard"), size_guidance={"images": 0})
+    events.Reload()
+    said = result.stderr.count("evaluation episodes are not drawn")
+    if "eval/episode" in events.Tags()["images"]:
+        assert said == 0 and [e.step for e in events.Images("eval/episode")] == [8, 16]
+        assert events.Images("eval/episode")[0].height == 240  # one 320 x 240 row of 3 frames
+    else:
+        assert said == 1, result.stderr[-2000:]

@@ -40,6 +40,10 @@ reducer:
   dims_rule: controller
 
 iterations: 100
+log:
+  # turns drawn through MuJoCo's renderer need an OpenGL context (headless: MUJOCO_GL=egl);
+  # off by default, log.video_every=2 draws every second evaluation's turn
+  video_every: 0
 eval:
   episodes: 200           # noise-free turns per evaluation
   every: 5

@@ -241,6 +241,13 @@ class TetherballEnv(gym.Env):
             return 0.0
         return (int(self._trajectory["length"]) - 1) * self.params.timestep
 
+    @property
+    def turn_seconds(self) -> float:
+        """The simulated length of the last turn (s); 0 before a step with a render mode."""
+        if self._trajectory is None:
+            return 0.0
+        return float(self._trajectory["length"]) * self.params.timestep
+
     def render_turn(self, times=None, fps: float | None = None) -> list[np.ndarray]:
         """Frames of the last turn at ``times`` (s; default every ``1 / fps`` s, fps 50)."""
         if self.render_mode is None or self._trajectory is None:
