@@ -324,14 +324,40 @@ def command_line_overrides() -> list[str]:
     return list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
 
 
+# keys under which `+key=value` may add what the schema leaves open (free-form dicts)
+ADDABLE_PREFIXES = ("task.kwargs.", "task.params.")
+
+
 def check_overrides_apply(cfg: DictConfig, overrides: list[str]) -> None:
     """Refuse a command-line ``reducer.*``, ``algo.*`` or ``baseline.*`` key that the chosen
     option does not use (``reducer=pca reducer.landmarks=5``), with one line naming it. Only
     the command line is checked: presets (a task's YAML) may set keys for several options, and
     a sweep over options sets an option's own key in its YAML (conf/reducer/<name>.yaml)."""
+    for override in overrides:
+        key = override.split("=", 1)[0]
+        if key.startswith("+") and not key.startswith("++"):
+            name = key.lstrip("+")
+            if name != "method" and not name.startswith(ADDABLE_PREFIXES):
+                # `+` is Hydra's "add a key that is not there": it bypasses struct mode by
+                # design, so a misspelt key would be added and never read
+                raise ConfigError(
+                    f"{key}: `+` adds a key the config does not have, and rwdr would ignore it; "
+                    f"drop the + (a known key) or check the spelling of {name!r}"
+                )
     found = inapplicable_overrides(cfg, overrides)
     if found:
         raise ConfigError(next(iter(found.values())))
+    method = cfg.get("method", "custom")
+    if method != "custom":
+        chosen = "ddpg" if cfg.baseline.name == "ddpg" else cfg.reducer.name
+        _require(
+            chosen == method,
+            "method",
+            f"a preset that the command line does not contradict (+method={method} with "
+            f"{'baseline=ddpg' if chosen == 'ddpg' else f'reducer={chosen}'} would run "
+            f"{chosen} and report it as {method}); drop one of the two",
+            method,
+        )
 
 
 def validate(cfg: DictConfig) -> DictConfig:

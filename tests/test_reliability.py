@@ -273,6 +273,10 @@ CATALOGUE = [
     (["algo.solver.maxiter=5"], "algo.solver.maxiter"),  # misspelt solver key
     (["log.video_every=-1"], "log.video_every"),
     (["log.video_frames=0"], "log.video_frames"),
+    (["+algo.epsilom=0.5"], "algo.epsilom"),  # `+` adds a misspelt key
+    (["+policy.ridge2=1"], "policy.ridge2"),
+    (["+method=rwpca", "reducer=pca"], "method"),  # the preset contradicted
+    (["+method=ddpg", "baseline=none"], "method"),
     (["reducer=pca", "reducer.landmarks=5"], "reducer.landmarks"),  # another option's key
     (["reducer=none", "reducer.weighting=cov"], "reducer.weighting"),
     (["reducer=cmi", "reducer.dims_rule=controller"], "reducer.dims_rule"),
