@@ -10,6 +10,7 @@ load with ``torch.load(weights_only=True)``.
 
 from __future__ import annotations
 
+import json
 import os
 import random
 from pathlib import Path
@@ -20,7 +21,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.trainers import TrainerHookBase
 
-from rwdr.recorder import flatten
+from rwdr.recorder import flatten, strict_json
 
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS = "checkpoint.prev.pt"
@@ -132,6 +133,33 @@ def check_same_run(path: Path, stored: dict[str, Any], config: DictConfig) -> No
         raise CheckpointError(
             f"{path} was written by another config: {shown}{more}; resume with the same "
             "config, or use a new run folder"
+        )
+
+
+def check_finished_run(summary_path: Path, config: DictConfig) -> None:
+    """``skip_finished``: the finished run in this folder must be the one asked for, the same
+    config bar the keys in ``RESUMABLE_CHANGES`` and with the same ``iterations``; otherwise a
+    skip would report another experiment under this one's name. Keys that only one side has
+    (added or renamed by a later version of rwdr) are not compared, so a sweep resumed with
+    newer code still skips what it finished."""
+    try:
+        stored = json.loads(summary_path.read_text()).get("config")
+    except (OSError, ValueError, AttributeError) as error:
+        raise CheckpointError(f"{summary_path} is not a readable summary ({error})") from None
+    if not isinstance(stored, dict):
+        raise CheckpointError(f"{summary_path} holds no config: cannot tell which run it is")
+    ours = OmegaConf.to_container(config, resolve=True)
+    keep = lambda flat: {  # noqa: E731
+        k: v for k, v in flat.items() if not k.startswith(RESUMABLE_CHANGES) or k == "iterations"
+    }
+    before, now = keep(flatten(stored)), keep(flatten(json.loads(json.dumps(strict_json(ours)))))
+    changed = [k for k in sorted(set(before) & set(now)) if before[k] != now[k]]
+    if changed:
+        shown = ", ".join(f"{k}={before[k]!r} (now {now[k]!r})" for k in changed[:3])
+        more = f" and {len(changed) - 3} more" if len(changed) > 3 else ""
+        raise CheckpointError(
+            f"skip_finished: {summary_path.parent} holds a finished run of another config: "
+            f"{shown}{more}; use another run folder (or skip_finished=false to run it again)"
         )
 
 

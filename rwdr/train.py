@@ -35,6 +35,7 @@ from rwdr.builders import (
 from rwdr.checkpoint import (
     Checkpointer,
     CheckpointError,
+    check_finished_run,
     check_same_run,
     latest_checkpoint,
     load_checkpoint,
@@ -210,6 +211,13 @@ CONF_DIR = str(conf_dir())
 def main(cfg: DictConfig) -> float | None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     if cfg.skip_finished and (run_dir / "summary.json").exists():
+        try:
+            check_finished_run(run_dir / "summary.json", cfg)
+        except CheckpointError as error:  # not fail(): the finished run's folder stays as it is
+            if HydraConfig.get().mode == RunMode.MULTIRUN:
+                print(f"rwdr: error: {error}", file=sys.stderr)
+                raise RunFailed(str(error), EXIT_CONFIG_ERROR) from None
+            exit_with(str(error), EXIT_CONFIG_ERROR)
         print(f"rwdr: {run_dir} is finished (summary.json exists): skipped")
         return None
     (run_dir / ERROR_FILE).unlink(missing_ok=True)

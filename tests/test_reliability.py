@@ -372,3 +372,23 @@ def test_bad_value_is_a_config_error_naming_it(overrides, names):
     with pytest.raises(ConfigError, match=names.replace(".", r"\.")) as error:
         validate(cfg)
     assert "\n" not in str(error.value)
+
+
+def test_skip_finished_refuses_a_finished_run_of_another_config(finished_run, tmp_path):
+    folder = copy_run(finished_run, tmp_path / "run")
+    before = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
+    code, stderr = rwdr_train_in_process(
+        *LQR, "iterations=4", "skip_finished=true", f"hydra.run.dir={folder}"
+    )
+    assert code == 0 and "skipped" not in stderr  # the same run: skipped (said on stdout)
+    code, stderr = rwdr_train_in_process(
+        *LQR, "iterations=4", "skip_finished=true", "algo.epsilon=0.5", f"hydra.run.dir={folder}"
+    )
+    lines = stderr.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "algo.epsilon=1.0 (now 0.5)" in lines[0], lines
+    code, stderr = rwdr_train_in_process(
+        *LQR, "iterations=9", "skip_finished=true", f"hydra.run.dir={folder}"
+    )
+    assert code == 2 and "iterations=4 (now 9)" in stderr
+    assert {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()} == before
+    assert not (folder / "error.txt").exists()
