@@ -62,6 +62,7 @@ from rwdr.objectives import make_algorithm
 from rwdr.policies import make_policy
 from rwdr.recorder import open_run_outputs, write_summary
 from rwdr.refit import NonFiniteBatchError
+from rwdr.runlock import RunFolderBusy, RunFolderLock
 from rwdr.tasks import make_task
 
 register_configs()
@@ -210,14 +211,31 @@ CONF_DIR = str(conf_dir())
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> float | None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        lock = RunFolderLock(run_dir).__enter__()
+    except RunFolderBusy as error:  # the folder is another run's: write nothing into it
+        stop(str(error), EXIT_CONFIG_ERROR)
+    try:
+        return run_in_folder(cfg, run_dir)
+    finally:
+        lock.__exit__(None, None, None)
+
+
+def stop(message: str, code: int) -> None:
+    """Stop this job with one line and write nothing (the folder is not this job's to write)."""
+    if HydraConfig.get().mode == RunMode.MULTIRUN:
+        print(f"rwdr: error: {message}", file=sys.stderr)
+        raise RunFailed(message, code)
+    exit_with(message, code)
+
+
+def run_in_folder(cfg: DictConfig, run_dir: Path) -> float | None:
+    """The job, with the run folder held: skip it when finished, else run it."""
     if cfg.skip_finished and (run_dir / "summary.json").exists():
         try:
             check_finished_run(run_dir / "summary.json", cfg)
         except CheckpointError as error:  # not fail(): the finished run's folder stays as it is
-            if HydraConfig.get().mode == RunMode.MULTIRUN:
-                print(f"rwdr: error: {error}", file=sys.stderr)
-                raise RunFailed(str(error), EXIT_CONFIG_ERROR) from None
-            exit_with(str(error), EXIT_CONFIG_ERROR)
+            stop(str(error), EXIT_CONFIG_ERROR)
         print(f"rwdr: {run_dir} is finished (summary.json exists): skipped")
         return None
     (run_dir / ERROR_FILE).unlink(missing_ok=True)

@@ -392,3 +392,32 @@ def test_skip_finished_refuses_a_finished_run_of_another_config(finished_run, tm
     assert code == 2 and "iterations=4 (now 9)" in stderr
     assert {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()} == before
     assert not (folder / "error.txt").exists()
+
+
+def test_a_second_writer_is_refused_and_a_killed_holder_does_not_block_a_resume(tmp_path):
+    overrides = [*LQR, "iterations=400", f"hydra.run.dir={tmp_path}"]
+    holder = subprocess.Popen(
+        train_command(*overrides),
+        cwd=ROOT,
+        env=train_environment(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while not (tmp_path / "metrics.csv").exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert holder.poll() is None, "the first run ended before the second started"
+        metrics = (tmp_path / "metrics.csv").read_bytes()
+        code, stderr = rwdr_train_in_process(*overrides)
+        lines = stderr.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and f"pid {holder.pid}" in lines[0], lines
+        assert (tmp_path / "metrics.csv").read_bytes().startswith(metrics)  # untouched
+        assert not (tmp_path / "error.txt").exists()
+    finally:
+        holder.kill()
+        holder.wait(timeout=60)
+    from rwdr.runlock import RunFolderLock
+
+    with RunFolderLock(tmp_path):  # the flock died with its SIGKILLed holder: a resume may run
+        pass
