@@ -8,7 +8,10 @@ weighted maximum likelihood on the reduced ones. Outputs go to the run's Hydra f
 
 from __future__ import annotations
 
+import contextlib
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -216,9 +219,49 @@ def main(cfg: DictConfig) -> float | None:
     except RunFolderBusy as error:  # the folder is another run's: write nothing into it
         stop(str(error), EXIT_CONFIG_ERROR)
     try:
-        return run_in_folder(cfg, run_dir)
+        with interrupts_as_exceptions():
+            return run_in_folder(cfg, run_dir)
+    except Interrupted as interrupt:
+        for leftover in run_dir.glob("*.tmp"):  # a write the signal cut short
+            leftover.unlink(missing_ok=True)
+        kept = latest_checkpoint(run_dir)
+        done = load_checkpoint(kept)["iteration"] if kept else 0
+        stop(
+            f"interrupted by {interrupt.name} after iteration {done}; continue with the same "
+            f"overrides and resume=true hydra.run.dir={run_dir}",
+            128 + interrupt.signum,
+        )
     finally:
         lock.__exit__(None, None, None)
+
+
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM reached the job (a BaseException, like KeyboardInterrupt, so that no
+    ``except Exception`` on the way swallows it)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum, self.name = signum, signal.Signals(signum).name
+
+
+@contextlib.contextmanager
+def interrupts_as_exceptions():
+    """SIGINT and SIGTERM raise :class:`Interrupted` (one line and exit 130 / 143 instead of a
+    traceback or a silent -15); the checkpoint and summary writes are atomic renames, so the
+    run folder stays resumable. Only in the main thread, where Python delivers signals."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Interrupted(signum)
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def stop(message: str, code: int) -> None:

@@ -421,3 +421,32 @@ def test_a_second_writer_is_refused_and_a_killed_holder_does_not_block_a_resume(
 
     with RunFolderLock(tmp_path):  # the flock died with its SIGKILLed holder: a resume may run
         pass
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_signal_stops_the_run_with_one_line_and_it_resumes(tmp_path, signum):
+    overrides = [*LQR, "iterations=400", f"hydra.run.dir={tmp_path}"]
+    process = subprocess.Popen(
+        train_command(*overrides),
+        cwd=ROOT,
+        env=train_environment(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (tmp_path / CHECKPOINT).exists():
+        time.sleep(0.05)
+    process.send_signal(signum)
+    _, stderr = process.communicate(timeout=120)
+    lines = stderr.strip().splitlines()
+    assert process.returncode == 128 + signum, stderr[-2000:]
+    assert len(lines) == 1 and signal.Signals(signum).name in lines[0], lines
+    assert "resume=true" in lines[0] and "Traceback" not in stderr
+    assert not list(tmp_path.glob("*.tmp"))
+    done = torch.load(tmp_path / CHECKPOINT, weights_only=True)["iteration"]
+    code, stderr = rwdr_train_in_process(
+        *LQR, f"iterations={done + 2}", "resume=true", f"hydra.run.dir={tmp_path}"
+    )
+    assert code == 0 and "resuming" in stderr, stderr[-2000:]
+    assert int(read_metrics(tmp_path)[-1]["iteration"]) == done + 2
