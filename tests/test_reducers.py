@@ -669,8 +669,10 @@ def test_make_reducer_names():
 @pytest.mark.parametrize("name", list(all_reducers(4)))
 def test_fit_argument_errors(name):
     reducer = all_reducers(4)[name]
-    x = torch.randn(10, 4)
+    x = torch.randn(10, 4, generator=torch.Generator().manual_seed(0))
     ones = torch.ones(10)
+    with_inf = x.clone()
+    with_inf[3, 1] = float("inf")  # one non-finite entry, whatever the draw
     cases = [
         ((torch.randn(10),), "2-D tensor"),
         ((torch.randn(2, 10, 4),), "2-D tensor"),
@@ -680,7 +682,7 @@ def test_fit_argument_errors(name):
         ((x, -ones), "non-negative"),
         ((x, torch.zeros(10)), "positive sum"),
         ((x, torch.full((10,), float("nan"))), "weights must be finite"),
-        ((x.masked_fill(x > 1, float("inf")), ones), "features must be finite"),
+        ((with_inf, ones), "features must be finite"),
     ]
     for args, message in cases:
         with pytest.raises(ValueError, match=message):
