@@ -116,22 +116,34 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------ config check
-def comparable_config(config: DictConfig) -> dict[str, Any]:
-    flat = flatten(OmegaConf.to_container(config, resolve=True))
-    return {k: v for k, v in flat.items() if not k.startswith(RESUMABLE_CHANGES)}
+def _comparable(flat: dict[str, Any], also: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The flattened config's keys that identify a run: all but ``RESUMABLE_CHANGES``, bar the
+    keys in ``also``."""
+    return {k: v for k, v in flat.items() if k in also or not k.startswith(RESUMABLE_CHANGES)}
+
+
+def comparable_config(config: DictConfig, also: tuple[str, ...] = ()) -> dict[str, Any]:
+    # strict_json: the form summary.json stores (NaN as null, tuples as lists)
+    return _comparable(flatten(strict_json(OmegaConf.to_container(config, resolve=True))), also)
+
+
+def _differences(before: dict[str, Any], now: dict[str, Any], keys) -> str:
+    """``key=old (now new)`` for the first three keys that differ, and how many more; empty
+    when none does."""
+    changed = [k for k in sorted(keys) if before.get(k) != now.get(k)]
+    shown = ", ".join(f"{k}={before.get(k)!r} (now {now.get(k)!r})" for k in changed[:3])
+    more = f" and {len(changed) - 3} more" if len(changed) > 3 else ""
+    return shown + more
 
 
 def check_same_run(path: Path, stored: dict[str, Any], config: DictConfig) -> None:
     """A checkpoint only continues the run that wrote it: the same config, bar the keys in
     ``RESUMABLE_CHANGES``."""
     current = comparable_config(config)
-    changed = sorted(set(stored) | set(current))
-    changed = [k for k in changed if stored.get(k) != current.get(k)]
-    if changed:
-        shown = ", ".join(f"{k}={stored.get(k)!r} (now {current.get(k)!r})" for k in changed[:3])
-        more = f" and {len(changed) - 3} more" if len(changed) > 3 else ""
+    differences = _differences(stored, current, set(stored) | set(current))
+    if differences:
         raise CheckpointError(
-            f"{path} was written by another config: {shown}{more}; resume with the same "
+            f"{path} was written by another config: {differences}; resume with the same "
             "config, or use a new run folder"
         )
 
@@ -148,18 +160,13 @@ def check_finished_run(summary_path: Path, config: DictConfig) -> None:
         raise CheckpointError(f"{summary_path} is not a readable summary ({error})") from None
     if not isinstance(stored, dict):
         raise CheckpointError(f"{summary_path} holds no config: cannot tell which run it is")
-    ours = OmegaConf.to_container(config, resolve=True)
-    keep = lambda flat: {  # noqa: E731
-        k: v for k, v in flat.items() if not k.startswith(RESUMABLE_CHANGES) or k == "iterations"
-    }
-    before, now = keep(flatten(stored)), keep(flatten(json.loads(json.dumps(strict_json(ours)))))
-    changed = [k for k in sorted(set(before) & set(now)) if before[k] != now[k]]
-    if changed:
-        shown = ", ".join(f"{k}={before[k]!r} (now {now[k]!r})" for k in changed[:3])
-        more = f" and {len(changed) - 3} more" if len(changed) > 3 else ""
+    before = _comparable(flatten(stored), also=("iterations",))
+    now = comparable_config(config, also=("iterations",))
+    differences = _differences(before, now, set(before) & set(now))
+    if differences:
         raise CheckpointError(
             f"skip_finished: {summary_path.parent} holds a finished run of another config: "
-            f"{shown}{more}; use another run folder (or skip_finished=false to run it again)"
+            f"{differences}; use another run folder (or skip_finished=false to run it again)"
         )
 
 

@@ -302,8 +302,9 @@ def inapplicable_overrides(cfg: DictConfig, overrides: list[str]) -> dict[str, s
             continue
         name = cfg[group].name
         if ddpg and group in ("reducer", "algo"):
-            found[override] = f"{key} does not apply with baseline=ddpg (DDPG learns on the raw "
-            found[override] += "features)"
+            found[override] = (
+                f"{key} does not apply with baseline=ddpg (DDPG learns on the raw features)"
+            )
             continue
         if group == "reducer":
             allowed = reducer_keys(name)

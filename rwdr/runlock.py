@@ -19,13 +19,21 @@ class RunFolderBusy(RuntimeError):
 
 
 class RunFolderLock:
-    """``with RunFolderLock(run_dir):`` holds ``run_dir/.rwdr.lock`` exclusively."""
+    """Holds ``run_dir/.rwdr.lock`` exclusively: ``with RunFolderLock(run_dir):``, or
+    :meth:`acquire` and :meth:`release` where the refusal is handled apart from the body."""
 
     def __init__(self, run_dir: Path):
         self.path = Path(run_dir) / LOCK_FILE
         self._fd: int | None = None
 
     def __enter__(self) -> RunFolderLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+    def acquire(self) -> RunFolderLock:
+        """Take the lock, or raise :class:`RunFolderBusy` naming the holder's pid."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
@@ -42,7 +50,7 @@ class RunFolderLock:
         self._fd = fd
         return self
 
-    def __exit__(self, *exc) -> None:
+    def release(self) -> None:
         if self._fd is not None:
             os.ftruncate(self._fd, 0)
             fcntl.flock(self._fd, fcntl.LOCK_UN)

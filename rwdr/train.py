@@ -86,7 +86,8 @@ def resume_point(cfg: DictConfig, run_dir: Path) -> dict | None:
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     validate(cfg)
-    check_overrides_apply(cfg, command_line_overrides())
+    overrides = command_line_overrides()
+    check_overrides_apply(cfg, overrides)
     start = time.perf_counter()
     torch.set_num_threads(cfg.threads)
     threadpool_limits(cfg.threads)  # numpy's BLAS too (the reducers' Gram matrix runs there)
@@ -133,7 +134,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         list(task.success_keys),
         f"{task.name} {cfg.reducer.name}/{cfg.algo.name}",
         resumed_at=resumed_at,
-        overrides=command_line_overrides(),
+        overrides=overrides,
     )
     log = IterationLog(
         stepper,
@@ -195,16 +196,9 @@ ERROR_FILE = "error.txt"  # a failed run's one-line reason, read by rwdr.report
 
 
 def fail(run_dir: Path, message: str, code: int) -> None:
-    """Stop this job with one line, written to ``error.txt`` too (the run's outputs stay).
-
-    In a multirun the job raises instead of exiting: Hydra marks it failed and the other jobs
-    of the sweep finish (a ``sys.exit`` inside a joblib worker would end them all).
-    """
+    """:func:`stop`, with the line written to ``error.txt`` too (the run's outputs stay)."""
     (run_dir / ERROR_FILE).write_text(message + "\n")
-    if HydraConfig.get().mode == RunMode.MULTIRUN:
-        print(f"rwdr: error: {message}", file=sys.stderr)
-        raise RunFailed(message, code)
-    exit_with(message, code)
+    stop(message, code)
 
 
 # an absolute path: the same folder whether this module runs as __main__ or is imported
@@ -214,8 +208,9 @@ CONF_DIR = str(conf_dir())
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> float | None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
+    lock = RunFolderLock(run_dir)
     try:
-        lock = RunFolderLock(run_dir).__enter__()
+        lock.acquire()
     except RunFolderBusy as error:  # the folder is another run's: write nothing into it
         stop(str(error), EXIT_CONFIG_ERROR)
     try:
@@ -232,7 +227,7 @@ def main(cfg: DictConfig) -> float | None:
             128 + interrupt.signum,
         )
     finally:
-        lock.__exit__(None, None, None)
+        lock.release()
 
 
 class Interrupted(BaseException):
@@ -265,7 +260,11 @@ def interrupts_as_exceptions():
 
 
 def stop(message: str, code: int) -> None:
-    """Stop this job with one line and write nothing (the folder is not this job's to write)."""
+    """Stop this job with one line (and write nothing into its folder).
+
+    In a multirun the job raises instead of exiting: Hydra marks it failed and the other jobs
+    of the sweep finish (a ``sys.exit`` inside a joblib worker would end them all).
+    """
     if HydraConfig.get().mode == RunMode.MULTIRUN:
         print(f"rwdr: error: {message}", file=sys.stderr)
         raise RunFailed(message, code)

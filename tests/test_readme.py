@@ -3,6 +3,7 @@ and `make train`'s committed metrics are what a fresh run gives."""
 
 import csv
 import importlib.util
+import sys
 
 import pytest
 
@@ -11,7 +12,7 @@ from tests.support.cli import ROOT, rwdr_train_in_process
 _spec = importlib.util.spec_from_file_location(
     "readme_tables", ROOT / "docs" / "results" / "commands" / "readme_tables.py"
 )
-readme_tables = importlib.util.module_from_spec(_spec)
+readme_tables = sys.modules[_spec.name] = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(readme_tables)
 
 MAKE_TRAIN_METRICS = ROOT / "docs" / "results" / "make_train" / "metrics.csv"

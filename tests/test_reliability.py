@@ -50,15 +50,27 @@ def summary_without_wall_time(folder: Path) -> dict:
     return {k: v for k, v in summary.items() if k not in WALL_TIME | {"config"}}
 
 
-def kill_when_rows(overrides: list[str], folder: Path, rows: int) -> int:
-    """Start a run, SIGKILL it once metrics.csv has ``rows`` rows; the rows it had."""
-    process = subprocess.Popen(
-        train_command(*overrides, f"hydra.run.dir={folder}"),
+def start_run(*overrides: str, stderr=subprocess.DEVNULL) -> subprocess.Popen:
+    """``python -m rwdr.train`` in the background, in a fresh interpreter."""
+    return subprocess.Popen(
+        train_command(*overrides),
         cwd=ROOT,
         env=train_environment(),
         stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
+        stderr=stderr,
+        text=True,
     )
+
+
+def wait_for(path: Path, seconds: float = 120) -> None:
+    deadline = time.monotonic() + seconds
+    while not path.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
+def kill_when_rows(overrides: list[str], folder: Path, rows: int) -> int:
+    """Start a run, SIGKILL it once metrics.csv has ``rows`` rows; the rows it had."""
+    process = start_run(*overrides, f"hydra.run.dir={folder}")
     deadline = time.monotonic() + 300
     written = 0
     while process.poll() is None and time.monotonic() < deadline:
@@ -396,17 +408,9 @@ def test_skip_finished_refuses_a_finished_run_of_another_config(finished_run, tm
 
 def test_a_second_writer_is_refused_and_a_killed_holder_does_not_block_a_resume(tmp_path):
     overrides = [*LQR, "iterations=400", f"hydra.run.dir={tmp_path}"]
-    holder = subprocess.Popen(
-        train_command(*overrides),
-        cwd=ROOT,
-        env=train_environment(),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    holder = start_run(*overrides)
     try:
-        deadline = time.monotonic() + 120
-        while not (tmp_path / "metrics.csv").exists() and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_for(tmp_path / "metrics.csv")
         assert holder.poll() is None, "the first run ended before the second started"
         metrics = (tmp_path / "metrics.csv").read_bytes()
         code, stderr = rwdr_train_in_process(*overrides)
@@ -425,18 +429,8 @@ def test_a_second_writer_is_refused_and_a_killed_holder_does_not_block_a_resume(
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_a_signal_stops_the_run_with_one_line_and_it_resumes(tmp_path, signum):
-    overrides = [*LQR, "iterations=400", f"hydra.run.dir={tmp_path}"]
-    process = subprocess.Popen(
-        train_command(*overrides),
-        cwd=ROOT,
-        env=train_environment(),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not (tmp_path / CHECKPOINT).exists():
-        time.sleep(0.05)
+    process = start_run(*LQR, "iterations=400", f"hydra.run.dir={tmp_path}", stderr=subprocess.PIPE)
+    wait_for(tmp_path / CHECKPOINT)
     process.send_signal(signum)
     _, stderr = process.communicate(timeout=120)
     lines = stderr.strip().splitlines()

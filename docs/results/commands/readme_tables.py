@@ -32,6 +32,7 @@ import csv
 import math
 import re
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -102,6 +103,33 @@ def _dims(values) -> str:
     return f"{values.mean():.1f} ± {values.std():.1f}"
 
 
+@dataclass
+class RunNumbers:
+    """What the Fig. 5 and stability tables read from one finished run."""
+
+    starts: list[float]  # the rate at row 0 (the start controller), where the run has one
+    final: float  # the rate of the last evaluation after the start
+    worst_late: float  # the lowest evaluated rate after the ``late`` iteration
+    final_return: float
+    max_kl: float  # the largest controller KL of any refit
+    dims: float
+
+
+def run_numbers(run, rate_column: str, late: int) -> RunNumbers:
+    iteration, rate = run.column("iteration"), run.column(rate_column)
+    evaluated = np.isfinite(rate)
+    late_rates = rate[evaluated & (iteration > late)]
+    kl = run.column("kl")
+    return RunNumbers(
+        starts=list(rate[(iteration == 0) & evaluated]),
+        final=float(rate[evaluated & (iteration > 0)][-1]),
+        worst_late=float(late_rates.min()) if late_rates.size else math.nan,
+        final_return=run.final("final_eval_return", "eval_return"),
+        max_kl=float(np.nanmax(kl)) if np.isfinite(kl).any() else math.nan,
+        dims=run.final("dims", "dims"),
+    )
+
+
 def fig5(sweep: str) -> str:
     runs = [r for r in discover_runs(ROOT / sweep) if r.finished]
     lines = [
@@ -113,17 +141,12 @@ def fig5(sweep: str) -> str:
         mine = [r for r in runs if r.method == method]
         if not mine:
             continue
-        starts, finals, worsts, kls, dims = [], [], [], [], []
-        for run in mine:
-            iteration, rate = run.column("iteration"), run.column(FIG5_RATE)
-            evaluated = np.isfinite(rate)
-            starts += list(rate[(iteration == 0) & evaluated])
-            finals.append(float(rate[evaluated & (iteration > 0)][-1]))
-            late = rate[evaluated & (iteration > FIG5_LATE)]
-            worsts.append(float(late.min()) if late.size else math.nan)
-            kl = run.column("kl")
-            kls.append(float(np.nanmax(kl)) if np.isfinite(kl).any() else math.nan)
-            dims.append(run.final("dims", "dims"))
+        numbers = [run_numbers(run, FIG5_RATE, FIG5_LATE) for run in mine]
+        starts = [v for n in numbers for v in n.starts]
+        finals = [n.final for n in numbers]
+        worsts = [n.worst_late for n in numbers]
+        kls = [n.max_kl for n in numbers]
+        dims = [n.dims for n in numbers]
         finals_array = np.asarray(finals)
         low, high = stratified_bootstrap_ci(finals_array, iqm, **BOOTSTRAP)
         lines.append(
@@ -208,17 +231,12 @@ def stability(rows_tsv: str) -> str:
             continue
         label, folder = row.split("\t")
         runs = [r for r in discover_runs(ROOT / folder) if r.finished]
-        finals, worsts, returns, kls, dims = [], [], [], [], []
-        for run in runs:
-            iteration, rate = run.column("iteration"), run.column("eval_delivery_rate")
-            evaluated = np.isfinite(rate) & (iteration > 0)
-            finals.append(float(rate[evaluated][-1]))
-            late = rate[evaluated & (iteration > STABILITY_LATE)]
-            worsts.append(float(late.min()) if late.size else math.nan)
-            returns.append(run.final("final_eval_return", "eval_return"))
-            kl = run.column("kl")
-            kls.append(float(np.nanmax(kl)) if np.isfinite(kl).any() else math.nan)
-            dims.append(run.final("dims", "dims"))
+        numbers = [run_numbers(run, "eval_delivery_rate", STABILITY_LATE) for run in runs]
+        finals = [n.final for n in numbers]
+        worsts = [n.worst_late for n in numbers]
+        returns = [n.final_return for n in numbers]
+        kls = [n.max_kl for n in numbers]
+        dims = [n.dims for n in numbers]
         returns = np.asarray(returns)
         low, high = stratified_bootstrap_ci(returns, iqm, **BOOTSTRAP)
         kl = max(kls)
