@@ -24,7 +24,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from rwdr.envs.specs import dataclass_kwargs, done_spec
+from rwdr.envs.specs import dataclass_kwargs, done_spec, seed_blocks
 
 
 @dataclass(frozen=True)
@@ -97,21 +97,36 @@ class RedundantLQREnv(EnvBase):
         self._t = torch.zeros(*bs, 1, dtype=torch.long, device=self.device)
 
     def _set_seed(self, seed):
-        self.rng = torch.Generator()
-        self.rng.manual_seed(seed if seed is not None else int(torch.seed() % 2**62))
+        """One generator; a sequence of K seeds gives K blocks of rows, block k drawn as a
+        ``RedundantLQREnv(B // K, seed=seed[k])`` (``rwdr.envs.specs.seed_blocks``)."""
+        self.rngs = []
+        for block_seed, _ in seed_blocks(seed, self.batch_size[0]):
+            rng = torch.Generator()
+            rng.manual_seed(block_seed if block_seed is not None else int(torch.seed() % 2**62))
+            self.rngs.append(rng)
+
+    def _draw(self, sampler, shape: torch.Size) -> torch.Tensor:
+        """``sampler(shape)`` (torch.rand or torch.randn), each block of rows from its own
+        generator; one generator draws the whole batch at once."""
+        if len(self.rngs) == 1:
+            return sampler(shape, generator=self.rngs[0])
+        block = (shape[0] // len(self.rngs), *shape[1:])
+        return torch.cat([sampler(block, generator=rng) for rng in self.rngs])
 
     def rng_state(self) -> list[torch.Tensor]:
-        """The env's generator state: what a checkpoint keeps."""
-        return [self.rng.get_state()]
+        """The env's generator states: what a checkpoint keeps."""
+        return [rng.get_state() for rng in self.rngs]
 
     def set_rng_state(self, states: list[torch.Tensor]) -> None:
-        (state,) = states
-        self.rng.set_state(state)
+        if len(states) != len(self.rngs):
+            raise ValueError(f"rng state has {len(states)} generators, this env {len(self.rngs)}")
+        for rng, state in zip(self.rngs, states, strict=True):
+            rng.set_state(state)
 
     def _observe(self, x):
         p = self.params
         clean = torch.cat([x, x @ self.mixing.T, self._z @ self.irrelevant_mixing.T], -1)
-        noise = torch.randn(clean.shape, generator=self.rng).to(self.device)
+        noise = self._draw(torch.randn, clean.shape).to(self.device)
         return clean + p.feature_noise * noise
 
     def _output(self, reward=None):
@@ -137,10 +152,10 @@ class RedundantLQREnv(EnvBase):
             mask = tensordict.get("_reset").reshape(-1, 1).to(self.device)
         else:
             mask = torch.ones(*self.batch_size, 1, dtype=torch.bool, device=self.device)
-        fresh = (torch.rand(self._x.shape, generator=self.rng) * 2 - 1) * p.init_range
+        fresh = (self._draw(torch.rand, self._x.shape) * 2 - 1) * p.init_range
         self._x = torch.where(mask, fresh.to(self.device), self._x)
         if p.irrelevant_dim:
-            walk = (torch.rand(self._z.shape, generator=self.rng) * 2 - 1) * p.init_range
+            walk = (self._draw(torch.rand, self._z.shape) * 2 - 1) * p.init_range
             self._z = torch.where(mask, walk.to(self.device), self._z)
         self._t = torch.where(mask, 0, self._t)
         return self._output()
@@ -154,7 +169,7 @@ class RedundantLQREnv(EnvBase):
         cost = self._x.pow(2).sum(-1, keepdim=True) + p.action_cost * u.pow(2).sum(-1, keepdim=True)
         self._x = self._x + p.dt * u
         if p.irrelevant_dim:
-            steps = torch.randn(self._z.shape, generator=self.rng).to(self.device)
+            steps = self._draw(torch.randn, self._z.shape).to(self.device)
             self._z = self._z + p.walk_std * steps
         self._t = self._t + 1
         return self._output(reward=-cost)

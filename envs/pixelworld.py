@@ -57,6 +57,7 @@ Every constant is a field of :class:`PixelWorldParams`, mirrored in ``conf/task/
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import gymnasium as gym
@@ -66,7 +67,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from rwdr.envs.specs import dataclass_kwargs, done_spec, flag_spec
+from rwdr.envs.specs import dataclass_kwargs, done_spec, flag_spec, seed_blocks
 
 # Guard for cell indices (in cells): the image rule's floor/ceil are meant in exact arithmetic, and
 # positions are float32.
@@ -294,12 +295,12 @@ class PixelWorldDynamics:
         in_hole = (self._cells >= hole_lo[:, None]) & (self._cells <= hole_hi[:, None])
         image[:, self._wall_row, :].masked_fill_(~in_hole, p.wall_value)
         if p.pixel_noise > 0:
-            image = image + p.pixel_noise * torch.randn(
-                image.shape, generator=noise, device="cpu"
-            ).to(self.device)
+            image = image + p.pixel_noise * block_normal(image.shape, noise).to(self.device)
         return image
 
-    def observe(self, state: PixelWorldState, noise: torch.Generator | None = None) -> torch.Tensor:
+    def observe(
+        self, state: PixelWorldState, noise: torch.Generator | list | None = None
+    ) -> torch.Tensor:
         """The flattened [B, grid*grid] observation."""
         return self.render(state, noise).flatten(1)
 
@@ -329,6 +330,16 @@ def row_seeds(seed: int | None, n: int) -> list[int]:
         )
         for row in range(n)
     ]
+
+
+def block_normal(shape: torch.Size, generators) -> torch.Tensor:
+    """Standard normals of ``shape`` (CPU): rows split into equal blocks, one per generator (a
+    single generator draws them all at once, as before lockstep trials)."""
+    if not isinstance(generators, list):
+        return torch.randn(shape, generator=generators, device="cpu")
+    rows = shape[0] // len(generators)
+    block = (rows, *shape[1:])
+    return torch.cat([torch.randn(block, generator=g, device="cpu") for g in generators])
 
 
 def _stream(seed: int) -> torch.Generator:
@@ -396,18 +407,22 @@ class PixelWorldEnv(EnvBase):
     def params(self) -> PixelWorldParams:
         return self.dynamics.params
 
-    def _set_seed(self, seed: int | None):
-        self._generators = [_stream(s) for s in row_seeds(seed, self.batch_size[0])]
-        self._noise = (
-            torch.Generator().manual_seed(
-                int(torch.randint(0, 2**62, (1,), generator=self._generators[0]).item())
-            )
-            if self.params.pixel_noise > 0
-            else None
-        )
+    def _set_seed(self, seed: int | Sequence[int] | None):
+        """One stream per row; a sequence of K seeds gives K blocks of rows, block k seeded as
+        a ``PixelWorldEnv(B // K, seed=seed[k])`` (``rwdr.envs.specs.seed_blocks``)."""
+        self._generators, noise = [], []
+        for block_seed, rows in seed_blocks(seed, self.batch_size[0]):
+            streams = [_stream(s) for s in row_seeds(block_seed, rows)]
+            if self.params.pixel_noise > 0:
+                first = int(torch.randint(0, 2**62, (1,), generator=streams[0]).item())
+                noise.append(torch.Generator().manual_seed(first))
+            self._generators += streams
+        # one block: the generator itself, drawn for all rows at once (as before blocks)
+        self._noise = (noise[0] if len(noise) == 1 else noise) if noise else None
 
     def _all_generators(self) -> list[torch.Generator]:
-        return [*self._generators, *([self._noise] if self._noise is not None else [])]
+        noise = self._noise if isinstance(self._noise, list) else [self._noise]
+        return [*self._generators, *(noise if self._noise is not None else [])]
 
     def rng_state(self) -> list[torch.Tensor]:
         """Every row's generator state (and the pixel noise's): what a checkpoint keeps."""

@@ -26,3 +26,19 @@ def done_spec(batch_size: torch.Size, device) -> Composite:
         shape=batch_size,
         device=device,
     )
+
+
+def seed_blocks(seed, batch: int) -> list[tuple[int | None, int]]:
+    """The (seed, rows) blocks of a batched env seeded with ``seed``.
+
+    An int (or None) seeds all ``batch`` rows as one block. A sequence of K seeds splits the rows
+    into K equal blocks, block k seeded exactly as an env of ``batch // K`` rows seeded with
+    ``seed[k]``: K trials run in lockstep in one env, each on its own random streams
+    (docs/method.md, "Trials in lockstep").
+    """
+    if seed is None or isinstance(seed, int):
+        return [(seed, batch)]
+    seeds = [int(s) for s in seed]
+    if not seeds or batch % len(seeds):
+        raise ValueError(f"{batch} rows do not split into {len(seeds)} equal seed blocks")
+    return [(s, batch // len(seeds)) for s in seeds]

@@ -24,7 +24,9 @@ class Task:
     """What the trainer needs to know about a task."""
 
     name: str
-    make_env: Callable[[int, int], EnvBase]  # (batch size, seed) -> env with batch_size [B]
+    # (batch size, seed) -> env with batch_size [B]; a list of K seeds: K equal row blocks, block k
+    # seeded as the env of seed k alone (trials in lockstep; not for task=gym)
+    make_env: Callable[[int, int | list[int]], EnvBase]
     n_features: int
     n_actions: int
     episodes: int

@@ -19,7 +19,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from rwdr.envs.specs import done_spec, flag_spec
+from rwdr.envs.specs import done_spec, flag_spec, seed_blocks
 from rwdr.envs.tetherball.model import TetherballParams
 from rwdr.envs.tetherball.sim import TetherballSimulator
 
@@ -63,16 +63,20 @@ class TetherballBatchEnv(EnvBase):
         self._contexts = np.zeros((batch, sim.context_dim))
         self._states = np.zeros((batch, sim.nstate))
 
-    def _set_seed(self, seed: int | None):
-        self._rng = np.random.default_rng(seed)
+    def _set_seed(self, seed):
+        """One generator; a sequence of K seeds gives K blocks of turns, block k drawn as a
+        ``TetherballBatchEnv(B // K, seed=seed[k])`` (``rwdr.envs.specs.seed_blocks``)."""
+        self._rngs = [np.random.default_rng(s) for s, _ in seed_blocks(seed, self.batch_size[0])]
 
     def rng_state(self) -> list[str]:
-        """The turns' generator state (as JSON: checkpoints hold only plain values)."""
-        return [json.dumps(self._rng.bit_generator.state)]
+        """The turns' generator states (as JSON: checkpoints hold only plain values)."""
+        return [json.dumps(rng.bit_generator.state) for rng in self._rngs]
 
     def set_rng_state(self, states: list[str]) -> None:
-        (state,) = states
-        self._rng.bit_generator.state = json.loads(state)
+        if len(states) != len(self._rngs):
+            raise ValueError(f"rng state has {len(states)} generators, this env {len(self._rngs)}")
+        for rng, state in zip(self._rngs, states, strict=True):
+            rng.bit_generator.state = json.loads(state)
 
     def _flags(self, info: dict | None = None) -> dict[str, torch.Tensor]:
         b = self.batch_size[0]
@@ -90,9 +94,12 @@ class TetherballBatchEnv(EnvBase):
         rows = np.arange(b)
         if tensordict is not None and "_reset" in tensordict.keys():
             rows = np.flatnonzero(tensordict.get("_reset").reshape(b).cpu().numpy())
-        if rows.size:
-            contexts, states, _ = self.simulator.reset_batch(self._rng, rows.size)
-            self._contexts[rows], self._states[rows] = contexts, states
+        block = b // len(self._rngs)
+        for k, rng in enumerate(self._rngs):  # each block's turns from its own stream
+            mine = rows[(rows >= k * block) & (rows < (k + 1) * block)]
+            if mine.size:
+                contexts, states, _ = self.simulator.reset_batch(rng, mine.size)
+                self._contexts[mine], self._states[mine] = contexts, states
         zeros = torch.zeros(b, 1, dtype=torch.bool, device=self.device)
         return TensorDict(
             observation=self._observation(),
