@@ -11,7 +11,6 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 _STEP_KEYS = ("reward", "done", "terminated", "truncated")
 
 
-@torch.no_grad()
 def evaluate(
     env: EnvBase,
     policy: TensorDictModuleBase,
@@ -26,6 +25,20 @@ def evaluate(
     on the fly. Episodes flagged by ``exclude_key`` are left out of the return (not the rates).
     Returns ``{"return": mean, "return_std": std, <metric>: rate, ...}``.
     """
+    return evaluate_trials(env, policy, horizon, 1, success_keys, exclude_key)[0]
+
+
+@torch.no_grad()
+def evaluate_trials(
+    env: EnvBase,
+    policy: TensorDictModuleBase,
+    horizon: int,
+    trials: int,
+    success_keys: dict[str, str] | None = None,
+    exclude_key: str | None = None,
+) -> list[dict[str, float]]:
+    """:func:`evaluate` of ``trials`` trials in lockstep: the env's rows are ``trials`` equal
+    blocks (block k trial k's episodes, its controller the policy's k-th); one result a trial."""
     success_keys = success_keys or {}
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.reset()
@@ -46,11 +59,16 @@ def evaluate(
             if not alive.any():
                 break
             td = nxt.exclude(*_STEP_KEYS)
-    if exclude_key is not None:  # e.g. unstable turns: their rate is a success key, not a return
-        total = total[~excluded]
-    result = {"return": total.mean().item(), "return_std": total.std(correction=0).item()}
-    result.update({name: hit.float().mean().item() for name, hit in hits.items()})
-    return result
+    results = []
+    for k in range(trials):
+        block = slice(k * rows // trials, (k + 1) * rows // trials)
+        returns = total[block]
+        if exclude_key is not None:  # e.g. unstable turns: their rate is a success key
+            returns = returns[~excluded[block]]
+        result = {"return": returns.mean().item(), "return_std": returns.std(correction=0).item()}
+        result.update({name: hit[block].float().mean().item() for name, hit in hits.items()})
+        results.append(result)
+    return results
 
 
 def evaluation_columns(evaluation: dict[str, float]) -> dict[str, float]:
