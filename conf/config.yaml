@@ -13,6 +13,9 @@ defaults:
   - override hydra/job_logging: stdout
 
 seed: 0
+# trials=K: seeds seed .. seed+K-1 in lockstep in one process, one env of K x episodes rows; each
+# trial writes <run dir>/seed=<s>/ as a single run writes its folder (docs/method.md, "Trials in lockstep")
+trials: 1
 device: cpu            # cpu | cuda[:N]
 # torch CPU threads: per-step ops gain nothing from more, and OpenMP threads stall on a shared
 # machine (docs/method.md, "Defaults"). Sweeps run one job per core.

@@ -105,6 +105,9 @@ class RedundantLQREnv(EnvBase):
             rng.manual_seed(block_seed if block_seed is not None else int(torch.seed() % 2**62))
             self.rngs.append(rng)
 
+    def _block_rngs(self, block: int | None) -> list[torch.Generator]:
+        return self.rngs if block is None else [self.rngs[block]]
+
     def _draw(self, sampler, shape: torch.Size) -> torch.Tensor:
         """``sampler(shape)`` (torch.rand or torch.randn), each block of rows from its own
         generator; one generator draws the whole batch at once."""
@@ -113,14 +116,15 @@ class RedundantLQREnv(EnvBase):
         block = (shape[0] // len(self.rngs), *shape[1:])
         return torch.cat([sampler(block, generator=rng) for rng in self.rngs])
 
-    def rng_state(self) -> list[torch.Tensor]:
-        """The env's generator states: what a checkpoint keeps."""
-        return [rng.get_state() for rng in self.rngs]
+    def rng_state(self, block: int | None = None) -> list[torch.Tensor]:
+        """The env's generator states (``block``: one seed block's): what a checkpoint keeps."""
+        return [rng.get_state() for rng in self._block_rngs(block)]
 
-    def set_rng_state(self, states: list[torch.Tensor]) -> None:
-        if len(states) != len(self.rngs):
-            raise ValueError(f"rng state has {len(states)} generators, this env {len(self.rngs)}")
-        for rng, state in zip(self.rngs, states, strict=True):
+    def set_rng_state(self, states: list[torch.Tensor], block: int | None = None) -> None:
+        rngs = self._block_rngs(block)
+        if len(states) != len(rngs):
+            raise ValueError(f"rng state has {len(states)} generators, this env {len(rngs)}")
+        for rng, state in zip(rngs, states, strict=True):
             rng.set_state(state)
 
     def _observe(self, x):

@@ -411,7 +411,9 @@ class PixelWorldEnv(EnvBase):
         """One stream per row; a sequence of K seeds gives K blocks of rows, block k seeded as
         a ``PixelWorldEnv(B // K, seed=seed[k])`` (``rwdr.envs.specs.seed_blocks``)."""
         self._generators, noise = [], []
-        for block_seed, rows in seed_blocks(seed, self.batch_size[0]):
+        blocks = seed_blocks(seed, self.batch_size[0])
+        self._blocks = len(blocks)
+        for block_seed, rows in blocks:
             streams = [_stream(s) for s in row_seeds(block_seed, rows)]
             if self.params.pixel_noise > 0:
                 first = int(torch.randint(0, 2**62, (1,), generator=streams[0]).item())
@@ -424,12 +426,23 @@ class PixelWorldEnv(EnvBase):
         noise = self._noise if isinstance(self._noise, list) else [self._noise]
         return [*self._generators, *(noise if self._noise is not None else [])]
 
-    def rng_state(self) -> list[torch.Tensor]:
-        """Every row's generator state (and the pixel noise's): what a checkpoint keeps."""
-        return [generator.get_state() for generator in self._all_generators()]
+    def _block_generators(self, block: int | None) -> list[torch.Generator]:
+        """All generators, or those of seed block ``block``: exactly what the env of that
+        block's seed alone holds (its rows' streams, then its pixel noise)."""
+        if block is None:
+            return self._all_generators()
+        rows = len(self._generators) // self._blocks
+        own = self._generators[block * rows : (block + 1) * rows]
+        noise = self._noise if isinstance(self._noise, list) else [self._noise]
+        return [*own, *([noise[block]] if self._noise is not None else [])]
 
-    def set_rng_state(self, states: list[torch.Tensor]) -> None:
-        generators = self._all_generators()
+    def rng_state(self, block: int | None = None) -> list[torch.Tensor]:
+        """Every row's generator state (and the pixel noise's): what a checkpoint keeps;
+        ``block``: those of one seed block (a trial in lockstep)."""
+        return [generator.get_state() for generator in self._block_generators(block)]
+
+    def set_rng_state(self, states: list[torch.Tensor], block: int | None = None) -> None:
+        generators = self._block_generators(block)
         if len(states) != len(generators):
             raise ValueError(f"rng state has {len(states)} generators, this env {len(generators)}")
         for generator, state in zip(generators, states, strict=True):

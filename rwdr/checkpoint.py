@@ -27,7 +27,8 @@ CHECKPOINT = "checkpoint.pt"
 PREVIOUS = "checkpoint.prev.pt"
 FORMAT = 1
 # Keys a resumed run may change: they do not alter what the next iteration computes.
-RESUMABLE_CHANGES = ("resume", "skip_finished", "iterations", "threads", "log.")
+# ``trials``: a trial computes the same in lockstep as alone (docs/method.md, "Trials in lockstep").
+RESUMABLE_CHANGES = ("resume", "skip_finished", "iterations", "threads", "trials", "log.")
 
 
 class CheckpointError(RuntimeError):
@@ -175,15 +176,20 @@ class Checkpointer(TrainerHookBase):
     """After each iteration's log row: save the run's modules, hooks and random states.
 
     ``modules`` are saved by ``state_dict()`` (torch modules and the trainer hooks alike);
-    ``envs`` contribute their generator states where they expose them.
+    ``envs`` contribute their generator states where they expose them. ``random``: the run's
+    own Python, NumPy and torch streams (a trial in lockstep, ``rwdr.lockstep.TrialRandom``)
+    instead of the global ones, in the same form.
     """
 
-    def __init__(self, run_dir: Path, config: DictConfig, modules: dict, envs: dict, log):
+    def __init__(
+        self, run_dir: Path, config: DictConfig, modules: dict, envs: dict, log, random=None
+    ):
         self.run_dir = run_dir
         self.config = comparable_config(config)
         self.modules = modules
         self.envs = envs
         self.log = log  # the IterationLog: its iteration counter names the checkpoint
+        self.random = random
 
     def state(self) -> dict[str, Any]:
         return {
@@ -191,7 +197,7 @@ class Checkpointer(TrainerHookBase):
             "config": self.config,
             "modules": {name: module.state_dict() for name, module in self.modules.items()},
             "rng": {
-                "global": global_rng_state(),
+                "global": global_rng_state() if self.random is None else self.random.state(),
                 "envs": {name: env_rng_state(env) for name, env in self.envs.items()},
             },
         }
@@ -203,7 +209,10 @@ class Checkpointer(TrainerHookBase):
         """Load ``state`` into the modules and generators; returns the envs left unrestored."""
         for name, module in self.modules.items():
             module.load_state_dict(state["modules"][name])
-        set_global_rng_state(state["rng"]["global"])
+        if self.random is None:
+            set_global_rng_state(state["rng"]["global"])
+        else:
+            self.random.set_state(state["rng"]["global"])
         stored = state["rng"]["envs"]
         return [name for name, env in self.envs.items() if not set_env_rng_state(env, stored[name])]
 

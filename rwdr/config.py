@@ -199,6 +199,7 @@ class Config:
     eval: EvalConf = field(default_factory=EvalConf)
     log: LogConf = field(default_factory=LogConf)
     seed: int = 0
+    trials: int = 1  # seeds seed .. seed+trials-1 in lockstep in one process (rwdr.lockstep)
     device: str = "cpu"
     threads: int = 1  # torch CPU threads (see conf/config.yaml)
     iterations: int = 50  # at most; see stop_on_convergence
@@ -393,6 +394,7 @@ def validate(cfg: DictConfig) -> DictConfig:
         "eval.episodes",
         "eval.every",
         "threads",
+        "trials",
     ):
         _positive(cfg, key, integer=True)
     for key in ("algo.epsilon", "algo.beta", "policy.init_std", "kl_stop", "policy.kl_bound"):

@@ -20,6 +20,7 @@ from rwdr.config import ConfigError
 
 EXIT_CONFIG_ERROR = 2
 EXIT_RUN_ERROR = 3  # the run itself stopped (non-finite data); outputs so far are kept
+ERROR_FILE = "error.txt"  # a failed run's one-line reason in its folder, read by rwdr.report
 _NOISE = (
     "full_key:",
     "object_type=",

@@ -149,6 +149,23 @@ class IterationLog(TrainerHookBase):
             setattr(self, key, value)
 
 
+def run_summary(log: IterationLog, dims, success_keys, wall_seconds: float) -> dict:
+    """summary.json's numbers of a finished REPS/RWR run (the config is added on writing)."""
+    history = log.eval_history
+    return {
+        "start_eval_return": log.start_row.get("eval_return"),
+        "final_eval_return": history[-1] if history else None,
+        "best_eval_return": max(history) if history else None,
+        "dims": dims,
+        "iterations": log.iteration,
+        "env_steps": log.env_steps,
+        "converged": log.converged,
+        "skipped": log.stepper.skipped_total,
+        "wall_seconds": wall_seconds,
+        **{f"final_eval_{k}": log.last_row.get(f"eval_{k}") for k in success_keys},
+    }
+
+
 def register_hooks(trainer: Trainer, log: IterationLog, checkpointer: Checkpointer) -> None:
     """The iteration's log, then its checkpoint, both at ``post_steps_log``: the checkpoint
     must hold the iteration whose metrics.csv row was just written, or a resume would write

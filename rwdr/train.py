@@ -52,6 +52,7 @@ from rwdr.config import (
     validate,
 )
 from rwdr.errors import (
+    ERROR_FILE,
     EXIT_CONFIG_ERROR,
     EXIT_RUN_ERROR,
     RunFailed,
@@ -60,7 +61,8 @@ from rwdr.errors import (
     report_config_errors,
 )
 from rwdr.evaluate import evaluate
-from rwdr.hooks import IterationLog, register_hooks
+from rwdr.hooks import IterationLog, register_hooks, run_summary
+from rwdr.lockstep import TrialsFailed, run_trials
 from rwdr.objectives import make_algorithm
 from rwdr.policies import make_policy
 from rwdr.recorder import open_run_outputs, write_summary
@@ -94,6 +96,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     seed_everything(cfg.seed)
     device = torch.device(cfg.device)
     task = make_task(cfg.task, device)
+    if cfg.trials > 1:
+        if cfg.task.name == "gym":
+            raise ConfigError("trials > 1 needs a batched task env (pixelworld, lqr, tetherball)")
+        return run_trials(cfg, run_dir, task, overrides)
     if cfg.baseline.name == "ddpg":
         from rwdr.baselines.ddpg import run_ddpg
 
@@ -173,26 +179,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         progress.close()
         metrics.close()
 
-    history = log.eval_history
-    summary = {
-        "start_eval_return": log.start_row.get("eval_return"),
-        "final_eval_return": history[-1] if history else None,
-        "best_eval_return": max(history) if history else None,
-        "dims": reducer.n_components,
-        "iterations": log.iteration,
-        "env_steps": log.env_steps,
-        "converged": log.converged,
-        "skipped": stepper.skipped_total,
-        "wall_seconds": time.perf_counter() - start,
-        **{f"final_eval_{k}": log.last_row.get(f"eval_{k}") for k in task.success_keys},
-    }
+    summary = run_summary(log, reducer.n_components, task.success_keys, time.perf_counter() - start)
     if tensorboard is not None:
         tensorboard.close()
     write_summary(run_dir / "summary.json", summary, cfg)
     return summary
-
-
-ERROR_FILE = "error.txt"  # a failed run's one-line reason, read by rwdr.report
 
 
 def fail(run_dir: Path, message: str, code: int) -> None:
@@ -288,6 +279,17 @@ def run_in_folder(cfg: DictConfig, run_dir: Path) -> float | None:
     except NonFiniteBatchError as error:
         kept = latest_checkpoint(run_dir)
         fail(run_dir, f"{error}; last good checkpoint kept: {kept or 'none yet'}", EXIT_RUN_ERROR)
+    except TrialsFailed as error:  # each failed trial's folder has its error.txt
+        fail(run_dir, str(error), EXIT_RUN_ERROR)
+    if "trials" in summary:  # trials in lockstep: each trial's folder has its outputs
+        returns = [t.get("final_eval_return") for t in summary["trials"].values()]
+        print(
+            f"rwdr: {len(returns)} trials done in {summary['wall_seconds']:.0f} s, final eval "
+            f"returns {returns}\n  trials:      {run_dir}/seed=*/ (metrics.csv, summary.json, "
+            f"tensorboard/)\n  tensorboard: tensorboard --logdir {run_dir}"
+        )
+        returns = [r for r in returns if r is not None]
+        return sum(returns) / len(returns) if returns else None
     print(
         f"rwdr: done in {summary['wall_seconds']:.0f} s, final eval return "
         f"{summary['final_eval_return']}, dims {summary['dims']}\n"

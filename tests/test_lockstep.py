@@ -93,3 +93,31 @@ def test_seed_blocks():
     assert seed_blocks([1, 2], 10) == [(1, 5), (2, 5)]
     with pytest.raises(ValueError, match="equal seed blocks"):
         seed_blocks([1, 2, 3], 10)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [_pixelworld, lambda b, s: _pixelworld(b, s, noise=0.1), _lqr, _tetherball],
+    ids=["pixelworld", "pixelworld_noise", "lqr", "tetherball"],
+)
+def test_block_rng_state_is_the_single_envs(make):
+    """A block's generator states are those of the env of its seed alone, and setting them
+    moves only that block (what a trial's checkpoint keeps and restores)."""
+    together, alone = make(6, [4, 5, 6]), make(2, 5)
+    together.reset()
+    alone.reset()
+    assert _same(together.rng_state(1), alone.rng_state())
+    others = [together.rng_state(0), together.rng_state(2)]
+    replacement = make(6, [7, 8, 9]).rng_state(1)
+    together.set_rng_state(replacement, block=1)
+    assert _same(together.rng_state(1), replacement)
+    assert not _same(replacement, alone.rng_state())
+    assert _same([*together.rng_state(0), *together.rng_state(2)], [*others[0], *others[1]])
+
+
+def _same(states: list, expected: list) -> bool:
+    """Generator states (tensors, or JSON strings for NumPy's) equal one by one."""
+    return len(states) == len(expected) and all(
+        torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b
+        for a, b in zip(states, expected, strict=True)
+    )

@@ -68,14 +68,17 @@ class TetherballBatchEnv(EnvBase):
         ``TetherballBatchEnv(B // K, seed=seed[k])`` (``rwdr.envs.specs.seed_blocks``)."""
         self._rngs = [np.random.default_rng(s) for s, _ in seed_blocks(seed, self.batch_size[0])]
 
-    def rng_state(self) -> list[str]:
-        """The turns' generator states (as JSON: checkpoints hold only plain values)."""
-        return [json.dumps(rng.bit_generator.state) for rng in self._rngs]
+    def rng_state(self, block: int | None = None) -> list[str]:
+        """The turns' generator states (as JSON: checkpoints hold only plain values);
+        ``block``: one seed block's."""
+        rngs = self._rngs if block is None else [self._rngs[block]]
+        return [json.dumps(rng.bit_generator.state) for rng in rngs]
 
-    def set_rng_state(self, states: list[str]) -> None:
-        if len(states) != len(self._rngs):
-            raise ValueError(f"rng state has {len(states)} generators, this env {len(self._rngs)}")
-        for rng, state in zip(self._rngs, states, strict=True):
+    def set_rng_state(self, states: list[str], block: int | None = None) -> None:
+        rngs = self._rngs if block is None else [self._rngs[block]]
+        if len(states) != len(rngs):
+            raise ValueError(f"rng state has {len(states)} generators, this env {len(rngs)}")
+        for rng, state in zip(rngs, states, strict=True):
             rng.bit_generator.state = json.loads(state)
 
     def _flags(self, info: dict | None = None) -> dict[str, torch.Tensor]:

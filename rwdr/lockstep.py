@@ -1,0 +1,525 @@
+"""Trials in lockstep: ``trials=K`` runs seeds S .. S+K-1 of one config in one process
+(docs/method.md, "Trials in lockstep").
+
+Each trial is the single run of its seed: its own reducer, controller, REPS module, refit
+stepper, iteration log, checkpoint and output folder (``<run dir>/seed=<s>/``), built from the
+config with ``seed=s``. What the trials share is the simulation: one env of K x episodes rows,
+block k seeded as the env of seed s_k alone (:func:`rwdr.envs.specs.seed_blocks`), sampled by
+one Collector through :class:`LockstepPolicy` (one batched [K, m, a] matmul a step, each
+trial's noise from its own generator), and evaluated in one batched episode set. The refits
+loop over the trials, each inside its own random streams (:class:`TrialRandom`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import InteractionType, TensorDictModuleBase
+from tensordict.nn.probabilistic import interaction_type
+from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
+
+from rwdr.checkpoint import global_rng_state, set_global_rng_state
+from rwdr.errors import ERROR_FILE
+from rwdr.policies import LinearGaussianPolicy
+from rwdr.refit import NonFiniteBatchError
+
+TRIAL_FOLDER = "seed={seed}"
+
+
+def trial_seeds(cfg: DictConfig) -> list[int]:
+    return [cfg.seed + k for k in range(cfg.trials)]
+
+
+def trial_config(cfg: DictConfig, seed: int) -> DictConfig:
+    """The config of the trial of ``seed``: the single run's (``trials`` is kept as a record;
+    it does not change what a trial computes, so a checkpoint of either resumes in the other)."""
+    trial = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+    trial.seed = seed
+    trial.log.progress = False  # one bar for the K trials
+    return trial
+
+
+def trial_folder(run_dir: Path, seed: int) -> Path:
+    return run_dir / TRIAL_FOLDER.format(seed=seed)
+
+
+class TrialsFailed(RuntimeError):
+    """Some trials stopped (a non-finite batch); the others finished."""
+
+
+class TrialRandom:
+    """One trial's Python, NumPy and torch random streams, apart from the other trials'.
+
+    Taken from the global streams once the trial is set up (``seed_everything(s)`` and its
+    modules built), so that the trial goes on drawing what the single run of its seed draws:
+    the lockstep policy samples its noise from :attr:`generator`, and :meth:`active` makes the
+    three the global streams for the trial's refit (a reducer's or the dual's own draws).
+    """
+
+    def __init__(self, device: torch.device | str = "cpu"):
+        state = global_rng_state()
+        self._device = torch.device(device)
+        self.generator = torch.Generator(device=self._device)
+        self.set_state(state)
+
+    def state(self) -> dict:
+        """In :func:`rwdr.checkpoint.global_rng_state`'s form (what a checkpoint keeps)."""
+        state = dict(self._others)
+        if self._device.type == "cuda":
+            index = self._device.index or 0
+            cuda = list(state["cuda"])
+            cuda[index] = self.generator.get_state()
+            state["cuda"] = cuda
+        else:
+            state["torch"] = self.generator.get_state()
+        return state
+
+    def set_state(self, state: dict) -> None:
+        self._others = dict(state)
+        if self._device.type == "cuda":
+            self.generator.set_state(state["cuda"][self._device.index or 0])
+        else:
+            self.generator.set_state(state["torch"])
+
+    @contextlib.contextmanager
+    def active(self):
+        """The trial's streams as the global ones, for the duration of the block."""
+        saved = global_rng_state()
+        set_global_rng_state(self.state())
+        try:
+            yield
+        finally:
+            self.set_state(global_rng_state())
+            set_global_rng_state(saved)
+
+
+class LockstepPolicy(TensorDictModuleBase):
+    """K :class:`LinearGaussianPolicy` controllers on the K row blocks of one batch.
+
+    Where every reducer is affine the means are one batched product ``phi_k @ M_k + c_k``
+    ([K, E, m] x [K, m, a]); otherwise each trial's policy maps its block. Under RANDOM
+    exploration trial k's noise is drawn from ``generators[k]``, as many normals in the same
+    order as its single run draws from the global stream.
+    """
+
+    def __init__(self, policies: list[LinearGaussianPolicy], generators: list[torch.Generator]):
+        super().__init__()
+        first = policies[0]
+        if first.log_prob_key is not None:
+            raise ValueError("LockstepPolicy samples without log-probabilities")
+        self.policies = torch.nn.ModuleList(policies)
+        self.generators = generators
+        self.observation_key, self.action_key = first.observation_key, first.action_key
+        self.scale_key = first.head.scale_key
+        self.in_keys = list(first.in_keys)
+        self.out_keys = list(first.out_keys)
+        self._stacked: tuple | None = None
+
+    def _stacked_maps(self, width: int):
+        """(M [K, m, a], c [K, 1, a]), or None where a reducer is not affine or not of
+        ``width`` inputs; restacked only when a trial's map changed."""
+        maps = [policy._mean_map() for policy in self.policies]
+        if any(m is None or m[0].shape[0] != width for m in maps):
+            return None
+        cached = self._stacked
+        if cached is not None and all(a is b for a, b in zip(cached[0], maps, strict=True)):
+            return cached[1]
+        stacked = (torch.stack([m[0] for m in maps]), torch.stack([m[1] for m in maps])[:, None])
+        self._stacked = (maps, stacked)
+        return stacked
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = tensordict.get(self.observation_key)
+        trials = len(self.policies)
+        blocks = observation.reshape(trials, -1, observation.shape[-1])
+        stacked = (
+            self._stacked_maps(observation.shape[-1]) if observation.is_floating_point() else None
+        )
+        if stacked is not None:
+            M, c = stacked
+            locs = torch.baddbmm(c, blocks.to(M.dtype), M).unbind(0)
+        else:
+            locs = [
+                policy._loc_and_scale(block)[0]
+                for policy, block in zip(self.policies, blocks, strict=True)
+            ]
+        random = interaction_type() in (None, InteractionType.RANDOM)
+        scales, actions = [], []
+        for policy, generator, loc in zip(self.policies, self.generators, locs, strict=True):
+            scale = policy.head.scale_for(loc)
+            if not random:
+                action = loc
+            elif policy.head.is_diagonal:  # LinearGaussianPolicy's draw, from the trial's stream
+                action = loc + torch.empty_like(loc).normal_(generator=generator) * scale
+            else:  # MultivariateNormal.rsample's
+                eps = torch.empty_like(loc).normal_(generator=generator)
+                action = loc + torch.matmul(scale, eps.unsqueeze(-1)).squeeze(-1)
+            scales.append(scale)
+            actions.append(action)
+        rows = observation.shape[:-1]
+        tensordict.set("loc", torch.stack(locs).reshape(*rows, -1))
+        tensordict.set(self.scale_key, torch.stack(scales).reshape(*rows, *scales[0].shape[1:]))
+        tensordict.set(self.action_key, torch.stack(actions).reshape(*rows, -1))
+        return tensordict
+
+
+class EnvBlock:
+    """Block ``block`` of a block-seeded env, as a checkpoint sees an env: its generator states
+    are those of the env of the block's seed alone."""
+
+    def __init__(self, env, block: int):
+        self.env, self.block = env, block
+
+    def rng_state(self):
+        return self.env.rng_state(block=self.block)
+
+    def set_rng_state(self, states) -> None:
+        self.env.set_rng_state(states, block=self.block)
+
+
+@dataclass
+class Trial:
+    """One seed's run inside the lockstep: the single run's objects and its folder."""
+
+    seed: int
+    config: DictConfig
+    folder: Path
+    reducer: torch.nn.Module
+    head: torch.nn.Module
+    policy: LinearGaussianPolicy
+    stepper: object  # RefitStepper or ContextualRefitStepper
+    random: TrialRandom
+    log: object = None  # IterationLog
+    checkpointer: object = None
+    outputs: tuple = ()  # (metrics, tensorboard)
+    failure: str | None = None  # why it stopped early (error.txt)
+    stopped: bool = False  # converged or failed: no more refits, rows or checkpoints
+    summary: dict = field(default_factory=dict)
+
+
+class TrialStop:
+    """What a trial's IterationLog sees as its trainer: a stop ends that trial only."""
+
+    def __init__(self, trial: Trial):
+        self.trial = trial
+
+    def request_stop(self, reason: str | None = None) -> None:
+        self.trial.stopped = True
+
+
+def trial_blocks(batch: TensorDictBase, trials: int) -> TensorDictBase:
+    """The collector's [K * E, T] batch as [K, E, T]: block k is trial k's rows."""
+    return batch.reshape(trials, batch.shape[0] // trials, *batch.shape[1:])
+
+
+class LockstepStepper(OptimizationStepper):
+    """Each live trial's refit on its block, inside its own random streams. A trial whose
+    batch is not finite stops (``on_failure``); the others go on."""
+
+    def __init__(self, trials: list[Trial], on_failure):
+        self.trials = trials
+        self.on_failure = on_failure  # (trial, message) -> None
+
+    def step(self, trainer: Trainer, batch: TensorDictBase) -> TensorDictBase:
+        blocks = trial_blocks(batch, len(self.trials))
+        kls = []
+        for trial, block in zip(self.trials, blocks, strict=True):
+            if trial.stopped:
+                continue
+            with trial.random.active():
+                try:
+                    result = trial.stepper.step(trainer, block)
+                except NonFiniteBatchError as error:
+                    self.on_failure(trial, str(error))
+                    continue
+            kls.append(result.get("kl"))
+        kl = torch.stack(kls).nanmean() if kls else torch.tensor(math.nan)
+        return TensorDict(kl=kl)
+
+
+class LockstepEvaluation:
+    """One batched evaluation of all trials per due iteration, handed out trial by trial."""
+
+    def __init__(self, evaluate_all):
+        self.evaluate_all = evaluate_all  # () -> list of K result dicts
+        self._results: list | None = None
+
+    def invalidate(self) -> None:
+        self._results = None
+
+    def evaluator(self, index: int):
+        def evaluate() -> dict:
+            if self._results is None:
+                self._results = self.evaluate_all()
+            return self._results[index]
+
+        return evaluate
+
+
+class LockstepLog(TrainerHookBase):
+    """After each refit, at ``post_steps_log``: each live trial's row, then its checkpoint
+    (the single run's order), one progress bar; the run stops when every trial has."""
+
+    def __init__(self, trials: list[Trial], evaluation: LockstepEvaluation, progress):
+        self.trials = trials
+        self.evaluation = evaluation
+        self.progress = progress
+
+    def __call__(self, batch: TensorDictBase | None = None):
+        self.evaluation.invalidate()
+        blocks = trial_blocks(batch, len(self.trials))
+        for trial, block in zip(self.trials, blocks, strict=True):
+            if trial.stopped:
+                continue
+            trial.log(block)
+            trial.checkpointer()
+        live = [t for t in self.trials if t.failure is None]
+        if self.progress is not None:
+            self.progress.update(1)
+            returns = [t.log.last_row.get("train_return", math.nan) for t in live]
+            mean = sum(returns) / len(returns) if returns else math.nan
+            failed = len(self.trials) - len(live)
+            self.progress.set_postfix(
+                ret=f"{mean:.1f}", **({"failed": failed} if failed else {}), refresh=False
+            )
+        if all(t.stopped for t in self.trials):
+            self._trainer.request_stop("every trial stopped")
+
+    def register(self, trainer: Trainer, name: str = "lockstep_log"):
+        self._trainer = trainer
+        trainer.register_op("post_steps_log", self)
+
+    def state_dict(self):
+        return {}
+
+    def load_state_dict(self, state_dict):
+        pass
+
+
+# ------------------------------------------------------------------------------ the run
+def resume_points(trials: list[tuple[int, DictConfig, Path]]) -> dict[int, dict | None]:
+    """Each trial's checkpoint to continue from, all of one iteration (``resume=true``).
+
+    The trials checkpoint one after the other after each iteration, so a kill leaves some at
+    iteration n and the rest at n - 1, whose ``checkpoint.prev.pt`` is then of n - 1 too: the
+    run continues after the latest iteration every trial has.
+    """
+    from rwdr.checkpoint import (
+        PREVIOUS,
+        CheckpointError,
+        check_same_run,
+        latest_checkpoint,
+        load_checkpoint,
+    )
+
+    latest = {}
+    for seed, _, folder in trials:
+        path = latest_checkpoint(folder)
+        latest[seed] = (path, load_checkpoint(path)) if path is not None else None
+    if all(v is None for v in latest.values()):
+        return dict.fromkeys(latest)
+    common = min(v[1]["iteration"] if v is not None else 0 for v in latest.values())
+    points = {}
+    for seed, config, folder in trials:
+        if common == 0:
+            points[seed] = None
+            continue
+        path, state = latest[seed]
+        if state["iteration"] != common:
+            path = folder / PREVIOUS
+            state = load_checkpoint(path) if path.exists() else None
+            if state is None or state["iteration"] != common:
+                raise CheckpointError(
+                    f"{folder} has no checkpoint of iteration {common}, where the other trials "
+                    "stand: resume=false starts these trials over"
+                )
+        check_same_run(path, state["config"], config)
+        points[seed] = state
+    return points
+
+
+def run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str]) -> dict:
+    """``cfg.trials`` trials in lockstep; each writes its folder as a single run writes its
+    own. Finished trials are skipped with ``skip_finished``; a trial that fails is marked in
+    its folder (error.txt) while the others go on, and :class:`TrialsFailed` names it at the
+    end. Returns the job's overview: the trials' summaries by seed."""
+    import sys
+    import time
+
+    from tqdm.auto import tqdm
+
+    from rwdr.builders import (
+        EVAL_SEED_OFFSET,
+        algorithm_options,
+        build_reducer,
+        imitation_start,
+        make_collector,
+        make_components_drawer,
+        make_episode_drawer,
+        make_head,
+        make_stepper,
+        seed_everything,
+    )
+    from rwdr.checkpoint import Checkpointer, check_finished_run, latest_checkpoint
+    from rwdr.evaluate import evaluate_trials
+    from rwdr.hooks import IterationLog, run_summary
+    from rwdr.objectives import make_algorithm
+    from rwdr.policies import make_policy
+    from rwdr.recorder import open_run_outputs, write_summary
+
+    start = time.perf_counter()
+    device = torch.device(cfg.device)
+    pending = []
+    for seed in trial_seeds(cfg):
+        config, folder = trial_config(cfg, seed), trial_folder(run_dir, seed)
+        if cfg.skip_finished and (folder / "summary.json").exists():
+            check_finished_run(folder / "summary.json", config)
+            print(f"rwdr: {folder} is finished (summary.json exists): skipped", file=sys.stderr)
+            continue
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / ERROR_FILE).unlink(missing_ok=True)
+        pending.append((seed, config, folder))
+    if not pending:
+        return {"trials": {}, "wall_seconds": time.perf_counter() - start}
+    if cfg.baseline.name == "ddpg":
+        from rwdr.baselines.ddpg import run_ddpg_trials
+
+        summaries = run_ddpg_trials(cfg, task, [(seed, folder) for seed, _, folder in pending])
+        return {
+            "trials": dict(zip([s for s, _, _ in pending], summaries, strict=True)),
+            "wall_seconds": time.perf_counter() - start,
+        }
+
+    checkpoints = resume_points(pending) if cfg.resume else {s: None for s, _, _ in pending}
+    trials = []
+    for seed, config, folder in pending:  # each trial set up as the single run of its seed
+        checkpoint = checkpoints[seed]
+        seed_everything(seed)
+        reducer = build_reducer(config, task, pretrain=checkpoint is None).to(device)
+        head = make_head(config, reducer.n_components, task.n_actions).to(device)
+        policy = make_policy(reducer, head, return_log_prob=False)
+        algorithm = make_algorithm(config.algo.name, **algorithm_options(config))
+        stepper = make_stepper(config, task, algorithm, reducer, head)
+        if task.demonstrations is not None and checkpoint is None:
+            imitation_start(config, task, reducer, head)
+        random = TrialRandom(device)
+        trials.append(Trial(seed, config, folder, reducer, head, policy, stepper, random))
+    seeds = [t.seed for t in trials]
+    count = len(trials)
+    train_env = task.make_env(count * task.episodes, seeds)
+    eval_env = task.make_env(count * cfg.eval.episodes, [s + EVAL_SEED_OFFSET for s in seeds])
+    policy = LockstepPolicy([t.policy for t in trials], [t.random.generator for t in trials])
+    frames = count * task.episodes * task.horizon
+    collector = make_collector(train_env, policy, frames)
+    any_checkpoint = next((c for c in checkpoints.values() if c is not None), None)
+    done = any_checkpoint["iteration"] if any_checkpoint is not None else 0
+
+    def fail(trial: Trial, message: str) -> None:
+        kept = latest_checkpoint(trial.folder)
+        trial.failure = f"{message}; last good checkpoint kept: {kept or 'none yet'}"
+        trial.stopped = True
+        (trial.folder / ERROR_FILE).write_text(trial.failure + "\n")
+        print(f"rwdr: trial seed={trial.seed} stopped: {trial.failure}", file=sys.stderr)
+
+    trainer = Trainer(
+        collector=collector,
+        total_frames=max(cfg.iterations - done, 0) * frames,
+        frame_skip=1,
+        optim_steps_per_batch=1,
+        loss_module=trials[0].stepper.algorithm,
+        optimizer=None,
+        optimization_stepper=LockstepStepper(trials, fail),
+        progress_bar=False,
+        logger=None,
+    )
+    evaluation = LockstepEvaluation(
+        lambda: evaluate_trials(
+            eval_env, policy, task.horizon, count, task.success_keys, task.exclude_key
+        )
+    )
+    for index, trial in enumerate(trials):
+        checkpoint = checkpoints[trial.seed]
+        metrics, tensorboard, bar = open_run_outputs(
+            trial.folder,
+            trial.config,
+            list(task.success_keys),
+            "",
+            resumed_at=checkpoint["modules"]["log"] if checkpoint else None,
+            overrides=overrides,
+        )
+        bar.close()
+        trial.log = IterationLog(
+            trial.stepper,
+            evaluator=evaluation.evaluator(index),
+            recorder=metrics,
+            config=trial.config,
+            tensorboard=tensorboard,
+            components=make_components_drawer(
+                task, trial.reducer, tensorboard, cfg.log.components_shown
+            ),
+            episode=make_episode_drawer(trial.config, task, trial.policy, tensorboard),
+        )
+        trial.log._trainer = TrialStop(trial)
+        trial.checkpointer = Checkpointer(
+            trial.folder,
+            trial.config,
+            modules={
+                "reducer": trial.reducer,
+                "head": trial.head,
+                "stepper": trial.stepper,
+                "log": trial.log,
+            },
+            envs={"train": EnvBlock(train_env, index), "eval": EnvBlock(eval_env, index)},
+            log=trial.log,
+            random=trial.random,
+        )
+        trial.outputs = (metrics, tensorboard)
+    progress = tqdm(
+        total=cfg.iterations,
+        initial=done,
+        desc=f"{task.name} {cfg.reducer.name}/{cfg.algo.name} x {count} trials",
+        unit="it",
+        disable=not cfg.log.progress,
+        file=sys.stderr,
+    )
+    LockstepLog(trials, evaluation, progress).register(trainer)
+    try:
+        for trial in trials:
+            checkpoint = checkpoints[trial.seed]
+            if checkpoint is not None:  # after the collector's first reset, as a single run
+                trial.checkpointer.restore(checkpoint)
+                trial.stopped = trial.log.converged or trial.log.iteration >= cfg.iterations
+        if done == 0 and cfg.eval.at_start:
+            evaluation.invalidate()
+            for trial in trials:
+                trial.log.evaluate_start(trial.reducer.n_components)
+        if not all(t.stopped for t in trials):
+            trainer.train()
+    finally:
+        progress.close()
+        for trial in trials:
+            trial.outputs[0].close()
+
+    wall = time.perf_counter() - start
+    for trial in trials:
+        metrics, tensorboard = trial.outputs
+        if trial.failure is None:
+            trial.summary = run_summary(
+                trial.log, trial.reducer.n_components, task.success_keys, wall
+            )
+            write_summary(trial.folder / "summary.json", trial.summary, trial.config)
+        if tensorboard is not None:
+            tensorboard.close()
+    failed = [t for t in trials if t.failure is not None]
+    if failed:
+        names = "; ".join(f"seed={t.seed}: {t.failure}" for t in failed)
+        raise TrialsFailed(
+            f"{len(failed)} of {count} trials failed ({names}); the other trials finished"
+        )
+    return {"trials": {t.seed: t.summary for t in trials}, "wall_seconds": wall}
