@@ -59,10 +59,11 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [seed, resume, skip_finished, log.progress]
+        exclude_keys: [seed, trials, resume, skip_finished, log.progress]
   run:
     dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}_${task.name}_${reducer.name}_${algo.name}_s${seed}
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d_%H-%M-%S}
-    # <the overrides>/seed=<k>, e.g. reducer=pca/seed=0 (rwdr.config.job_subdir)
-    subdir: ${rwdr_job_subdir:${hydra.job.override_dirname},${seed}}
+    # <the overrides>/seed=<k>, e.g. reducer=pca/seed=0; with trials=K <the overrides>/seeds=<k>-<k+K-1>
+    # (rwdr.config.job_subdir)
+    subdir: ${rwdr_job_subdir:${hydra.job.override_dirname},${seed},${trials}}

@@ -213,8 +213,10 @@ class Config:
 SUBDIR_MAX_CHARS = 100  # longer override lists are cut and told apart by a hash
 
 
-def job_subdir(overrides: str, seed: Any) -> str:
-    """A sweep job's sub-folder: ``<overrides>/seed=<k>``, or ``seed=<k>`` without overrides.
+def job_subdir(overrides: str, seed: Any, trials: Any = 1) -> str:
+    """A sweep job's sub-folder: ``<overrides>/seed=<k>``, or ``seed=<k>`` without overrides;
+    a job of ``trials=K`` trials in lockstep: ``<overrides>/seeds=<k>-<k+K-1>`` (its trials
+    write ``seed=<s>/`` inside).
 
     ``/`` in a value becomes ``_``, so no value places a job outside the sweep folder; a long
     override list is cut and ended with a hash of the whole.
@@ -226,6 +228,8 @@ def job_subdir(overrides: str, seed: Any) -> str:
         'seed=3'
         >>> job_subdir("task.id=../../x", 1)
         'task.id=.._.._x/seed=1'
+        >>> job_subdir("reducer=pca", 0, 20)
+        'reducer=pca/seeds=0-19'
     """
     folder = str(overrides).replace("/", "_").replace("\\", "_")
     if folder in (".", ".."):
@@ -233,7 +237,11 @@ def job_subdir(overrides: str, seed: Any) -> str:
     if len(folder) > SUBDIR_MAX_CHARS:
         digest = hashlib.sha1(folder.encode()).hexdigest()[:8]
         folder = f"{folder[: SUBDIR_MAX_CHARS - 9]}-{digest}"
-    return f"{folder}/seed={seed}" if folder else f"seed={seed}"
+    if int(trials) > 1:
+        last = f"seeds={seed}-{int(seed) + int(trials) - 1}"
+    else:
+        last = f"seed={seed}"
+    return f"{folder}/{last}" if folder else last
 
 
 def register_configs() -> None:

@@ -2,12 +2,22 @@
 
 from __future__ import annotations
 
+import json
+import os
+import shutil
+import signal
+import time
+from pathlib import Path
+
 import pytest
 import torch
 
+from rwdr.checkpoint import CHECKPOINT, PREVIOUS, load_checkpoint
 from rwdr.envs.lqr import LQRParams, RedundantLQREnv
 from rwdr.envs.pixelworld import PixelWorldEnv, PixelWorldParams
 from rwdr.envs.specs import seed_blocks
+from tests.support.cli import TINY_PIXELWORLD, read_metrics, rwdr_train_in_process
+from tests.test_reliability import start_run
 
 SEEDS = [3, 0, 11]
 
@@ -121,3 +131,147 @@ def _same(states: list, expected: list) -> bool:
         torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b
         for a, b in zip(states, expected, strict=True)
     )
+
+
+# -- runs ------------------------------------------------------------------------------------
+LQR = ["task=lqr", "reducer=rwpca", "iterations=8", "eval.every=3", "eval.episodes=20"]
+LQR += ["log.progress=false", "log.tensorboard=false"]
+TINY = [*TINY_PIXELWORLD, "reducer=rwpca", "iterations=3", "log.tensorboard=false"]
+
+
+def _comparable_metrics(folder: Path) -> list[dict]:
+    return [{k: v for k, v in row.items() if k != "seconds"} for row in read_metrics(folder, True)]
+
+
+def _comparable_summary(folder: Path) -> dict:
+    summary = json.loads((folder / "summary.json").read_text())
+    summary["config"].pop("trials")
+    summary["config"]["log"].pop("progress")
+    return {k: v for k, v in summary.items() if k != "wall_seconds"}
+
+
+def _train(*overrides) -> str:
+    code, stderr = rwdr_train_in_process(*overrides)
+    assert code in (0, None), stderr[-3000:]
+    return stderr
+
+
+@pytest.fixture(scope="module")
+def singles(tmp_path_factory):
+    """Single runs of seeds 0, 1, 2 of the LQR and the tiny pixelworld configs."""
+    root = tmp_path_factory.mktemp("singles")
+    for name, overrides in (("lqr", LQR), ("pixelworld", TINY)):
+        for seed in range(3):
+            _train(*overrides, f"seed={seed}", f"hydra.run.dir={root / name / str(seed)}")
+    return root
+
+
+@pytest.mark.parametrize(("name", "overrides"), [("lqr", LQR), ("pixelworld", TINY)])
+def test_trials_in_lockstep_are_bit_identical_to_single_runs(singles, tmp_path, name, overrides):
+    """Each trial of ``trials=3`` writes its seed's single-run metrics and summary exactly (bar
+    the wall time): the same env rows, the same noise draws, the same refits."""
+    _train(*overrides, "seed=0", "trials=3", f"hydra.run.dir={tmp_path}")
+    for seed in range(3):
+        trial, single = tmp_path / f"seed={seed}", singles / name / str(seed)
+        assert _comparable_metrics(trial) == _comparable_metrics(single)
+        assert _comparable_summary(trial) == _comparable_summary(single)
+        assert (trial / "checkpoint.pt").exists()
+
+
+def test_a_trial_does_not_leak_into_the_others(singles, tmp_path):
+    """Trials 0 and 1 are the same with or without trial 2 beside them, and with trial 2's seed
+    shifted (seed=1 trials=2 runs seeds 1 and 2: seed 1 equals its single run)."""
+    _train(*LQR, "seed=0", "trials=2", f"hydra.run.dir={tmp_path / 'two'}")
+    _train(*LQR, "seed=1", "trials=2", f"hydra.run.dir={tmp_path / 'shifted'}")
+    for seed in (0, 1):
+        assert _comparable_metrics(tmp_path / "two" / f"seed={seed}") == _comparable_metrics(
+            singles / "lqr" / str(seed)
+        )
+    assert _comparable_metrics(tmp_path / "shifted" / "seed=1") == _comparable_metrics(
+        singles / "lqr" / "1"
+    )
+
+
+def test_resume_after_trials_stopped_at_different_iterations(singles, tmp_path):
+    """A kill between two trials' checkpoints leaves trial 2 an iteration behind: resume
+    continues every trial after the latest iteration they all have (the others' .prev)."""
+    _train(*LQR, "seed=0", "trials=3", f"hydra.run.dir={tmp_path}", "iterations=4")
+    behind = tmp_path / "seed=2"
+    os.replace(behind / PREVIOUS, behind / CHECKPOINT)  # trial 2 still at iteration 3
+    for folder in tmp_path.glob("seed=*"):
+        (folder / "summary.json").unlink()
+    stderr = _train(*LQR, "seed=0", "trials=3", "resume=true", f"hydra.run.dir={tmp_path}")
+    assert "Traceback" not in stderr
+    for seed in range(3):
+        assert load_checkpoint(tmp_path / f"seed={seed}" / CHECKPOINT)["iteration"] == 8
+        assert _comparable_metrics(tmp_path / f"seed={seed}") == _comparable_metrics(
+            singles / "lqr" / str(seed)
+        )
+
+
+def test_a_failing_trial_stops_alone(singles, tmp_path, monkeypatch):
+    """Trial 1's batch of iteration 2 is made non-finite: it stops with its error.txt and last
+    good checkpoint, trials 0 and 2 finish as their single runs, and the job exits 3."""
+    import rwdr.refit
+
+    calls = {"n": 0}
+    original = rwdr.refit.check_finite_batch
+
+    def faulty(samples, iteration):
+        calls["n"] += 1
+        if calls["n"] == 5:  # iteration 2, the second trial
+            samples.get(("next", "reward"))[0] = float("nan")
+        original(samples, iteration)
+
+    monkeypatch.setattr(rwdr.refit, "check_finite_batch", faulty)
+    code, stderr = rwdr_train_in_process(*LQR, "seed=0", "trials=3", f"hydra.run.dir={tmp_path}")
+    assert code == 3 and "Traceback" not in stderr
+    assert "1 of 3 trials failed" in stderr.strip().splitlines()[-1]
+    failed = tmp_path / "seed=1"
+    assert "iteration 2" in (failed / "error.txt").read_text()
+    assert not (failed / "summary.json").exists()
+    assert load_checkpoint(failed / CHECKPOINT)["iteration"] == 1
+    for seed in (0, 2):
+        assert _comparable_metrics(tmp_path / f"seed={seed}") == _comparable_metrics(
+            singles / "lqr" / str(seed)
+        )
+
+
+def test_skip_finished_runs_only_the_unfinished_trials(singles, tmp_path):
+    """The rerun of a trials=3 job with one trial missing runs that trial alone (its single
+    run, exactly) and leaves the finished ones untouched."""
+    _train(*LQR, "seed=0", "trials=3", f"hydra.run.dir={tmp_path}")
+    shutil.rmtree(tmp_path / "seed=1")
+    before = (tmp_path / "seed=0" / "metrics.csv").stat().st_mtime_ns
+    stderr = _train(*LQR, "seed=0", "trials=3", "skip_finished=true", f"hydra.run.dir={tmp_path}")
+    assert stderr.count("skipped") == 2
+    assert (tmp_path / "seed=0" / "metrics.csv").stat().st_mtime_ns == before
+    assert _comparable_metrics(tmp_path / "seed=1") == _comparable_metrics(singles / "lqr" / "1")
+
+
+def test_trials_are_refused_for_a_gymnasium_task(tmp_path):
+    code, stderr = rwdr_train_in_process(
+        "task=gym", "trials=2", "log.progress=false", f"hydra.run.dir={tmp_path}"
+    )
+    assert code == 2 and "trials > 1" in stderr.strip().splitlines()[-1]
+
+
+def test_killed_trials_resume_to_the_metrics_of_an_uninterrupted_run(singles, tmp_path):
+    """SIGKILL a trials=3 run (fresh interpreter) once trial 2 has 3 rows, resume it: every
+    trial's metrics equal its single run's."""
+    overrides = [*LQR, "seed=0", "trials=3", f"hydra.run.dir={tmp_path}"]
+    process = start_run(*overrides)
+    deadline = time.monotonic() + 300
+    while process.poll() is None and time.monotonic() < deadline:
+        metrics = tmp_path / "seed=2" / "metrics.csv"
+        if metrics.exists() and len(read_metrics(tmp_path / "seed=2")) >= 3:
+            process.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.01)
+    process.wait(timeout=60)
+    assert process.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    _train(*overrides, "resume=true")
+    for seed in range(3):
+        assert _comparable_metrics(tmp_path / f"seed={seed}") == _comparable_metrics(
+            singles / "lqr" / str(seed)
+        )

@@ -57,6 +57,7 @@ FINAL_SCORE_COLUMNS = final_score_columns(("delivery_rate", "coin_rate"))
 DEFAULT_REPS = 2000
 DEFAULT_BOOTSTRAP_SEED = 0
 _SEED_DIR = re.compile(r"^seed=(-?\d+)$")
+_SEEDS_DIR = re.compile(r"^seeds=(\d+)-(\d+)$")  # a trials=K sweep job: seeds a..b in lockstep
 DEFAULT_METHOD = "custom"  # rwdr.config's ``method`` when no Fig. 4 preset (``+method=``) is set
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import _EVAL_RATE, _FINAL_RATE, _SEED_DIR, DEFAULT_METHOD, sort_rates
+from .common import _EVAL_RATE, _FINAL_RATE, _SEED_DIR, _SEEDS_DIR, DEFAULT_METHOD, sort_rates
 
 # --------------------------------------------------------------------------- reading runs
 
@@ -195,7 +195,8 @@ def _path_identity(run_dir: Path, root: Path) -> tuple[str | None, int | None]:
     for i in range(len(parts) - 1, -1, -1):
         m = _SEED_DIR.match(parts[i])
         if m:
-            method = parts[i - 1] if i > 0 else None
+            above = [p for p in parts[:i] if not _SEEDS_DIR.match(p)]  # a trials=K job's
+            method = above[-1] if above else None
             if method is not None and "=" in method:
                 pairs = _pairs(method)
                 method = pairs.get("method") if len(pairs) == 1 else None
@@ -275,7 +276,17 @@ def label_by_overrides(runs: Sequence[Run]) -> None:
 
 
 def _is_run_dir(path: Path) -> bool:
-    return any((path / name).exists() for name in ("metrics.csv", "summary.json", ".hydra"))
+    if any((path / name).exists() for name in ("metrics.csv", "summary.json")):
+        return True
+    return (path / ".hydra").is_dir() and not _is_lockstep_job(path)
+
+
+def _is_lockstep_job(path: Path) -> bool:
+    """A ``trials=K`` job folder: its runs are its ``seed=<k>`` sub-folders."""
+    try:
+        return any(_SEED_DIR.match(c.name) and c.is_dir() for c in path.iterdir())
+    except OSError:
+        return False
 
 
 def discover_runs(root: Path) -> list[Run]:
@@ -324,6 +335,8 @@ def load_run(run_dir: Path, root: Path) -> Run:
     seed = path_seed if path_seed is not None else config_seed
     name = run_dir.relative_to(root).as_posix() if run_dir != root else "."
     overrides = read_overrides(run_dir)
+    if overrides is None and _SEED_DIR.match(run_dir.name) and _is_lockstep_job(run_dir.parent):
+        overrides = read_overrides(run_dir.parent)  # a trial of a trials=K job: the job's
     return Run(
         run_dir, method, seed, metrics, summary, notes, name, overrides, path_method is not None
     )
