@@ -44,31 +44,41 @@ bench: $(STAMP)
 bench-env: $(STAMP)
 	$(PY) -m rwdr.envs.bench
 
-# Fig. 4: six methods x SEEDS seeds, one job per core, resumable (finished runs are skipped).
-# Seeds are the outer loop, so an interrupted sweep has the same seeds for every method.
+# Fig. 4: six methods x SEEDS seeds. A job runs SEED_BLOCK seeds of one method in lockstep (trials=,
+# one process: docs/method.md, "Trials in lockstep"); jobs run one per core; SEEDS must be a multiple
+# of SEED_BLOCK. DDPG runs its own blocks of DDPG_BLOCK seeds (each trial holds a replay buffer of up
+# to 0.9 GB). Resumable: finished trials are skipped, interrupted ones resume from their checkpoints.
+# Trials land in $(SWEEP_DIR)/<method>/seeds=<a>-<b>/seed=<k>/.
 SWEEP_DIR ?= outputs/reproduce/pixelworld
 SEEDS ?= 20
-METHODS ?= none,pre_pca,cmi,pca,rwpca,ddpg
+SEED_BLOCK ?= $(SEEDS)
+DDPG_BLOCK ?= $(shell [ $(SEEDS) -lt 5 ] && echo $(SEEDS) || echo 5)
+check_blocks = $(if $(filter-out 0,$(shell expr $(1) % $(2))),$(error $(1) seeds do not split into blocks of $(2)))
+METHODS ?= none,pre_pca,cmi,pca,rwpca
 REPRO_ARGS ?= iterations=50 eval.every=5
+SWEEP_LAYOUT = skip_finished=true resume=true log.progress=false hydra.sweep.dir=$(SWEEP_DIR) \
+	'hydra.sweep.subdir="$${rwdr_job_subdir:$${method},$${seed},$${trials}}"'
 reproduce-pixelworld: $(STAMP)
-	$(PY) -m rwdr.train -m hydra/launcher=parallel 'seed=range(0,$(SEEDS))' +method=$(METHODS) \
-		skip_finished=true resume=true log.progress=false $(REPRO_ARGS) \
-		hydra.sweep.dir=$(SWEEP_DIR) 'hydra.sweep.subdir="$${method}/seed=$${seed}"'
+	$(call check_blocks,$(SEEDS),$(SEED_BLOCK))$(call check_blocks,$(SEEDS),$(DDPG_BLOCK))
+	$(PY) -m rwdr.train -m hydra/launcher=parallel 'seed=range(0,$(SEEDS),$(SEED_BLOCK))' \
+		trials=$(SEED_BLOCK) +method=$(METHODS) $(REPRO_ARGS) $(SWEEP_LAYOUT)
+	$(PY) -m rwdr.train -m hydra/launcher=parallel 'seed=range(0,$(SEEDS),$(DDPG_BLOCK))' \
+		trials=$(DDPG_BLOCK) +method=ddpg $(REPRO_ARGS) $(SWEEP_LAYOUT)
 	$(PY) -m rwdr.report $(SWEEP_DIR) --expected-seeds $(SEEDS)
 
-# Fig. 5: five methods x TB_TRIALS trials on tetherball, resumable like reproduce-pixelworld. Jobs run
-# one per core, so each simulates on one thread (task.nthread=1); seeds are the outer loop, so an
-# interrupted sweep has the same trials for every method.
+# Fig. 5: five methods x TB_TRIALS trials on tetherball, in lockstep blocks like reproduce-pixelworld.
+# Jobs run one per core, so each simulates on one thread (task.nthread=1).
 TB_SWEEP_DIR ?= outputs/reproduce/tetherball
 TB_TRIALS ?= 10
+TB_BLOCK ?= $(TB_TRIALS)
 TB_METHODS ?= none,pre_pca,cmi,pca,rwpca
 TB_ARGS ?=
 TB_TASK ?= tetherball
 reproduce-tetherball: $(STAMP)
+	$(call check_blocks,$(TB_TRIALS),$(TB_BLOCK))
 	$(PY) -m rwdr.train -m hydra/launcher=parallel task=$(TB_TASK) task.nthread=1 \
-		'seed=range(0,$(TB_TRIALS))' +method=$(TB_METHODS) skip_finished=true resume=true \
-		log.progress=false $(TB_ARGS) hydra.sweep.dir=$(TB_SWEEP_DIR) \
-		'hydra.sweep.subdir="$${method}/seed=$${seed}"'
+		'seed=range(0,$(TB_TRIALS),$(TB_BLOCK))' trials=$(TB_BLOCK) +method=$(TB_METHODS) \
+		$(TB_ARGS) $(subst $(SWEEP_DIR),$(TB_SWEEP_DIR),$(SWEEP_LAYOUT))
 	$(PY) -m rwdr.report $(TB_SWEEP_DIR) --expected-seeds $(TB_TRIALS) --title "Tetherball (Fig. 5)"
 
 report: $(STAMP)

@@ -6,13 +6,14 @@ stepper, iteration log, checkpoint and output folder (``<run dir>/seed=<s>/``), 
 config with ``seed=s``. What the trials share is the simulation: one env of K x episodes rows,
 block k seeded as the env of seed s_k alone (:func:`rwdr.envs.specs.seed_blocks`), sampled by
 one Collector through :class:`LockstepPolicy` (one batched [K, m, a] matmul a step, each
-trial's noise from its own generator), and evaluated in one batched episode set. The refits
-loop over the trials, each inside its own random streams (:class:`TrialRandom`).
+trial's noise from its own generator). The refits and the evaluations loop over the trials,
+each refit inside its trial's own random streams (:class:`TrialRandom`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -243,36 +244,15 @@ class LockstepStepper(OptimizationStepper):
         return TensorDict(kl=kl)
 
 
-class LockstepEvaluation:
-    """One batched evaluation of all trials per due iteration, handed out trial by trial."""
-
-    def __init__(self, evaluate_all):
-        self.evaluate_all = evaluate_all  # () -> list of K result dicts
-        self._results: list | None = None
-
-    def invalidate(self) -> None:
-        self._results = None
-
-    def evaluator(self, index: int):
-        def evaluate() -> dict:
-            if self._results is None:
-                self._results = self.evaluate_all()
-            return self._results[index]
-
-        return evaluate
-
-
 class LockstepLog(TrainerHookBase):
     """After each refit, at ``post_steps_log``: each live trial's row, then its checkpoint
     (the single run's order), one progress bar; the run stops when every trial has."""
 
-    def __init__(self, trials: list[Trial], evaluation: LockstepEvaluation, progress):
+    def __init__(self, trials: list[Trial], progress):
         self.trials = trials
-        self.evaluation = evaluation
         self.progress = progress
 
     def __call__(self, batch: TensorDictBase | None = None):
-        self.evaluation.invalidate()
         blocks = trial_blocks(batch, len(self.trials))
         for trial, block in zip(self.trials, blocks, strict=True):
             if trial.stopped:
@@ -367,7 +347,7 @@ def run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str]) -> di
         seed_everything,
     )
     from rwdr.checkpoint import Checkpointer, check_finished_run, latest_checkpoint
-    from rwdr.evaluate import evaluate_trials
+    from rwdr.evaluate import evaluate
     from rwdr.hooks import IterationLog, run_summary
     from rwdr.objectives import make_algorithm
     from rwdr.policies import make_policy
@@ -413,7 +393,9 @@ def run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str]) -> di
     seeds = [t.seed for t in trials]
     count = len(trials)
     train_env = task.make_env(count * task.episodes, seeds)
-    eval_env = task.make_env(count * cfg.eval.episodes, [s + EVAL_SEED_OFFSET for s in seeds])
+    # Evaluation trial by trial, each on its own env as in its single run: 1000 pixelworld rows
+    # a step stay in the cache, K x 1000 would not (measured 3x slower a row at K = 10).
+    eval_envs = [task.make_env(cfg.eval.episodes, s + EVAL_SEED_OFFSET) for s in seeds]
     policy = LockstepPolicy([t.policy for t in trials], [t.random.generator for t in trials])
     frames = count * task.episodes * task.horizon
     collector = make_collector(train_env, policy, frames)
@@ -438,11 +420,6 @@ def run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str]) -> di
         progress_bar=False,
         logger=None,
     )
-    evaluation = LockstepEvaluation(
-        lambda: evaluate_trials(
-            eval_env, policy, task.horizon, count, task.success_keys, task.exclude_key
-        )
-    )
     for index, trial in enumerate(trials):
         checkpoint = checkpoints[trial.seed]
         metrics, tensorboard, bar = open_run_outputs(
@@ -456,7 +433,14 @@ def run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str]) -> di
         bar.close()
         trial.log = IterationLog(
             trial.stepper,
-            evaluator=evaluation.evaluator(index),
+            evaluator=functools.partial(
+                evaluate,
+                eval_envs[index],
+                trial.policy,
+                task.horizon,
+                task.success_keys,
+                task.exclude_key,
+            ),
             recorder=metrics,
             config=trial.config,
             tensorboard=tensorboard,
@@ -475,7 +459,7 @@ def run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str]) -> di
                 "stepper": trial.stepper,
                 "log": trial.log,
             },
-            envs={"train": EnvBlock(train_env, index), "eval": EnvBlock(eval_env, index)},
+            envs={"train": EnvBlock(train_env, index), "eval": eval_envs[index]},
             log=trial.log,
             random=trial.random,
         )
@@ -488,7 +472,7 @@ def run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str]) -> di
         disable=not cfg.log.progress,
         file=sys.stderr,
     )
-    LockstepLog(trials, evaluation, progress).register(trainer)
+    LockstepLog(trials, progress).register(trainer)
     try:
         for trial in trials:
             checkpoint = checkpoints[trial.seed]
@@ -496,7 +480,6 @@ def run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str]) -> di
                 trial.checkpointer.restore(checkpoint)
                 trial.stopped = trial.log.converged or trial.log.iteration >= cfg.iterations
         if done == 0 and cfg.eval.at_start:
-            evaluation.invalidate()
             for trial in trials:
                 trial.log.evaluate_start(trial.reducer.n_components)
         if not all(t.stopped for t in trials):
