@@ -9,7 +9,9 @@ writes the tables to ``docs/benchmarks.md``:
 4. the rwPCA fit against scikit-learn's PCA;
 5. batched pixelworld against Gymnasium's SyncVectorEnv;
 6. the wall time of one trial per Fig. 4 method, and the projected time of the whole sweep;
-7. the peak memory of pixelworld runs.
+7. the peak memory of pixelworld runs;
+8. trials in lockstep: collection and one iteration per trial at K = 1, 5, 10, 20, and the
+   measured wall time of the full Fig. 4 sweep.
 
 The machine is shared and noisy: each comparison runs both sides in turn, ``--repeats`` times,
 and reports the medians and their ratio. ``--quick`` shrinks every size (a smoke run whose
@@ -45,6 +47,7 @@ from rwdr.bench.common import (
 from rwdr.bench.dual import item_dual
 from rwdr.bench.env import item_env
 from rwdr.bench.iteration import item_iteration
+from rwdr.bench.lockstep import item_lockstep
 from rwdr.bench.memory import item_memory
 from rwdr.bench.rwpca import item_rwpca
 from rwdr.bench.sweep import item_sweep
@@ -119,7 +122,7 @@ def main(argv=None) -> str:
     parser.add_argument("--repeats", type=int, default=None, help="timed repeats per side")
     parser.add_argument("--output", type=Path, default=ROOT / "docs" / "benchmarks.md")
     parser.add_argument(
-        "--items", type=str, default="1,2,3,4,5,6,7", help="comma-separated items to run"
+        "--items", type=str, default="1,2,3,4,5,6,7,8", help="comma-separated items to run"
     )
     args = parser.parse_args(argv)
     sizes = QUICK if args.quick else FULL
@@ -153,6 +156,8 @@ def main(argv=None) -> str:
         progress(item_sweep(sizes))
     if 7 in items:
         progress(item_memory(sizes))
+    if 8 in items:
+        progress(item_lockstep(samples, sizes, args.repeats))
     report = render(args, sizes, sections)
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(report)

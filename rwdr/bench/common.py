@@ -45,6 +45,8 @@ class Sizes:
     memory_iterations: int = 2
     memory_limit_gb: float = 2.0
     scipy_max_iter: int = 15000  # item 3
+    lockstep_trials: tuple[int, ...] = (1, 5, 10, 20)  # item 8
+    lockstep_iterations: int = 5
 
 
 FULL = Sizes(
@@ -70,6 +72,8 @@ QUICK = Sizes(
     memory_runs=("rwpca",),
     memory_iterations=1,
     scipy_max_iter=20,
+    lockstep_trials=(1, 2),
+    lockstep_iterations=3,
 )
 
 

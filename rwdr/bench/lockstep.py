@@ -1,0 +1,176 @@
+"""Item 8: trials in lockstep: collection and one full iteration per trial at K trials, side by
+side, and the measured wall time of the whole Fig. 4 sweep."""
+
+from __future__ import annotations
+
+import csv
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from rwdr.bench.common import (
+    ROOT,
+    Section,
+    Sizes,
+    fitted_rwpca,
+    median,
+    pixelworld_config,
+    spread,
+    table,
+    yes_no,
+)
+from rwdr.builders import make_collector
+from rwdr.envs.pixelworld import PixelWorldEnv
+from rwdr.lockstep import LockstepPolicy
+from rwdr.policies import LinearGaussianHead, make_policy
+from rwdr.train import run
+
+# The full-protocol sweep's timing, written by docs/results/commands/run_fig4_lockstep.sh.
+SWEEP_TIMING = ROOT / "docs" / "results" / "fig4_lockstep" / "timing.json"
+
+
+def collection_seconds(samples, trials: int, sizes: Sizes, repeats: int) -> list[float]:
+    """Seconds per batch of ``trials`` trials' rows (rwPCA features fitted on a first batch,
+    each trial its own controller and noise stream), one warm-up batch first."""
+    reducer = fitted_rwpca(samples)
+    policies = [
+        make_policy(reducer, LinearGaussianHead(reducer.n_components, 2), return_log_prob=False)
+        for _ in range(trials)
+    ]
+    generators = [torch.Generator().manual_seed(k) for k in range(trials)]
+    env = PixelWorldEnv(trials * sizes.episodes, seed=list(range(trials)))
+    policy = LockstepPolicy(policies, generators)
+    collector = make_collector(env, policy, trials * sizes.episodes * sizes.horizon)
+    times = []
+    try:
+        batches = iter(collector)
+        next(batches)
+        for _ in range(repeats):
+            tick = time.perf_counter()
+            next(batches)
+            times.append(time.perf_counter() - tick)
+    finally:
+        collector.shutdown()
+    return times
+
+
+def iteration_seconds(sizes: Sizes, trials: int, folder: Path) -> list[float]:
+    """Seconds of each iteration of a ``trials=K`` rwPCA run (evaluation aside: only the last
+    iteration evaluates, and it is left out), from the first trial's metrics.csv."""
+    k = sizes.lockstep_iterations
+    cfg = pixelworld_config(
+        sizes, f"trials={trials}", f"iterations={k}", f"eval.every={k}", "eval.at_start=false"
+    )
+    folder.mkdir(parents=True, exist_ok=True)
+    run(cfg, folder)
+    first = folder / "seed=0" if trials > 1 else folder
+    with open(first / "metrics.csv") as file:
+        seconds = [float(row["seconds"]) for row in csv.DictReader(file)]
+    return seconds[1:-1] or seconds[:1]  # iteration 1 has the identity reducer
+
+
+def recorded_sweep() -> dict | None:
+    try:
+        return json.loads(SWEEP_TIMING.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def item_lockstep(samples, sizes: Sizes, repeats: int) -> Section:
+    rows, per_trial = [], {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for trials in sizes.lockstep_trials:
+            collect = collection_seconds(samples, trials, sizes, repeats)
+            iterate = iteration_seconds(sizes, trials, Path(tmp) / f"k{trials}")
+            per_trial[trials] = (median(collect) / trials, median(iterate) / trials)
+            print(
+                f"  [8] K={trials}: collection {per_trial[trials][0]:.3f} s a trial, "
+                f"iteration {per_trial[trials][1]:.3f} s a trial",
+                flush=True,
+            )
+            rows.append(
+                [
+                    trials,
+                    f"{median(collect):.2f} ({spread(collect)})",
+                    f"{per_trial[trials][0]:.3f}",
+                    f"{median(iterate):.2f} ({spread(iterate)})",
+                    f"{per_trial[trials][1]:.3f}",
+                ]
+            )
+    one, most = min(per_trial), max(per_trial)
+    speedup = per_trial[one][0] / per_trial[most][0]
+    sweep = recorded_sweep()
+    sweep_row = (
+        [
+            f"whole Fig. 4 sweep ({sweep['methods']} methods x {sweep['seeds']} seeds x "
+            f"{sweep['iterations']} it., 2 cores)",
+            f"{sweep['seconds'] / 60:.1f} min (measured, {sweep['date']}"
+            + (", partial" if sweep.get("partial") else "")
+            + ")",
+            "-",
+            "-",
+            "<= 45 min",
+            yes_no(sweep["seconds"] <= 45 * 60 and not sweep.get("partial")),
+        ]
+        if sweep
+        else ["whole Fig. 4 sweep", "not measured yet", "-", "-", "<= 45 min", "-"]
+    )
+    body = [
+        f"K trials of rwPCA + REPS in one process (`trials=K`), each {sizes.episodes} episodes x "
+        f"{sizes.horizon} steps a batch. Collection: one batch of all K trials' rows by the "
+        "Collector over the block-seeded env and `LockstepPolicy` (rwPCA features fitted on a "
+        f"first batch), median of {repeats} batches after a warm-up. Iteration: a "
+        f"{sizes.lockstep_iterations}-iteration `trials=K` run through `rwdr.train.run`; the "
+        "median of its iterations 2 .. n-1 (iteration 1 has the identity reducer; the last "
+        "evaluates). Per trial = the batch's or iteration's seconds / K.",
+        "",
+        *table(
+            [
+                "K",
+                "collection (s, range)",
+                "collection per trial (s)",
+                "iteration (s, range)",
+                "iteration per trial (s)",
+            ],
+            rows,
+        ),
+        "",
+        *table(
+            ["item", "measured", "baseline", "ratio", "target", "met?"],
+            [
+                [
+                    f"collection per trial, K = {most} vs K = {one}",
+                    f"{per_trial[most][0]:.3f} s",
+                    f"{per_trial[one][0]:.3f} s",
+                    f"{speedup:.1f}x faster",
+                    ">= 5x faster",
+                    yes_no(speedup >= 5),
+                ],
+                [
+                    f"one full iteration per trial at K = {most}",
+                    f"{per_trial[most][1]:.3f} s",
+                    f"{per_trial[one][1]:.3f} s (K = {one})",
+                    f"{per_trial[one][1] / per_trial[most][1]:.1f}x faster",
+                    "<= 0.35 s",
+                    yes_no(per_trial[most][1] <= 0.35),
+                ],
+                sweep_row,
+            ],
+        ),
+    ]
+    if sweep:
+        body += [
+            "",
+            f"The sweep: `{sweep['command']}` on this machine, {sweep['date']}, code "
+            f"{sweep['commit']}; its wall time from start to the report.",
+        ]
+    return Section(
+        "8. Trials in lockstep",
+        body,
+        f"collection {speedup:.1f}x faster a trial at K={most}; iteration "
+        f"{per_trial[most][1]:.3f} s a trial",
+        {"per_trial": per_trial},
+    )
