@@ -326,9 +326,25 @@ def resume_points(trials: list[tuple[int, DictConfig, Path]]) -> dict[int, dict 
 
 def run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str]) -> dict:
     """``cfg.trials`` trials in lockstep; each writes its folder as a single run writes its
-    own. Finished trials are skipped with ``skip_finished``; a trial that fails is marked in
-    its folder (error.txt) while the others go on, and :class:`TrialsFailed` names it at the
-    end. Returns the job's overview: the trials' summaries by seed."""
+    own, holding it (``rwdr.runlock``) as a single run does. Finished trials are skipped with
+    ``skip_finished``; a trial that fails is marked in its folder (error.txt) while the others
+    go on, and :class:`TrialsFailed` names it at the end. Returns the job's overview: the
+    trials' summaries by seed."""
+    from rwdr.config import ConfigError
+    from rwdr.runlock import RunFolderBusy, RunFolderLock
+
+    with contextlib.ExitStack() as held:
+
+        def hold(folder: Path) -> None:
+            try:
+                held.enter_context(RunFolderLock(folder))
+            except RunFolderBusy as error:  # a single run of this seed writes there
+                raise ConfigError(str(error)) from None
+
+        return _run_trials(cfg, run_dir, task, overrides, hold)
+
+
+def _run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str], hold) -> dict:
     import sys
     import time
 
@@ -358,6 +374,7 @@ def run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str]) -> di
     pending = []
     for seed in trial_seeds(cfg):
         config, folder = trial_config(cfg, seed), trial_folder(run_dir, seed)
+        hold(folder)
         if cfg.skip_finished and (folder / "summary.json").exists():
             check_finished_run(folder / "summary.json", config)
             print(f"rwdr: {folder} is finished (summary.json exists): skipped", file=sys.stderr)

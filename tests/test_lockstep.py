@@ -275,3 +275,12 @@ def test_killed_trials_resume_to_the_metrics_of_an_uninterrupted_run(singles, tm
         assert _comparable_metrics(tmp_path / f"seed={seed}") == _comparable_metrics(
             singles / "lqr" / str(seed)
         )
+
+
+def test_a_trial_folder_held_by_another_run_is_refused(tmp_path):
+    from rwdr.runlock import RunFolderLock
+
+    with RunFolderLock(tmp_path / "seed=1"):
+        code, stderr = rwdr_train_in_process(*LQR, "trials=3", f"hydra.run.dir={tmp_path}")
+    assert code == 2 and "in use by another rwdr run" in stderr.strip().splitlines()[-1]
+    assert not (tmp_path / "seed=0" / "metrics.csv").exists()
