@@ -1,8 +1,9 @@
 """Structured configs: the types Hydra checks, and the value checks it cannot express.
 
 The values live in ``conf/`` (YAML); these dataclasses only declare each key and its type, so a
-key that is misspelt or a value of the wrong type fails when Hydra composes the config. Checks
-of ranges and choices are in :func:`validate`, which names the key and what is allowed.
+key that is misspelt or a value of the wrong type fails when Hydra composes the config. What
+each key's value may be is declared once, in :data:`RANGES`; :func:`validate` checks every key
+against it and then the relations between keys, with one line naming the key.
 """
 
 from __future__ import annotations
@@ -11,13 +12,14 @@ import dataclasses
 import hashlib
 import inspect
 import math
+import os
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
 from rwdr.envs.lqr import LQRParams
 from rwdr.envs.pixelworld import PixelWorldParams
@@ -43,6 +45,114 @@ def conf_dir() -> Path:
 
 class ConfigError(ValueError):
     """A config value outside what is allowed; the message names the key."""
+
+
+# -- what each key allows ---------------------------------------------------------------------
+# One declaration per key of every schema (the RANGES table below): validate() checks a value
+# against it, and tests/test_config_catalogue.py derives out-of-range values from it.
+def _number_text(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else repr(x)
+
+
+@dataclass(frozen=True)
+class Number:
+    """A finite number (an integer where ``integer``) in [low, high], an end open where said;
+    None too where ``none`` says what None means. ``why``: the reason, told in the message.
+
+    Examples:
+        >>> bins = Number(low=2, integer=True, why="one bin carries no information")
+        >>> bins.allows(8), bins.allows(1), bins.describe()
+        (True, False, 'an integer >= 2 (one bin carries no information)')
+        >>> Number(low=0, high=1, low_open=True).describe()
+        'a number in (0, 1]'
+        >>> Number(low=0, low_open=True, none="off").allows(float("nan"))
+        False
+    """
+
+    low: float = -math.inf
+    high: float = math.inf
+    low_open: bool = False
+    high_open: bool = False
+    integer: bool = False
+    none: str | None = None
+    why: str = ""
+
+    def allows(self, value: Any) -> bool:
+        if value is None:
+            return self.none is not None
+        if isinstance(value, bool) or not isinstance(value, int if self.integer else int | float):
+            return False
+        if not math.isfinite(value):
+            return False
+        above = value > self.low if self.low_open else value >= self.low
+        below = value < self.high if self.high_open else value <= self.high
+        return above and below
+
+    def describe(self) -> str:
+        kind, article = ("integer", "an") if self.integer else ("number", "a")
+        low, high = _number_text(self.low), _number_text(self.high)
+        lowest = (self.low, self.low_open)
+        if self.high < math.inf:
+            left, right = "(" if self.low_open else "[", ")" if self.high_open else "]"
+            text = f"{article} {kind} in {left}{low}, {high}{right}"
+        elif self.low == -math.inf:
+            text = f"a finite {kind}"
+        elif lowest == (0, True) or (self.integer and lowest == (1, False)):
+            text = "a positive integer" if self.integer else "a positive finite number"
+        else:
+            sign = ">" if self.low_open else ">="
+            text = f"{article} {'' if self.integer else 'finite '}{kind} {sign} {low}"
+        if self.none is not None:
+            text += f", or null ({self.none})"
+        return f"{text} ({self.why})" if self.why else text
+
+
+@dataclass(frozen=True)
+class Items:
+    """A list of ``length`` entries (any length but 0 when None), each allowed by ``item``."""
+
+    item: Number
+    length: int | None = None
+    why: str = ""
+
+    def allows(self, value: Any) -> bool:
+        if not isinstance(value, ListConfig | list | tuple):
+            return False
+        size_ok = len(value) == self.length if self.length is not None else len(value) > 0
+        return size_ok and all(self.item.allows(v) for v in value)
+
+    def describe(self) -> str:
+        size = f"a list of {self.length} entries" if self.length is not None else "a non-empty list"
+        text = f"{size}, each {self.item.describe()}"
+        return f"{text} ({self.why})" if self.why else text
+
+
+@dataclass(frozen=True)
+class OneOf:
+    """One of ``options`` (compared in lower case where ``any_case``: a bool override of a str
+    key arrives as "True")."""
+
+    options: tuple[str, ...]
+    any_case: bool = False
+
+    def allows(self, value: Any) -> bool:
+        return (str(value).lower() if self.any_case else value) in self.options
+
+    def describe(self) -> str:
+        return f"one of {', '.join(self.options)}"
+
+
+@dataclass(frozen=True)
+class Unranged:
+    """A key any value of its type is valid for (Hydra checks the type), and why."""
+
+    reason: str
+
+    def allows(self, value: Any) -> bool:
+        return True
+
+    def describe(self) -> str:
+        return f"any value ({self.reason})"
 
 
 @dataclass
@@ -209,6 +319,183 @@ class Config:
     resume: bool = False  # continue the run folder's last checkpoint.pt (if any)
 
 
+POSITIVE_INTEGER = Number(low=1, integer=True)
+COUNT = Number(low=0, integer=True)
+POSITIVE = Number(low=0, low_open=True)
+NON_NEGATIVE = Number(low=0)
+FINITE = Number()
+FRACTION = Number(low=0, high=1, low_open=True)
+UNIT = Number(low=0, high=1)  # a coordinate of the unit square
+SEED = Number(low=0, high=2**32, high_open=True, integer=True, why="NumPy's seed range")
+CPUS = os.cpu_count() or 1
+THREADS = Number(low=1, high=CPUS, integer=True, why="the CPUs here; more would only contend")
+BOOL = Unranged("true or false: Hydra checks the type")
+NO_UPDATE = "NaN or inf would skip every update"
+
+# What each key of each schema allows: validate() checks it, and the catalogue test derives an
+# invalid value of every key from it. A key any value is valid for says why (Unranged), so that
+# a new key without an entry fails that test. A subclass's entry wins over its base's.
+RANGES: dict[type, dict[str, Number | Items | OneOf | Unranged]] = {
+    Config: {
+        "seed": SEED,
+        "device": Unranged("cpu or cuda[:N], checked with the CUDA devices present"),
+        "threads": THREADS,
+        "iterations": POSITIVE_INTEGER,
+        "kl_stop": POSITIVE,
+        "stop_on_convergence": BOOL,
+        "method": Unranged(
+            "set by +method=<preset> (Hydra refuses another); checked against "
+            "reducer= and baseline= by check_overrides_apply"
+        ),
+        "skip_finished": BOOL,
+        "resume": BOOL,
+    },
+    TaskConf: {
+        "name": OneOf(TASKS),
+        "episodes": POSITIVE_INTEGER,
+        "horizon": POSITIVE_INTEGER,
+    },
+    GymTaskConf: {
+        "horizon": Number(low=1, integer=True, none="the env's max_episode_steps"),
+        "id": Unranged("a Gymnasium id, checked when Gymnasium makes it"),
+        "kwargs": Unranged("passed to gymnasium.make, which checks them"),
+    },
+    PixelWorldTaskConf: {
+        "coin": Items(UNIT, length=2, why="an (x, y) point of the unit square"),
+        "goal": Items(UNIT, length=2, why="an (x, y) point of the unit square"),
+        "reach_radius": POSITIVE,
+        "wall_y": Number(low=0, high=1, low_open=True, high_open=True),
+        "hole_width": Number(low=0, high=1, low_open=True),
+        "hole_speed": FINITE,
+        "max_speed": POSITIVE,
+        "start_margin": Number(low=0, high=0.5, high_open=True, why="the start band's half-width"),
+        "cell_size": POSITIVE,
+        "grid_size": POSITIVE_INTEGER,
+        "pickup_reward": FINITE,
+        "delivery_reward": FINITE,
+        "penalty": FINITE,
+        "background_value": FINITE,
+        "wall_value": FINITE,
+        "agent_value": FINITE,
+        "goal_value": FINITE,
+        "coin_value": FINITE,
+        "pixel_noise": NON_NEGATIVE,
+    },
+    LQRTaskConf: {
+        "state_dim": POSITIVE_INTEGER,
+        "action_dim": POSITIVE_INTEGER,
+        "redundant_features": COUNT,
+        "feature_noise": NON_NEGATIVE,
+        "action_cost": NON_NEGATIVE,
+        "init_range": POSITIVE,
+        "max_action": POSITIVE,
+        "dt": POSITIVE,
+        "mixing_seed": SEED,
+        "irrelevant_dim": COUNT,
+        "irrelevant_features": COUNT,
+        "walk_std": NON_NEGATIVE,
+    },
+    TetherballTaskConf: {
+        "keep_episodes": POSITIVE_INTEGER,
+        "demonstrations": POSITIVE_INTEGER,
+        "exploration": POSITIVE,
+        "nthread": THREADS,
+        "standardize": BOOL,
+        "standardize_samples": POSITIVE_INTEGER,
+        "min_window": POSITIVE_INTEGER,
+        "params": Unranged("TetherballParams fields, checked by TetherballParams.from_kwargs"),
+    },
+    ReducerConf: {
+        "name": OneOf(REDUCERS),
+        "explained_variance": FRACTION,
+        "dims_rule": OneOf(DIMS_RULES),
+        "controller_kl_fraction": POSITIVE,
+        "weighting": OneOf(WEIGHTINGS),
+        "max_components": Number(low=1, integer=True, none="no cap"),
+        "landmarks": POSITIVE_INTEGER,
+        "bandwidth": Number(low=0, low_open=True, none="the median heuristic"),
+        "pretrain_samples": Number(low=0, integer=True, why="0: one batch's steps"),
+        "k": Number(low=1, integer=True, none="the dimension PCA finds on the first batch"),
+        "bins": Number(low=2, integer=True, why="one bin carries no information"),
+    },
+    AlgoConf: {
+        "name": OneOf(ALGORITHMS),
+        "epsilon": POSITIVE,  # reps: also below log N, see validate()
+        "advantage": OneOf(ADVANTAGES),
+        "ridge": Number(low=0, why=NO_UPDATE),
+        "standardize": BOOL,
+        "time_features": BOOL,
+        "beta": POSITIVE,
+    },
+    DualSolverConf: {  # as DualSolverOptions checks them (eta_min < eta_max: validate())
+        "max_iter": POSITIVE_INTEGER,
+        "max_restarts": COUNT,
+        "tolerance_grad": NON_NEGATIVE,
+        "tolerance_change": NON_NEGATIVE,
+        "history_size": POSITIVE_INTEGER,
+        "eta_min": POSITIVE,
+        "eta_max": POSITIVE,
+        "precondition": BOOL,
+        "recondition": BOOL,
+        "convergence_tol": NON_NEGATIVE,
+        "max_kl_violation": NON_NEGATIVE,
+    },
+    PolicyConf: {
+        "covariance": OneOf(COVARIANCE_TYPES),
+        "init_std": POSITIVE,
+        "ridge": Number(low=0, why=NO_UPDATE),
+        # 0: a refit that interpolates its samples (as many as coefficients: tetherball's 20
+        # demonstrations for 21) leaves a zero residual std, so Sigma is singular
+        "min_std": Number(
+            low=0,
+            low_open=True,
+            why="the std floor: 0 lets Sigma turn singular, NaN skips every update",
+        ),
+        "trust_region": BOOL,
+        "kl_bound": POSITIVE,
+        "max_entropy_drop": Number(low=0, low_open=True, none="off"),
+        "projection_ridge": NON_NEGATIVE,
+    },
+    EvalConf: {
+        "episodes": POSITIVE_INTEGER,
+        "every": POSITIVE_INTEGER,
+        "at_start": BOOL,
+    },
+    LogConf: {
+        "tensorboard": BOOL,
+        "components_every": Number(low=0, integer=True, why="0: at the evaluations only"),
+        "components_shown": POSITIVE_INTEGER,
+        "video_every": Number(low=0, integer=True, why="0: off"),
+        "video_frames": POSITIVE_INTEGER,
+        "progress": BOOL,
+    },
+    BaselineConf: {
+        "name": OneOf(BASELINES),
+        "actor_lr": POSITIVE,
+        "critic_lr": POSITIVE,
+        "critic_weight_decay": NON_NEGATIVE,
+        "gamma": Number(low=0, high=1, why="a discount"),
+        "tau": Number(low=0, high=1, low_open=True, why="0: the target networks never move"),
+        "batch_size": POSITIVE_INTEGER,
+        "buffer_size": POSITIVE_INTEGER,
+        "hidden": Items(POSITIVE_INTEGER, why="the hidden layers' widths"),
+        "ou_theta": NON_NEGATIVE,
+        "ou_sigma": NON_NEGATIVE,
+        "updates_per_step": Number(low=0, low_open=True, why="0: no update ever runs"),
+        "warmup_steps": COUNT,
+        "compact_observations": OneOf(("auto", "true", "false"), any_case=True),
+    },
+}
+
+
+def range_of(schema: type, key: str) -> Number | Items | OneOf | Unranged:
+    """What ``key`` of ``schema`` allows (its own entry, else its nearest base's)."""
+    for cls in schema.__mro__:
+        if key in RANGES.get(cls, {}):
+            return RANGES[cls][key]
+    raise KeyError(f"{schema.__name__}.{key} has no entry in rwdr.config.RANGES")
+
+
 SUBDIR_MAX_CHARS = 100  # longer override lists are cut and told apart by a hash
 
 
@@ -251,19 +538,9 @@ def register_configs() -> None:
 
 
 def _require(condition: bool, key: str, allowed: str, value: Any) -> None:
+    """One line naming the key, what it must be and what it was."""
     if not condition:
-        raise ConfigError(f"{key}={value!r} is not allowed: {allowed}")
-
-
-def _choice(cfg: DictConfig, key: str, choices: tuple[str, ...]) -> None:
-    value = OmegaConf.select(cfg, key)
-    _require(value in choices, key, f"one of {', '.join(choices)}", value)
-
-
-def _positive(cfg: DictConfig, key: str, integer: bool = False) -> None:
-    value = OmegaConf.select(cfg, key)
-    ok = value is not None and math.isfinite(value) and value > 0
-    _require(ok, key, "a positive " + ("integer" if integer else "number"), value)
+        raise ConfigError(f"{key} must be {allowed}, got {value!r}")
 
 
 # The keys of each group that an option uses; the schema is shared (one flat node per group),
@@ -290,6 +567,18 @@ def reducer_keys(name: str) -> set[str]:
     return keys
 
 
+def option_keys(group: str, name: str) -> set[str] | None:
+    """The keys of ``group`` (reducer, algo, baseline) that its option ``name`` uses; None for
+    the other groups, whose every key is used."""
+    if group == "reducer":
+        return reducer_keys(name)
+    if group == "algo":
+        return ALGORITHM_KEYS[name]
+    if group == "baseline":
+        return BASELINE_KEYS[name]
+    return None
+
+
 def inapplicable_overrides(cfg: DictConfig, overrides: list[str]) -> dict[str, str]:
     """{override: why} for each ``reducer.*``, ``algo.*`` or ``baseline.*`` override that the
     option ``cfg`` chose does not use."""
@@ -306,12 +595,7 @@ def inapplicable_overrides(cfg: DictConfig, overrides: list[str]) -> dict[str, s
                 f"{key} does not apply with baseline=ddpg (DDPG learns on the raw features)"
             )
             continue
-        if group == "reducer":
-            allowed = reducer_keys(name)
-        elif group == "algo":
-            allowed = ALGORITHM_KEYS[name]
-        else:
-            allowed = BASELINE_KEYS[name]
+        allowed = option_keys(group, name)
         if rest.split(".")[0] not in allowed:
             used = ", ".join(sorted(allowed - {"name"})) or "none"
             found[override] = f"{key} does not apply to {group}={name} (its keys: {used})"
@@ -351,103 +635,132 @@ def check_overrides_apply(cfg: DictConfig, overrides: list[str]) -> None:
     method = cfg.get("method", "custom")
     if method != "custom":
         chosen = "ddpg" if cfg.baseline.name == "ddpg" else cfg.reducer.name
-        _require(
-            chosen == method,
-            "method",
-            f"a preset that the command line does not contradict (+method={method} with "
-            f"{'baseline=ddpg' if chosen == 'ddpg' else f'reducer={chosen}'} would run "
-            f"{chosen} and report it as {method}); drop one of the two",
-            method,
-        )
+        if chosen != method:
+            contradiction = "baseline=ddpg" if chosen == "ddpg" else f"reducer={chosen}"
+            raise ConfigError(
+                f"+method={method} with {contradiction} would run {chosen} and report it as "
+                f"{method}: drop one of the two"
+            )
 
 
-def validate(cfg: DictConfig) -> DictConfig:
-    """Range and choice checks the types cannot express; raises :class:`ConfigError`."""
-    _choice(cfg, "task.name", TASKS)
-    _choice(cfg, "reducer.name", REDUCERS)
-    _choice(cfg, "algo.name", ALGORITHMS)
-    _choice(cfg, "baseline.name", BASELINES)
-    _choice(cfg, "reducer.dims_rule", DIMS_RULES)
-    if cfg.reducer.dims_rule == "controller":
+def check_node(node: DictConfig, prefix: str = "") -> None:
+    """Check each key of ``node`` that its option uses against :data:`RANGES`, in schema order
+    (``algo`` before ``policy``, whose ``kl_bound`` it sets), nested schemas in turn."""
+    schema = OmegaConf.get_type(node)
+    names = [f.name for f in dataclasses.fields(schema)]
+    used = None
+    if "name" in names:  # an option of a group: its name first, then the keys it uses
+        _check_value(schema, "name", node.name, prefix)
+        used = option_keys(prefix.rstrip("."), node.name)
+    for name in names:
+        if used is not None and name not in used:
+            continue
+        value = node[name]
+        if isinstance(value, DictConfig) and dataclasses.is_dataclass(OmegaConf.get_type(value)):
+            check_node(value, f"{prefix}{name}.")
+        else:
+            _check_value(schema, name, value, prefix)
+
+
+def _check_value(schema: type, name: str, value: Any, prefix: str) -> None:
+    allowed = range_of(schema, name)
+    if not allowed.allows(value):
+        raise ConfigError(f"{prefix}{name} must be {allowed.describe()}, got {value!r}")
+
+
+def reps_samples(cfg: DictConfig) -> tuple[int, str] | None:
+    """The most samples one REPS dual sees and where that number comes from; None where it is
+    known only once the env is made (a Gymnasium task's own horizon)."""
+    if cfg.task.name == "tetherball":
+        return cfg.task.keep_episodes, "task.keep_episodes turns"
+    if cfg.task.horizon is None:
+        return None
+    return cfg.task.episodes * cfg.task.horizon, "task.episodes x task.horizon steps"
+
+
+def check_relations(cfg: DictConfig) -> None:
+    """The checks that involve more than one key (each key's own range is checked before)."""
+    task, reducer, algo, baseline = cfg.task, cfg.reducer, cfg.algo, cfg.baseline
+    if reducer.dims_rule == "controller":
         _require(
-            cfg.reducer.name != "kpca",
+            reducer.name != "kpca",
             "reducer.dims_rule",
             "threshold or monotone with reducer=kpca (its eigenproblem's rows are landmarks)",
             "controller",
         )
-    _choice(cfg, "reducer.weighting", WEIGHTINGS)
-    _choice(cfg, "algo.advantage", ADVANTAGES)
-    _choice(cfg, "policy.covariance", COVARIANCE_TYPES)
-    compact = cfg.baseline.compact_observations  # a bool override arrives as "True" / "False"
-    _require(
-        str(compact).lower() in ("auto", "true", "false"),
-        "baseline.compact_observations",
-        "auto, true or false",
-        compact,
-    )
-    if not (cfg.task.name == "gym" and cfg.task.horizon is None):  # gym: its max_episode_steps
-        _positive(cfg, "task.horizon", integer=True)
-    for key in (
-        "task.episodes",
-        "iterations",
-        "eval.episodes",
-        "eval.every",
-        "threads",
-    ):
-        _positive(cfg, key, integer=True)
-    for key in ("algo.epsilon", "algo.beta", "policy.init_std", "kl_stop", "policy.kl_bound"):
-        _positive(cfg, key)
-    if cfg.policy.max_entropy_drop is not None:
-        _positive(cfg, "policy.max_entropy_drop")
-    _require(
-        cfg.policy.projection_ridge >= 0,
-        "policy.projection_ridge",
-        "a number >= 0",
-        cfg.policy.projection_ridge,
-    )
-    _positive(cfg, "reducer.controller_kl_fraction")
-    _positive(cfg, "log.video_frames", integer=True)
-    for key in ("log.video_every", "log.components_every", "log.components_shown"):
-        value = OmegaConf.select(cfg, key)
-        _require(value >= 0, key, "an integer >= 0 (0: off)", value)
-    ev = cfg.reducer.explained_variance
-    _require(0 < ev <= 1, "reducer.explained_variance", "a fraction in (0, 1]", ev)
-    _require(cfg.algo.ridge >= 0, "algo.ridge", "a number >= 0", cfg.algo.ridge)
     try:
-        DualSolverOptions(**cfg.algo.solver)
-    except ValueError as error:  # "<field> must be ...": the field's checks live there
+        DualSolverOptions(**algo.solver)
+    except ValueError as error:  # eta_min < eta_max; "<field> must be ...": its checks live there
         raise ConfigError(f"algo.solver.{error}") from None
-    if cfg.task.name == "tetherball":
-        for key in (
-            "task.keep_episodes",
-            "task.demonstrations",
-            "task.nthread",
-            "task.standardize_samples",
-            "task.min_window",
-        ):
-            _positive(cfg, key, integer=True)
-        _positive(cfg, "task.exploration")
+    samples = reps_samples(cfg)
+    if algo.name == "reps" and baseline.name == "none" and samples is not None:
+        # KL(weights || uniform) <= log N, with equality for all weight on one sample: a bound
+        # of log N or more never binds, and the weights are the one best sample's, whose refit
+        # is skipped or fits one sample (docs/method.md, "The dual's numerics")
+        n, source = samples
         _require(
-            cfg.task.min_window <= cfg.task.keep_episodes,
-            "task.min_window",
-            f"at most task.keep_episodes={cfg.task.keep_episodes} (the window never holds more)",
-            cfg.task.min_window,
+            algo.epsilon < math.log(n),
+            "algo.epsilon",
+            f"below log(N) = {math.log(n):.3g} for the N = {n} samples of a REPS dual ({source}):"
+            " a larger KL bound admits all weight on one sample",
+            algo.epsilon,
         )
-        _require(cfg.task.horizon == 1, "task.horizon", "1 (one step per turn)", cfg.task.horizon)
+    if task.name == "tetherball":
         _require(
-            cfg.baseline.name == "none",
+            task.min_window <= task.keep_episodes,
+            "task.min_window",
+            f"at most task.keep_episodes={task.keep_episodes} (the window never holds more)",
+            task.min_window,
+        )
+        _require(task.horizon == 1, "task.horizon", "1 (one step per turn)", task.horizon)
+        _require(
+            baseline.name == "none",
             "baseline",
             "none with task=tetherball (DDPG explores per step; a turn is one episodic action)",
-            cfg.baseline.name,
+            baseline.name,
         )
-    if cfg.reducer.k is not None:
-        _positive(cfg, "reducer.k", integer=True)
-    if cfg.reducer.max_components is not None:
-        _positive(cfg, "reducer.max_components", integer=True)
+    if task.name == "lqr":
+        _require(
+            task.action_dim == task.state_dim,
+            "task.action_dim",
+            f"task.state_dim={task.state_dim} (x' = x + dt u)",
+            task.action_dim,
+        )
+        _require(
+            task.irrelevant_dim > 0 or task.irrelevant_features == 0,
+            "task.irrelevant_features",
+            "0 with task.irrelevant_dim=0 (no walk for them to show)",
+            task.irrelevant_features,
+        )
+    if task.name == "pixelworld":
+        room = min(task.wall_y, 1 - task.wall_y)
+        _require(
+            task.start_margin <= room,
+            "task.start_margin",
+            f"at most {room:.3g}, the wall's distance to the nearer edge (the band of no start "
+            "|y - task.wall_y| < task.start_margin must lie in the square)",
+            task.start_margin,
+        )
+    if baseline.name == "ddpg":
+        for key in ("batch_size", "warmup_steps"):  # updates wait until the buffer holds both
+            _require(
+                baseline[key] <= baseline.buffer_size,
+                f"baseline.{key}",
+                f"at most baseline.buffer_size={baseline.buffer_size} (the replay never holds "
+                "more, so no update would run)",
+                baseline[key],
+            )
     device = cfg.device
     _require(device == "cpu" or device.startswith("cuda"), "device", "cpu or cuda[:N]", device)
     if device.startswith("cuda"):
         import torch
 
         _require(torch.cuda.is_available(), "device", "cpu here (no CUDA device)", device)
+
+
+def validate(cfg: DictConfig) -> DictConfig:
+    """Every key against its range (:data:`RANGES`), then the checks between keys; raises
+    :class:`ConfigError` with one line naming the key."""
+    check_node(cfg)
+    check_relations(cfg)
     return cfg
