@@ -1,5 +1,6 @@
 """Reliability: exact resume after SIGKILL, determinism, safe checkpoints, a NaN batch, a failing
-sweep job, and a catalogue of invalid invocations that each get one line."""
+sweep job, and a catalogue of invalid invocations that each get one line (every key's range:
+tests/test_config_catalogue.py)."""
 
 import json
 import shutil
@@ -10,10 +11,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 
 from rwdr.checkpoint import CHECKPOINT, PREVIOUS, load_checkpoint
-from rwdr.config import ConfigError, register_configs, validate
 from rwdr.recorder import MetricsCSV
 from tests.support.cli import (
     ROOT,
@@ -360,30 +359,6 @@ def test_full_hydra_error_is_available(tmp_path):
         "algo.foo=1", f"hydra.run.dir={tmp_path}", check=False, env={"HYDRA_FULL_ERROR": "1"}
     )
     assert result.returncode != 0 and "Traceback" in result.stderr
-
-
-# The same promise, checked in-process (composition and validation without an interpreter each)
-CONFIG_CATALOGUE = [
-    (["policy.kl_bound=0"], "policy.kl_bound"),
-    (["policy.kl_bound=nan"], "policy.kl_bound"),
-    (["policy.max_entropy_drop=-1"], "policy.max_entropy_drop"),
-    (["policy.projection_ridge=-1"], "policy.projection_ridge"),
-    (["reducer.controller_kl_fraction=0"], "reducer.controller_kl_fraction"),
-    (["reducer=kpca", "reducer.dims_rule=controller"], "reducer.dims_rule"),
-    (["task=tetherball", "task.min_window=0"], "task.min_window"),
-    (["task=tetherball", "task.min_window=451"], "task.min_window"),
-    (["task=tetherball", "task.standardize_samples=0"], "task.standardize_samples"),
-]
-
-
-@pytest.mark.parametrize(("overrides", "names"), CONFIG_CATALOGUE, ids=lambda v: " ".join(v))
-def test_bad_value_is_a_config_error_naming_it(overrides, names):
-    register_configs()
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose("config", overrides=overrides)
-    with pytest.raises(ConfigError, match=names.replace(".", r"\.")) as error:
-        validate(cfg)
-    assert "\n" not in str(error.value)
 
 
 def test_skip_finished_refuses_a_finished_run_of_another_config(finished_run, tmp_path):
