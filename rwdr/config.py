@@ -328,7 +328,8 @@ FINITE = Number()
 FRACTION = Number(low=0, high=1, low_open=True)
 UNIT = Number(low=0, high=1)  # a coordinate of the unit square
 SEED = Number(low=0, high=2**32, high_open=True, integer=True, why="NumPy's seed range")
-CPUS = os.cpu_count() or 1
+# at least 2: the defaults (tetherball's task.nthread=2) must run on a one-CPU machine too
+CPUS = max(os.cpu_count() or 1, 2)
 THREADS = Number(low=1, high=CPUS, integer=True, why="the CPUs here; more would only contend")
 BOOL = Unranged("true or false: Hydra checks the type")
 NO_UPDATE = "NaN or inf would skip every update"
