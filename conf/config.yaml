@@ -52,6 +52,10 @@ log:
   progress: true
 
 hydra:
+  # Hydra's record of the job (config.yaml, hydra.yaml, overrides.yaml) is written here first
+  # and moved to .hydra/ once the run starts writing its outputs (rwdr.runfolder): a refused
+  # resume or skip leaves the folder's .hydra/ as it was
+  output_subdir: .hydra.staged
   job:
     chdir: false
     config:

@@ -5,13 +5,19 @@ the trainer hooks' counters and histories, and every random state (Python, NumPy
 train and evaluation envs' own generators). It is written after the iteration's metrics row, to
 ``checkpoint.pt.tmp`` first and then renamed, so a kill never leaves half a file; the one before
 it is kept as ``checkpoint.prev.pt``. Files hold only tensors and plain Python values, so they
-load with ``torch.load(weights_only=True)``.
+load with ``torch.load(weights_only=True)``; rwdr never unpickles anything else.
+
+A checkpoint that cannot be used (unreadable, or edited into another structure, key set, dtype
+or shape than this run's) is a :class:`CheckpointError` whose one line says what is wrong and
+what is safe to do: move ``checkpoint.prev.pt`` into place where it passes the same checks, or
+start over with ``resume=false``.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import pickle
 import random
 from pathlib import Path
 from typing import Any
@@ -21,7 +27,9 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.trainers import TrainerHookBase
 
-from rwdr.recorder import flatten, strict_json
+from rwdr.errors import first_line
+from rwdr.recorder import flatten, strict_json, writing
+from rwdr.runfolder import accept_run
 
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS = "checkpoint.prev.pt"
@@ -77,13 +85,14 @@ def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> Path:
     """Write ``state`` atomically to ``run_dir/checkpoint.pt``; the old one becomes ``.prev``."""
     path = run_dir / CHECKPOINT
     tmp = run_dir / f"{CHECKPOINT}.tmp"
-    with open(tmp, "wb") as file:
-        torch.save({"format": FORMAT, **state}, file)
-        file.flush()
-        os.fsync(file.fileno())
-    if path.exists():
-        os.replace(path, run_dir / PREVIOUS)
-    os.replace(tmp, path)
+    with writing(tmp, tmp):  # a full disk: the error names the file, no half .tmp stays
+        with open(tmp, "wb") as file:
+            torch.save({"format": FORMAT, **state}, file)
+            file.flush()
+            os.fsync(file.fileno())
+        if path.exists():
+            os.replace(path, run_dir / PREVIOUS)
+        os.replace(tmp, path)
     return path
 
 
@@ -95,24 +104,95 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
     return None
 
 
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    """Read a checkpoint with ``weights_only=True``; anything unreadable is a CheckpointError."""
-    advice = "run with resume=false to start this run over"
-    previous = path.with_name(PREVIOUS)
-    if path.name == CHECKPOINT and previous.exists():
-        advice = f"the previous checkpoint {previous} is kept: move it to {path} to resume from it"
+class Checkpoint(dict):
+    """A loaded checkpoint's state, with the file it came from (``path``)."""
+
+    def __init__(self, state: dict, path: Path):
+        super().__init__(state)
+        self.path = path
+
+
+def _unreadable_reason(error: Exception) -> str:
+    """Why ``torch.load(weights_only=True)`` refused the file, without PyTorch's hint to load
+    it with ``weights_only=False`` (which runs whatever code a malicious file holds)."""
+    text = str(error)
+    if isinstance(error, pickle.UnpicklingError) or "weights_only" in text:
+        return (
+            "it holds Python objects other than tensors and plain values, which rwdr never "
+            "loads: it was not written by rwdr, or was altered"
+        )
+    return first_line(error)
+
+
+def _structure_problem(state: Any) -> str | None:
+    """What is wrong with the parts of a checkpoint that a resume reads before restoring it,
+    or None."""
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        found = state.get("format") if isinstance(state, dict) else type(state).__name__
+        return f"format {found!r}, expected {FORMAT}"
+    missing = [key for key in ("iteration", "config", "modules", "rng") if key not in state]
+    if missing:
+        return f"it lacks {', '.join(missing)}"
+    iteration = state["iteration"]
+    if type(iteration) is not int or iteration < 0:
+        return f"iteration is {iteration!r}, not a count"
+    for key in ("config", "modules", "rng"):
+        if not isinstance(state[key], dict):
+            return f"{key} is a {type(state[key]).__name__}, not a dict"
+    log = state["modules"].get("log")
+    if log is not None:  # the metrics and TensorBoard outputs resume from its counters
+        if not isinstance(log, dict):
+            return f"modules.log is a {type(log).__name__}, not a dict"
+        for key in ("iteration", "env_steps"):
+            if type(log.get(key)) is not int or log[key] < 0:
+                return f"modules.log.{key} is {log.get(key)!r}, not a count"
+        if log["iteration"] != iteration:
+            return f"modules.log.iteration {log['iteration']} differs from iteration {iteration}"
+    return None
+
+
+def _read(path: Path) -> Checkpoint:
+    """The checkpoint at ``path``; a CheckpointError naming what is wrong (no advice)."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # truncated zip, not a torch file, unpickling refused, ...
-        reason = str(error).splitlines()[0] if str(error) else type(error).__name__
-        raise CheckpointError(f"{path} is not a readable checkpoint ({reason}); {advice}") from None
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
-        found = state.get("format") if isinstance(state, dict) else type(state).__name__
-        raise CheckpointError(f"{path}: format {found!r}, expected {FORMAT}; {advice}")
-    missing = [key for key in ("iteration", "config", "modules", "rng") if key not in state]
-    if missing:
-        raise CheckpointError(f"{path} lacks {', '.join(missing)}; {advice}")
-    return state
+        raise CheckpointError(
+            f"{path} is not a valid rwdr checkpoint ({_unreadable_reason(error)})"
+        ) from None
+    problem = _structure_problem(state)
+    if problem:
+        raise CheckpointError(f"{path} is not a valid rwdr checkpoint ({problem})")
+    return Checkpoint(state, path)
+
+
+def recovery(path: Path, fits=None) -> str:
+    """What is safe to do when the checkpoint at ``path`` cannot be used: resume from
+    ``checkpoint.prev.pt`` where it passes the same checks (``fits``: the state -> what does
+    not fit this run, or None), else start over."""
+    over = "run with resume=false to start this run over (metrics.csv is kept as a .bak)"
+    previous = path.with_name(PREVIOUS)
+    if path.name != CHECKPOINT or not previous.exists():
+        return over
+    try:
+        state = _read(previous)
+        problem = fits(state) if fits is not None else None
+    except CheckpointError:
+        problem = "unreadable"
+    if problem:
+        return f"{previous} is not valid either: {over}"
+    return (
+        f"{previous} is valid (iteration {state['iteration']}): move it to {path} to resume "
+        "one checkpoint earlier, or " + over
+    )
+
+
+def load_checkpoint(path: Path) -> Checkpoint:
+    """Read a checkpoint with ``weights_only=True``; anything unreadable, or not shaped like
+    an rwdr checkpoint, is a CheckpointError that says what is safe to do."""
+    try:
+        return _read(path)
+    except CheckpointError as error:
+        raise CheckpointError(f"{error}; {recovery(path)}") from None
 
 
 # ------------------------------------------------------------------------------ config check
@@ -170,6 +250,75 @@ def check_finished_run(summary_path: Path, config: DictConfig) -> None:
         )
 
 
+# ------------------------------------------------------------------------------ structure check
+def misfit(current: dict[str, Any], state: dict[str, Any]) -> str | None:
+    """Where a checkpoint's ``state`` differs in structure from ``current`` (this run's own
+    :meth:`Checkpointer.state`), or None. Keys, types, tensor dtypes and ranks are compared;
+    lengths and shapes that change as a run goes (histories, the reducer's dimension) are left
+    to the loads."""
+    parts = ("iteration", "modules", "rng")
+    return _misfit({k: current[k] for k in parts}, {k: state.get(k) for k in parts}, "")
+
+
+def _misfit(expected: Any, found: Any, where: str) -> str | None:
+    """The first place where ``found`` differs in structure from ``expected`` (this run's own
+    state), or None. Empty dicts and lists, and None, stand for contents that vary."""
+    name = where or "the state"
+    if expected is None:
+        return None
+    if isinstance(expected, dict):
+        if not isinstance(found, dict):
+            return f"{name} is {_kind(found)}, not a dict"
+        if not expected:
+            return None
+        missing = [k for k in expected if k not in found]
+        unexpected = [k for k in found if k not in expected]
+        if missing or unexpected:
+            keys = [f"lacks {where}{'.' if where else ''}{k}" for k in missing[:2]]
+            keys += [f"has an unknown {where}{'.' if where else ''}{k}" for k in unexpected[:2]]
+            return ", ".join(keys)
+        for key, value in expected.items():
+            problem = _misfit(value, found[key], f"{where}.{key}" if where else str(key))
+            if problem:
+                return problem
+        return None
+    if isinstance(expected, torch.Tensor):
+        if not isinstance(found, torch.Tensor):
+            return f"{name} is {_kind(found)}, not a tensor"
+        if found.dtype != expected.dtype or found.ndim != expected.ndim:
+            return f"{name} is {_kind(found)}, this run's is {_kind(expected)}"
+        return None
+    if isinstance(expected, list | tuple):
+        if not isinstance(found, list | tuple):
+            return f"{name} is {_kind(found)}, not a list"
+        if not expected:
+            return None
+        if len(found) != len(expected):
+            return f"{name} has {len(found)} entries, this run's {len(expected)}"
+        for i, (a, b) in enumerate(zip(expected, found, strict=True)):
+            problem = _misfit(a, b, f"{name}[{i}]")
+            if problem:
+                return problem
+        return None
+    if isinstance(expected, bool):
+        matches = isinstance(found, bool)
+    elif isinstance(expected, int):
+        matches = type(found) is int
+    elif isinstance(expected, float):
+        matches = type(found) in (int, float)
+    elif isinstance(expected, str):
+        matches = isinstance(found, str)
+    else:
+        return None
+    return None if matches else f"{name} is {_kind(found)}, this run's is {_kind(expected)}"
+
+
+def _kind(value: Any) -> str:
+    if isinstance(value, torch.Tensor):
+        return f"a {value.ndim}-d {str(value.dtype).removeprefix('torch.')} tensor"
+    return "None" if value is None else f"a {type(value).__name__} ({str(value)[:20]})"
+
+
 # ------------------------------------------------------------------------------ trainer hook
 class Checkpointer(TrainerHookBase):
     """After each iteration's log row: save the run's modules, hooks and random states.
@@ -200,12 +349,56 @@ class Checkpointer(TrainerHookBase):
         save_checkpoint(self.run_dir, self.state())
 
     def restore(self, state: dict[str, Any]) -> list[str]:
-        """Load ``state`` into the modules and generators; returns the envs left unrestored."""
+        """Load ``state`` into the modules and generators; returns the envs left unrestored.
+
+        A state that does not fit this run (a hand-edited file: other keys, types, dtypes or
+        shapes than this run writes) is a :class:`CheckpointError`, checked in three steps:
+        its structure against this run's own state before the load, the loads themselves,
+        and one noise-free pass of the restored reducer and controller head on zero
+        observations."""
+        path = getattr(state, "path", None)
+        current = self.state()  # the reference: histories are still empty, so not compared
+        problem = misfit(current, state)
+        if problem is None:
+            try:
+                unrestored = self._load(state)
+                self._check_controller()
+            except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as error:
+                problem = first_line(error)
+        if problem is None:
+            accept_run(self.run_dir)  # the resumed run goes on (its .hydra/ record is installed)
+            return unrestored
+        advice = (
+            recovery(path, lambda previous: misfit(current, previous))
+            if path is not None
+            else "resume=false starts the run over"
+        )
+        raise CheckpointError(
+            f"{path or 'the checkpoint'} does not fit this run ({problem}); {advice}"
+        ) from None
+
+    def _load(self, state: dict[str, Any]) -> list[str]:
         for name, module in self.modules.items():
             module.load_state_dict(state["modules"][name])
         set_global_rng_state(state["rng"]["global"])
         stored = state["rng"]["envs"]
         return [name for name, env in self.envs.items() if not set_env_rng_state(env, stored[name])]
+
+    @torch.no_grad()
+    def _check_controller(self) -> None:
+        """The restored reducer and head map this task's observations to actions (a shape
+        edited into one of them raises here, not in the first iteration)."""
+        reducer, head, env = (
+            self.modules.get("reducer"),
+            self.modules.get("head"),
+            self.envs.get("train"),
+        )
+        if reducer is None or head is None or env is None:
+            return
+        observation = env.observation_spec["observation"].zero()
+        loc, _ = head(reducer(observation.reshape(-1, observation.shape[-1])))
+        if loc.shape[-1] != head.n_actions:
+            raise ValueError(f"the controller gives {loc.shape[-1]} actions, not {head.n_actions}")
 
     def register(self, trainer, name: str = "checkpointer") -> None:
         """At ``post_steps_log``; use :func:`rwdr.hooks.register_hooks`, which puts it after

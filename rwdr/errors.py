@@ -4,6 +4,10 @@ Hydra prints config errors over several lines (the message, ``full_key``, ``obje
 hint about ``HYDRA_FULL_ERROR``). :func:`report_config_errors` condenses Hydra's, OmegaConf's and
 rwdr's own :class:`~rwdr.config.ConfigError` to one line on stderr and exits with status 2. Any
 other exception keeps its traceback. ``HYDRA_FULL_ERROR=1`` restores Hydra's own reporting.
+
+:class:`UserPartError` carries what a part the user supplied (an env module, a Gymnasium id and
+its kwargs) raised, so that it too becomes one line naming the part; an exception from rwdr's
+own code is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from omegaconf.errors import OmegaConfBaseException
 from rwdr.config import ConfigError
 
 EXIT_CONFIG_ERROR = 2
-EXIT_RUN_ERROR = 3  # the run itself stopped (non-finite data); outputs so far are kept
+EXIT_RUN_ERROR = 3  # the run stopped (non-finite data, a full disk, its env raised); outputs kept
 _NOISE = (
     "full_key:",
     "object_type=",
@@ -56,6 +60,25 @@ def one_line(error: BaseException) -> str:
     if options:
         parts.append("available: " + ", ".join(options))
     return "; ".join(parts)
+
+
+def first_line(error: BaseException) -> str:
+    """``Type: the first line of its message`` (tracebacks and hints below it left out), with
+    the line after it where the first one only announces it (ends with ``:``)."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    if not lines:
+        return type(error).__name__
+    text = f"{lines[0]} {lines[1]}" if lines[0].endswith(":") and len(lines) > 1 else lines[0]
+    return f"{type(error).__name__}: {text}"
+
+
+class UserPartError(RuntimeError):
+    """A part the user supplied raised (``part``: what the config calls it, ``doing``: what rwdr
+    asked of it): ``task.id 'mymod:Env': importing mymod raised ValueError: boom``. The original
+    exception is its ``__cause__`` (``HYDRA_FULL_ERROR=1`` shows its traceback)."""
+
+    def __init__(self, part: str, doing: str, error: BaseException):
+        super().__init__(f"{part}: {doing} raised {first_line(error)}")
 
 
 class RunFailed(RuntimeError):

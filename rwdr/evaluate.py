@@ -8,7 +8,14 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from rwdr.refit import NonFiniteBatchError
+
 _STEP_KEYS = ("reward", "done", "terminated", "truncated")
+
+
+class NonFiniteEvaluationError(NonFiniteBatchError):
+    """Evaluation episodes with NaN or infinite returns: checked like a training batch, so that
+    the run stops (exit status 3) instead of writing NaN into metrics.csv and summary.json."""
 
 
 def evaluate(
@@ -65,6 +72,13 @@ def evaluate_trials(
         returns = total[block]
         if exclude_key is not None:  # e.g. unstable turns: their rate is a success key
             returns = returns[~excluded[block]]
+        bad = int((~torch.isfinite(returns)).sum())
+        if bad:  # a NaN or inf reward of a step before the episode ended
+            trial = f" of trial {k}" if trials > 1 else ""
+            raise NonFiniteEvaluationError(
+                f"evaluation{trial}: {bad} of {returns.numel()} episodes have a non-finite "
+                "return (NaN or infinite rewards); the run stopped before writing the evaluation"
+            )
         result = {"return": returns.mean().item(), "return_std": returns.std(correction=0).item()}
         result.update({name: hit[block].float().mean().item() for name, hit in hits.items()})
         results.append(result)

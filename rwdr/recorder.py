@@ -1,8 +1,14 @@
-"""What a run leaves in its folder: metrics.csv, summary.json and TensorBoard events."""
+"""What a run leaves in its folder: metrics.csv, summary.json and TensorBoard events.
+
+Every write goes through :func:`writing`, so that a full disk (ENOSPC) or any other OSError
+names the file it was writing (a buffered write or an fsync raises one that names none).
+"""
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import json
 import math
 import os
@@ -14,6 +20,8 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
+
+from rwdr.runfolder import accept_run
 
 # Columns every run writes, in this order; task success rates and diagnostics follow.
 BASE_COLUMNS = (
@@ -39,6 +47,30 @@ DIAGNOSTIC_COLUMNS = (
 )
 
 
+class OutputError(OSError):
+    """An OSError while writing a run's output, with the file's name (``filename``)."""
+
+
+class MetricsFileError(RuntimeError):
+    """An existing metrics.csv that a resumed run cannot continue; the message says what is
+    wrong with it and what is safe to do (the file is left as it is)."""
+
+
+@contextlib.contextmanager
+def writing(path: Path, *leftovers: Path):
+    """Turn an OSError raised in the block into :class:`OutputError` naming ``path``; the
+    ``leftovers`` (a half-written ``.tmp``) are removed."""
+    try:
+        yield
+    except OSError as error:
+        for leftover in leftovers:
+            with contextlib.suppress(OSError):
+                leftover.unlink(missing_ok=True)
+        if isinstance(error, OutputError):
+            raise
+        raise OutputError(error.errno, error.strerror or str(error), str(path)) from error
+
+
 def flatten(config: dict, prefix: str = "") -> dict[str, Any]:
     """Nested dict -> {"a.b": value}; lists become strings (TensorBoard hparams need scalars)."""
     out = {}
@@ -56,41 +88,84 @@ class MetricsCSV:
 
     A new run moves an existing file aside (``metrics.<time>.csv.bak``). A resumed run
     (``resume_after=k``) keeps the rows of iterations 1..k and appends to them; rows past k (an
-    iteration finished after the last checkpoint) are dropped, the original kept as ``.bak``.
+    iteration finished after the last checkpoint, or a row a full disk cut short) are dropped,
+    the original kept as ``.bak``. A file it cannot continue (empty, other columns, a row that
+    is not an iteration) is a :class:`MetricsFileError` and is left untouched.
     """
 
     def __init__(self, path: Path, success_names: list[str], extra_columns=(), resume_after=None):
         self.path = path
         extra = [f"{split}_{name}" for split in ("train", "eval") for name in success_names]
         self.columns = [*BASE_COLUMNS, *extra, *DIAGNOSTIC_COLUMNS, *extra_columns]
-        if resume_after is not None and path.exists():
-            self._file = self._reopen(resume_after)
-        else:
-            if path.exists():  # a rerun starts over; keep what the earlier attempt wrote
-                path.replace(self._backup_name())
-            self._file = open(path, "w", newline="")  # noqa: SIM115  (kept open for the run)
-            csv.DictWriter(self._file, self.columns).writeheader()
-            self._file.flush()
+        with writing(path):
+            if resume_after is not None and path.exists():
+                self._file = self._reopen(resume_after)
+            else:
+                if path.exists():  # a rerun starts over; keep what the earlier attempt wrote
+                    path.replace(self._backup_name())
+                self._file = open(path, "w", newline="")  # noqa: SIM115  (kept open for the run)
+                csv.DictWriter(self._file, self.columns).writeheader()
+                self._file.flush()
         self._writer = csv.DictWriter(self._file, self.columns, extrasaction="ignore")
 
     def _backup_name(self) -> Path:
         stamp = time.strftime("%Y%m%d-%H%M%S")
         return self.path.with_name(f"{self.path.stem}.{stamp}.csv.bak")
 
-    def _reopen(self, resume_after: int):
-        with open(self.path, newline="") as file:
-            reader = csv.DictReader(file)
+    def _unusable(self, what: str) -> MetricsFileError:
+        return MetricsFileError(
+            f"{self.path} {what}, so the resumed run cannot continue it; it is left as it is: "
+            f"move it aside to resume with a metrics.csv of the resumed iterations only, or "
+            "run with resume=false to start over (it is then kept as metrics.<time>.csv.bak)"
+        )
+
+    def _kept_rows(self, resume_after: int) -> tuple[list[dict], bool]:
+        """The rows of iterations 0..k, and whether the file held any other row."""
+        try:
+            with open(self.path, newline="") as file:
+                text = file.read()
+        except UnicodeDecodeError:
+            raise self._unusable("is not text") from None
+        torn = bool(text) and not text.endswith("\n")  # a row a full disk or a kill cut short
+        if torn:
+            text = text[: text.rfind("\n") + 1]
+        reader = csv.DictReader(io.StringIO(text, newline=""))
+        try:
             header, rows = reader.fieldnames, list(reader)
+        except csv.Error as error:
+            raise self._unusable(f"is not CSV ({error})") from None
+        if not header:
+            raise self._unusable("is empty")
         if header != self.columns:
-            raise ValueError(
-                f"{self.path}: columns {header} differ from this run's {self.columns}; "
-                "resume with the same config"
+            missing = [c for c in self.columns if c not in header]
+            extra = [c for c in header if c not in self.columns]
+            what = ", ".join(
+                part
+                for part in (
+                    f"lacks {', '.join(map(repr, missing[:3]))}" if missing else "",
+                    f"has {', '.join(map(repr, extra[:3]))}" if extra else "",
+                )
+                if part
             )
-        kept = [row for row in rows if int(row["iteration"]) <= resume_after]
-        if len(kept) != len(rows):
+            raise self._unusable(f"has other columns than this run ({what or 'in another order'})")
+        kept = []
+        for line, row in enumerate(rows, start=2):
+            iteration = row.get("iteration")
+            if not (iteration or "").isdigit() or None in row or None in row.values():
+                raise self._unusable(f"line {line} is not an iteration's row")
+            if int(iteration) <= resume_after:
+                kept.append(row)
+        # the checkpoint is written after its iteration's row: that row must be there
+        if resume_after and not any(int(row["iteration"]) == resume_after for row in kept):
+            raise self._unusable(f"lacks the row of iteration {resume_after} (the checkpoint's)")
+        return kept, torn or len(kept) != len(rows)
+
+    def _reopen(self, resume_after: int):
+        kept, dropped = self._kept_rows(resume_after)
+        if dropped:
             shutil.copy2(self.path, self._backup_name())
         tmp = self.path.with_name(f"{self.path.name}.tmp")
-        with open(tmp, "w", newline="") as file:
+        with writing(tmp, tmp), open(tmp, "w", newline="") as file:
             writer = csv.DictWriter(file, self.columns)
             writer.writeheader()
             writer.writerows(kept)
@@ -100,12 +175,14 @@ class MetricsCSV:
         return open(self.path, "a", newline="")  # noqa: SIM115  (kept open for the run)
 
     def write(self, row: dict[str, Any]) -> None:
-        self._writer.writerow({k: _cell(row.get(k)) for k in self.columns})
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        with writing(self.path):
+            self._writer.writerow({k: _cell(row.get(k)) for k in self.columns})
+            self._file.flush()
+            os.fsync(self._file.fileno())
 
     def close(self) -> None:
-        self._file.close()
+        with writing(self.path):
+            self._file.close()
 
 
 def _cell(value):
@@ -134,8 +211,9 @@ def write_summary(path: Path, summary: dict[str, Any], config: DictConfig) -> No
     never leaves half of it."""
     payload = {**summary, "config": OmegaConf.to_container(config, resolve=True)}
     tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(strict_json(payload), indent=2, allow_nan=False))
-    tmp.replace(path)
+    with writing(tmp, tmp):
+        tmp.write_text(json.dumps(strict_json(payload), indent=2, allow_nan=False))
+        tmp.replace(path)
 
 
 # TensorBoard sections of the metrics columns that are not results (eval_*, train_*)
@@ -211,6 +289,8 @@ def open_run_outputs(
     metrics = MetricsCSV(
         run_dir / "metrics.csv", success_names, extra_columns, resumed_at.get("iteration")
     )
+    if not resumed_at:  # a new run is accepted here; a resumed one once its checkpoint restores
+        accept_run(run_dir)
     tensorboard = None
     if config.log.tensorboard:
         purge = resumed_at["env_steps"] + 1 if resumed_at else None
@@ -247,41 +327,50 @@ class TensorBoard:
         from torch.utils.tensorboard import SummaryWriter
         from torch.utils.tensorboard.summary import hparams as hparams_summaries
 
-        # purge_step: a resumed run hides the events an earlier attempt wrote past its checkpoint
-        self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step)
-        flat = flatten(OmegaConf.to_container(config, resolve=True))
-        rows = "\n".join(f"|{k}|{v}|" for k, v in flat.items())
-        self.writer.add_text("hyperparameters", f"|parameter|value|\n|-|-|\n{rows}")
-        # the hparams plugin's experiment and session start, written first, so that a killed
-        # run is listed too; the plugin reads the metrics from this run's scalars
-        experiment, start, self._end = hparams_summaries(hparams or {}, dict.fromkeys(metrics, 0.0))
-        _mark_identity(experiment)
-        file_writer = self.writer._get_file_writer()
-        file_writer.add_summary(experiment)
-        file_writer.add_summary(start)
+        self.log_dir = log_dir
+        with writing(log_dir):
+            # purge_step: a resumed run hides the events an earlier attempt wrote past its
+            # checkpoint
+            self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step)
+            flat = flatten(OmegaConf.to_container(config, resolve=True))
+            rows = "\n".join(f"|{k}|{v}|" for k, v in flat.items())
+            self.writer.add_text("hyperparameters", f"|parameter|value|\n|-|-|\n{rows}")
+            # the hparams plugin's experiment and session start, written first, so that a
+            # killed run is listed too; the plugin reads the metrics from this run's scalars
+            metric_values = dict.fromkeys(metrics, 0.0)
+            experiment, start, self._end = hparams_summaries(hparams or {}, metric_values)
+            _mark_identity(experiment)
+            file_writer = self.writer._get_file_writer()
+            file_writer.add_summary(experiment)
+            file_writer.add_summary(start)
 
     def scalars(self, values: dict[str, float], step: int) -> None:
-        for name, value in values.items():
-            if value is not None and not (isinstance(value, float) and math.isnan(value)):
-                self.writer.add_scalar(name, value, step)
+        with writing(self.log_dir):  # the event writer's thread re-raises its errors here
+            for name, value in values.items():
+                if value is not None and not (isinstance(value, float) and math.isnan(value)):
+                    self.writer.add_scalar(name, value, step)
 
     def histograms(self, values: dict[str, torch.Tensor], step: int) -> None:
-        for name, value in values.items():
-            if value is not None and value.numel() and bool(torch.isfinite(value).all()):
-                self.writer.add_histogram(name, value.detach().double().cpu(), step)
+        with writing(self.log_dir):
+            for name, value in values.items():
+                if value is not None and value.numel() and bool(torch.isfinite(value).all()):
+                    self.writer.add_histogram(name, value.detach().double().cpu(), step)
 
     def components(self, components: torch.Tensor, shape: tuple[int, int], step: int) -> None:
         """The first columns of ``components`` [m, n] as a labelled grid of ``shape`` images,
         one diverging colour scale per component (white 0, red +, blue -, sign kept)."""
-        self.writer.add_image("reducer/components", component_grid(components, shape), step)
+        with writing(self.log_dir):
+            self.writer.add_image("reducer/components", component_grid(components, shape), step)
 
     def episode(self, frames, step: int) -> None:
         """Frames [N, H, W, 3] (uint8) of an evaluation episode, as one image grid."""
-        self.writer.add_images("eval/episode", frames, step, dataformats="NHWC")
+        with writing(self.log_dir):
+            self.writer.add_images("eval/episode", frames, step, dataformats="NHWC")
 
     def close(self) -> None:
-        self.writer._get_file_writer().add_summary(self._end)
-        self.writer.close()
+        with writing(self.log_dir):
+            self.writer._get_file_writer().add_summary(self._end)
+            self.writer.close()
 
 
 # shown first (and ticked) in the hparams dashboard, which ticks the first five

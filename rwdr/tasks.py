@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -16,6 +17,7 @@ import rwdr.envs  # noqa: F401  (registers rwdr/PixelWorld-v0)
 from rwdr.config import ConfigError
 from rwdr.envs.lqr import LQRParams, RedundantLQREnv
 from rwdr.envs.pixelworld import PixelWorldEnv, PixelWorldParams, image_to_rgb
+from rwdr.errors import UserPartError
 from rwdr.evaluate import episode_observations
 
 
@@ -96,11 +98,51 @@ def _lqr(cfg: DictConfig, device) -> Task:
 
 
 def _make_gymnasium(env_id: str, horizon: int, kwargs: dict) -> gym.Env:
+    """``gym.make``, with the user's module imported first, and every call into the env (its
+    reset, step and close) guarded by :class:`_UserEnv`: what they raise names ``task.id``."""
+    part = f"task.id {env_id!r}"
+    module = env_id.split(":")[0] if ":" in env_id else None
+    if module:  # Gymnasium imports it too; importing here first tells its errors apart
+        try:
+            importlib.import_module(module)
+        except Exception as error:
+            raise UserPartError(part, f"importing {module}", error) from error
     try:
-        return gym.make(env_id, max_episode_steps=horizon, **kwargs)
-    except (gym.error.Error, ModuleNotFoundError, ImportError, AttributeError, TypeError) as error:
-        first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error)
-        raise ConfigError(f"task.id={env_id!r} cannot be made by Gymnasium: {first_line}") from None
+        env = gym.make(env_id, max_episode_steps=horizon, **kwargs)
+    except gym.error.Error as error:  # an unknown id or version: the config names no env
+        text = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise ConfigError(f"task.id {env_id!r} cannot be made by Gymnasium: {text}") from None
+    except Exception as error:
+        doing = f"making the env with task.kwargs={kwargs}" if kwargs else "making the env"
+        raise UserPartError(part, doing, error) from error
+    return _UserEnv(env, part)
+
+
+class _UserEnv(gym.Wrapper):
+    """A Gymnasium env whose reset, step and close raise :class:`UserPartError` naming the
+    env's ``task.id`` instead of whatever the env's own code raised (same values, same
+    random draws: it only relays)."""
+
+    def __init__(self, env: gym.Env, part: str):
+        super().__init__(env)
+        self._part = part
+
+    def _relay(self, doing: str, call, *args, **kwargs):
+        try:
+            return call(*args, **kwargs)
+        except UserPartError:
+            raise
+        except Exception as error:
+            raise UserPartError(self._part, doing, error) from error
+
+    def reset(self, **kwargs):
+        return self._relay("its reset", self.env.reset, **kwargs)
+
+    def step(self, action):
+        return self._relay("its step", self.env.step, action)
+
+    def close(self):
+        return self._relay("its close", self.env.close)
 
 
 def gym_horizon(env_id: str, horizon: int | None, kwargs: dict) -> int:

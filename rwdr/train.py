@@ -9,6 +9,7 @@ weighted maximum likelihood on the reduced ones. Outputs go to the run's Hydra f
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import sys
 import threading
@@ -55,7 +56,9 @@ from rwdr.errors import (
     EXIT_CONFIG_ERROR,
     EXIT_RUN_ERROR,
     RunFailed,
+    UserPartError,
     exit_with,
+    first_line,
     one_line,
     report_config_errors,
 )
@@ -63,8 +66,9 @@ from rwdr.evaluate import evaluate
 from rwdr.hooks import IterationLog, register_hooks
 from rwdr.objectives import make_algorithm
 from rwdr.policies import make_policy
-from rwdr.recorder import open_run_outputs, write_summary
+from rwdr.recorder import MetricsFileError, open_run_outputs, write_summary
 from rwdr.refit import NonFiniteBatchError
+from rwdr.runfolder import check_job_folder, run_accepted, settle_hydra_files
 from rwdr.runlock import RunFolderBusy, RunFolderLock
 from rwdr.tasks import make_task
 
@@ -195,10 +199,30 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
 ERROR_FILE = "error.txt"  # a failed run's one-line reason, read by rwdr.report
 
 
-def fail(run_dir: Path, message: str, code: int) -> None:
-    """:func:`stop`, with the line written to ``error.txt`` too (the run's outputs stay)."""
-    (run_dir / ERROR_FILE).write_text(message + "\n")
+def fail(run_dir: Path, message: str, code: int, error: BaseException | None = None) -> None:
+    """:func:`stop`, with the line written to ``error.txt`` too where it can be (on a full
+    disk the line says it could not); the run's outputs stay. ``HYDRA_FULL_ERROR=1`` raises
+    ``error`` instead, for its traceback."""
+    record = run_dir / ERROR_FILE
+    try:
+        record.write_text(message + "\n")
+    except OSError as write_error:
+        record.unlink(missing_ok=True)  # no empty or half reason
+        message += f" (error.txt not written: {write_error.strerror or write_error})"
+    if error is not None and os.environ.get("HYDRA_FULL_ERROR") == "1":
+        raise error
     stop(message, code)
+
+
+def last_checkpoint_note(run_dir: Path) -> str:
+    """``last good checkpoint kept: <file> (iteration k)``, or that there is none yet."""
+    kept = latest_checkpoint(run_dir)
+    if kept is None:
+        return "no checkpoint yet"
+    try:
+        return f"last good checkpoint kept: {kept} (iteration {load_checkpoint(kept)['iteration']})"
+    except CheckpointError:
+        return f"{kept} is kept but not readable"
 
 
 # an absolute path: the same folder whether this module runs as __main__ or is imported
@@ -208,10 +232,16 @@ CONF_DIR = str(conf_dir())
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> float | None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        check_job_folder(run_dir)
+    except ConfigError as error:  # not this job's folder: write nothing there, not even .hydra
+        settle_hydra_files(run_dir, keep_if_none=False)
+        stop(str(error), EXIT_CONFIG_ERROR)
     lock = RunFolderLock(run_dir)
     try:
         lock.acquire()
     except RunFolderBusy as error:  # the folder is another run's: write nothing into it
+        settle_hydra_files(run_dir, keep_if_none=False)
         stop(str(error), EXIT_CONFIG_ERROR)
     try:
         with interrupts_as_exceptions():
@@ -272,22 +302,43 @@ def stop(message: str, code: int) -> None:
 
 
 def run_in_folder(cfg: DictConfig, run_dir: Path) -> float | None:
-    """The job, with the run folder held: skip it when finished, else run it."""
-    if cfg.skip_finished and (run_dir / "summary.json").exists():
-        try:
-            check_finished_run(run_dir / "summary.json", cfg)
-        except CheckpointError as error:  # not fail(): the finished run's folder stays as it is
-            stop(str(error), EXIT_CONFIG_ERROR)
-        print(f"rwdr: {run_dir} is finished (summary.json exists): skipped")
-        return None
-    (run_dir / ERROR_FILE).unlink(missing_ok=True)
+    """The job, with the run folder held: skip it when finished, else run it. A run refused at
+    start leaves the folder's ``.hydra/`` as it was (:mod:`rwdr.runfolder`).
+
+    Failures become one line and ``error.txt``: config errors, an unusable checkpoint or
+    metrics.csv (exit 2); an error raised by a part the user supplied (:class:`UserPartError`;
+    exit 2 before the run writes its outputs, 3 after); non-finite data and OSErrors while
+    writing (exit 3). Any other exception is a bug in rwdr and keeps its traceback.
+    """
     try:
-        summary = run(cfg, run_dir)
-    except (ConfigError, CheckpointError) as error:  # one line: Hydra would add a second
-        fail(run_dir, one_line(error), EXIT_CONFIG_ERROR)
-    except NonFiniteBatchError as error:
-        kept = latest_checkpoint(run_dir)
-        fail(run_dir, f"{error}; last good checkpoint kept: {kept or 'none yet'}", EXIT_RUN_ERROR)
+        if cfg.skip_finished and (run_dir / "summary.json").exists():
+            settle_hydra_files(run_dir, keep_if_none=False)  # the finished run's record stays
+            try:
+                check_finished_run(run_dir / "summary.json", cfg)
+            except CheckpointError as error:  # not fail(): the finished run's folder stays
+                stop(str(error), EXIT_CONFIG_ERROR)
+            print(f"rwdr: {run_dir} is finished (summary.json exists): skipped")
+            return None
+        (run_dir / ERROR_FILE).unlink(missing_ok=True)
+        try:
+            summary = run(cfg, run_dir)
+        except (ConfigError, CheckpointError, MetricsFileError) as error:  # Hydra adds lines
+            fail(run_dir, one_line(error), EXIT_CONFIG_ERROR, error)
+        except UserPartError as error:
+            if run_accepted(run_dir):
+                fail(run_dir, f"{error}; {last_checkpoint_note(run_dir)}", EXIT_RUN_ERROR, error)
+            fail(run_dir, str(error), EXIT_CONFIG_ERROR, error)
+        except NonFiniteBatchError as error:
+            fail(run_dir, f"{error}; {last_checkpoint_note(run_dir)}", EXIT_RUN_ERROR, error)
+        except OSError as error:  # a full disk, a folder made read-only, ...
+            what = f"cannot write {error.filename}: {error.strerror}" if error.filename else error
+            fail(run_dir, f"{what}; {last_checkpoint_note(run_dir)}", EXIT_RUN_ERROR, error)
+        except Exception as error:  # a bug: its traceback follows; rwdr.report lists the reason
+            with contextlib.suppress(OSError):
+                (run_dir / ERROR_FILE).write_text(f"internal error: {first_line(error)}\n")
+            raise
+    finally:
+        settle_hydra_files(run_dir)
     print(
         f"rwdr: done in {summary['wall_seconds']:.0f} s, final eval return "
         f"{summary['final_eval_return']}, dims {summary['dims']}\n"

@@ -1,10 +1,14 @@
 """Reliability: exact resume after SIGKILL, determinism, safe checkpoints, a NaN batch, a failing
 sweep job, and a catalogue of invalid invocations that each get one line."""
 
+import contextlib
+import errno
 import json
+import os
 import shutil
 import signal
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -14,6 +18,7 @@ from hydra import compose, initialize_config_dir
 
 from rwdr.checkpoint import CHECKPOINT, PREVIOUS, load_checkpoint
 from rwdr.config import ConfigError, register_configs, validate
+from rwdr.errors import UserPartError
 from rwdr.recorder import MetricsCSV
 from tests.support.cli import (
     ROOT,
@@ -158,8 +163,11 @@ def test_truncated_checkpoint_is_one_clear_line_and_the_previous_one_is_kept(
     )
     lines = stderr.strip().splitlines()
     assert code == 2 and len(lines) == 1 and "Traceback" not in stderr
-    assert str(folder / CHECKPOINT) in lines[0] and "not a readable checkpoint" in lines[0]
-    assert str(folder / PREVIOUS) in lines[0]
+    assert f"{folder / CHECKPOINT} is not a valid rwdr checkpoint" in lines[0]
+    assert (
+        f"{folder / PREVIOUS} is valid (iteration 3): move it to {folder / CHECKPOINT}" in lines[0]
+    )
+    assert "weights_only" not in lines[0]
     assert (folder / PREVIOUS).read_bytes() == previous
     assert (folder / "metrics.csv").read_text() == metrics
 
@@ -303,6 +311,20 @@ CATALOGUE = [
     (["device=tpu"], "device"),
     (["task=gym", "task.id=NoSuchEnv-v0"], "task.id"),  # an unknown Gymnasium id
     (["task=gym", "task.id=CartPole-v1"], "Discrete"),  # a non-Box task
+    (  # the user's module cannot be imported
+        ["task=gym", "task.id=rwdr_no_such_module:Env"],
+        "task.id 'rwdr_no_such_module:Env': importing rwdr_no_such_module raised "
+        "ModuleNotFoundError",
+    ),
+    (  # a registered id whose entry point cannot be imported
+        ["task=gym", "task.id=tests.support.faulty_env:rwdr_tests/BrokenEntryPoint-v0"],
+        "BrokenEntryPoint-v0': making the env raised ModuleNotFoundError",
+    ),
+    (  # the env's constructor refuses a kwarg
+        ["task=gym", "task.id=Pendulum-v1", "+task.kwargs.no_such_option=1"],
+        "task.id 'Pendulum-v1': making the env with task.kwargs={'no_such_option': 1} raised "
+        "TypeError",
+    ),
     (["hydra.run.dir=/dev/null/run"], "/dev/null/run"),  # an unwritable output folder
     (["task=tetherball", "baseline=ddpg"], "baseline"),  # DDPG does not apply to tetherball
 ]
@@ -444,3 +466,350 @@ def test_a_signal_stops_the_run_with_one_line_and_it_resumes(tmp_path, signum):
     )
     assert code == 0 and "resuming" in stderr, stderr[-2000:]
     assert int(read_metrics(tmp_path)[-1]["iteration"]) == done + 2
+
+
+# -- one line for what the user supplied, and for a full disk --------------------------------
+GYM = ["task=gym", "task.horizon=10", "task.episodes=3", "eval.episodes=2", "reducer=pca"]
+GYM += ["log.progress=false", "log.tensorboard=false"]
+
+
+def error_lines(stderr: str) -> list[str]:
+    """stderr's lines but the resume notice."""
+    return [line for line in stderr.strip().splitlines() if not line.startswith("rwdr: resuming")]
+
+
+def hydra_record(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted((folder / ".hydra").iterdir())}
+
+
+def test_env_module_that_raises_on_import_is_one_line_naming_it(tmp_path, monkeypatch):
+    modules = tmp_path / "modules"
+    modules.mkdir()
+    (modules / "rwdr_tests_badmod.py").write_text('raise ValueError("boom")\n')
+    monkeypatch.syspath_prepend(str(modules))
+    folder = tmp_path / "run"
+    overrides = [*GYM, "task.id=rwdr_tests_badmod:Env", f"hydra.run.dir={folder}"]
+    code, stderr = rwdr_train_in_process(*overrides)
+    reason = "task.id 'rwdr_tests_badmod:Env': importing rwdr_tests_badmod raised ValueError: boom"
+    assert code == 2 and stderr.strip().splitlines() == [f"rwdr: error: {reason}"], stderr
+    assert (folder / "error.txt").read_text() == reason + "\n"
+    assert not (folder / "metrics.csv").exists()
+
+    monkeypatch.setenv("HYDRA_FULL_ERROR", "1")  # the traceback, the module's error its cause
+    with pytest.raises(UserPartError) as raised:
+        rwdr_train_in_process(*overrides)
+    assert isinstance(raised.value.__cause__, ValueError)
+
+
+def test_env_that_raises_during_the_run_stops_it_with_one_line_and_exit_3(tmp_path):
+    env = "task.id=tests.support.faulty_env:rwdr_tests/RaisingStep-v0"
+    code, stderr = rwdr_train_in_process(
+        *GYM, env, "+task.kwargs.raise_after_steps=25", "iterations=6", f"hydra.run.dir={tmp_path}"
+    )
+    lines = error_lines(stderr)
+    assert code == 3 and len(lines) == 1 and "Traceback" not in stderr, lines
+    assert "RaisingStep-v0': its step raised ZeroDivisionError: the env's own bug" in lines[0]
+    assert f"last good checkpoint kept: {tmp_path / CHECKPOINT} (iteration 2)" in lines[0]
+    assert (tmp_path / "error.txt").read_text().strip() in lines[0]
+    assert [int(r["iteration"]) for r in read_metrics(tmp_path)] == [1, 2]  # iteration 3 raised
+
+
+def test_an_internal_error_keeps_its_traceback_and_is_recorded(tmp_path, monkeypatch):
+    """Only parts the user supplied become one line: an exception from rwdr's own code is a bug
+    and reaches the caller (Python prints its traceback); error.txt names it for rwdr.report."""
+    import rwdr.train
+
+    def broken(*args, **kwargs):
+        raise ZeroDivisionError("a bug in rwdr")
+
+    monkeypatch.setattr(rwdr.train, "make_algorithm", broken)
+    with pytest.raises(ZeroDivisionError, match="a bug in rwdr"):
+        rwdr_train_in_process(*LQR, f"hydra.run.dir={tmp_path}")
+    assert (
+        tmp_path / "error.txt"
+    ).read_text() == "internal error: ZeroDivisionError: a bug in rwdr\n"
+
+
+def test_nan_in_evaluation_rewards_stops_the_run_like_a_nan_batch(tmp_path):
+    """The eval env's instances step 10 times per evaluation: at the start (steps 1-10), after
+    iteration 1 (11-20) and after iteration 2 (21-30, NaN from step 26); the train env's
+    instances reach step 21 only in iteration 3."""
+    code, stderr = rwdr_train_in_process(
+        *NAN_ENV,
+        "iterations=6",
+        "eval.every=1",
+        "+task.kwargs.nan_after_steps=25",
+        f"hydra.run.dir={tmp_path}",
+    )
+    lines = error_lines(stderr)
+    assert code == 3 and len(lines) == 1 and "Traceback" not in stderr, lines
+    assert "evaluation: 2 of 2 episodes have a non-finite return" in lines[0]
+    assert f"last good checkpoint kept: {tmp_path / CHECKPOINT} (iteration 1)" in lines[0]
+    assert (tmp_path / "error.txt").read_text().strip() in lines[0]
+    assert [int(r["iteration"]) for r in read_metrics(tmp_path, include_start=True)] == [0, 1]
+    assert torch.load(tmp_path / CHECKPOINT, weights_only=True)["iteration"] == 1
+    assert not (tmp_path / "summary.json").exists()
+
+
+def metrics_damaged(text: bytes, damage: str) -> bytes:
+    return {
+        "empty": b"",
+        "binary": bytes(range(128, 256)),
+        "other columns": b"garbage,,\n1,2\n",
+        "a row that is no iteration": text.replace(b"\n1,", b"\nx,", 1),
+        "the checkpoint's row missing": text[: text.rindex(b"\n", 0, len(text) - 1) + 1],
+    }[damage]
+
+
+METRICS_DAMAGE = {
+    "empty": "is empty",
+    "binary": "is not text",
+    "other columns": "has other columns than this run (lacks 'iteration'",
+    "a row that is no iteration": "line 3 is not an iteration's row",
+    "the checkpoint's row missing": "lacks the row of iteration 4 (the checkpoint's)",
+}
+
+
+@pytest.mark.parametrize("damage", METRICS_DAMAGE)
+def test_unusable_metrics_csv_before_resume_is_one_line_and_left_as_it_is(
+    finished_run, tmp_path, damage
+):
+    folder = copy_run(finished_run, tmp_path / "run")
+    damaged = metrics_damaged((folder / "metrics.csv").read_bytes(), damage)
+    (folder / "metrics.csv").write_bytes(damaged)
+    record = hydra_record(folder)
+    code, stderr = rwdr_train_in_process(
+        *LQR, "iterations=6", "resume=true", f"hydra.run.dir={folder}"
+    )
+    lines = error_lines(stderr)
+    assert code == 2 and len(lines) == 1 and "Traceback" not in stderr, lines
+    assert f"{folder / 'metrics.csv'} {METRICS_DAMAGE[damage]}" in lines[0]
+    assert "it is left as it is: move it aside" in lines[0] and "resume=false" in lines[0]
+    assert (folder / "metrics.csv").read_bytes() == damaged
+    assert not list(folder.glob("*.bak"))
+    assert hydra_record(folder) == record and not (folder / ".hydra.staged").exists()
+
+
+def test_a_row_cut_short_past_the_checkpoint_is_dropped_and_backed_up(tmp_path):
+    path = tmp_path / "metrics.csv"
+    first = MetricsCSV(path, [])
+    for i in (1, 2, 3):
+        first.write({"iteration": i, "train_return": -i})
+    first.close()
+    torn = path.read_bytes()[:-4]  # row 3 cut short (a full disk, a kill)
+    path.write_bytes(torn)
+    MetricsCSV(path, [], resume_after=2).close()
+    assert [r["iteration"] for r in read_metrics(tmp_path)] == ["1", "2"]
+    (backup,) = tmp_path.glob("metrics.*.csv.bak")
+    assert backup.read_bytes() == torn
+
+
+def _widen_head(state):
+    K = state["modules"]["head"]["K"]
+    state["modules"]["head"]["K"] = torch.zeros(K.shape[0], K.shape[1] + 3)
+
+
+def _add_head_row(state):
+    K = state["modules"]["head"]["K"]
+    state["modules"]["head"]["K"] = torch.zeros(K.shape[0] + 1, K.shape[1])
+
+
+def _drop_head_key(state):
+    del state["modules"]["head"]["k"]
+
+
+def _double_head(state):
+    state["modules"]["head"]["K"] = state["modules"]["head"]["K"].double()
+
+
+def _float_rng(state):
+    state["rng"]["global"]["torch"] = torch.zeros(3)
+
+
+def _word_iteration(state):
+    state["iteration"] = "four"
+
+
+HAND_EDITS = {  # edit -> what the line says
+    "head K wider than the reducer": (_widen_head, "does not fit this run (ValueError: expected"),
+    "head K with another row count": (_add_head_row, "size mismatch for K"),
+    "a missing key": (_drop_head_key, "does not fit this run (lacks modules.head.k)"),
+    "another dtype": (_double_head, "modules.head.K is a 2-d float64 tensor, this run's"),
+    "an rng state of another dtype": (_float_rng, "rng.global.torch is a 1-d float32 tensor"),
+    "an iteration that is no count": (_word_iteration, "iteration is 'four', not a count"),
+}
+
+
+@pytest.mark.parametrize("edit", HAND_EDITS)
+def test_hand_edited_checkpoint_is_one_line_at_resume(finished_run, tmp_path, edit):
+    folder = copy_run(finished_run, tmp_path / "run")
+    change, says = HAND_EDITS[edit]
+    state = torch.load(folder / CHECKPOINT, weights_only=True)
+    change(state)
+    torch.save(state, folder / CHECKPOINT)  # a valid torch file of another structure
+    record = hydra_record(folder)
+    code, stderr = rwdr_train_in_process(
+        *LQR, "iterations=6", "resume=true", f"hydra.run.dir={folder}"
+    )
+    lines = error_lines(stderr)
+    assert code == 2 and len(lines) == 1 and "Traceback" not in stderr, lines
+    assert lines[0].startswith(f"rwdr: error: {folder / CHECKPOINT} ") and says in lines[0]
+    assert (
+        f"{folder / PREVIOUS} is valid (iteration 3): move it to {folder / CHECKPOINT}" in lines[0]
+    )
+    assert hydra_record(folder) == record  # a refused resume: Hydra's record stays as it was
+
+
+class Payload:
+    """An object that ``torch.load(weights_only=True)`` refuses to unpickle (a malicious file's
+    payload would run here)."""
+
+
+def test_checkpoint_with_python_objects_is_refused_without_the_weights_only_hint(
+    finished_run, tmp_path
+):
+    folder = copy_run(finished_run, tmp_path / "run")
+    torch.save({"format": 1, "payload": Payload()}, folder / CHECKPOINT)
+    (folder / PREVIOUS).write_bytes(b"not a checkpoint either")
+    code, stderr = rwdr_train_in_process(
+        *LQR, "iterations=6", "resume=true", f"hydra.run.dir={folder}"
+    )
+    lines = error_lines(stderr)
+    assert code == 2 and len(lines) == 1, lines
+    assert (
+        f"{folder / CHECKPOINT} is not a valid rwdr checkpoint (it holds Python objects" in lines[0]
+    )
+    assert "weights_only" not in lines[0] and "succeed" not in lines[0]
+    assert f"{folder / PREVIOUS} is not valid either: run with resume=false" in lines[0]
+    assert "move it" not in lines[0]
+
+
+def test_a_full_disk_names_the_file_exits_3_and_the_run_resumes(tmp_path, monkeypatch):
+    """The third checkpoint write fails half-way with ENOSPC (torch.save, patched)."""
+    real_save, calls = torch.save, []
+
+    def save_on_a_full_disk(obj, file, *args, **kwargs):
+        calls.append(obj)
+        if len(calls) == 3:
+            file.write(b"half a checkpoint")
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real_save(obj, file, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "save", save_on_a_full_disk)
+    code, stderr = rwdr_train_in_process(*LQR, "iterations=6", f"hydra.run.dir={tmp_path}")
+    lines = error_lines(stderr)
+    assert code == 3 and len(lines) == 1 and "Traceback" not in stderr, lines
+    tmp = tmp_path / f"{CHECKPOINT}.tmp"
+    assert f"cannot write {tmp}: No space left on device" in lines[0]
+    assert f"last good checkpoint kept: {tmp_path / CHECKPOINT} (iteration 2)" in lines[0]
+    assert (tmp_path / "error.txt").read_text().strip() == lines[0].removeprefix("rwdr: error: ")
+    assert not list(tmp_path.glob("*.tmp"))
+    assert [int(r["iteration"]) for r in read_metrics(tmp_path)] == [1, 2, 3]
+
+    monkeypatch.setattr(torch, "save", real_save)  # space again
+    code, stderr = rwdr_train_in_process(
+        *LQR, "iterations=6", "resume=true", f"hydra.run.dir={tmp_path}"
+    )
+    assert code == 0, stderr[-2000:]
+    assert [int(r["iteration"]) for r in read_metrics(tmp_path)] == [1, 2, 3, 4, 5, 6]
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 4 MiB tmpfs (root only; skipped where it cannot be mounted)."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if shutil.which("mount") is None:
+        pytest.skip("no mount command to make a small tmpfs")
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(disk)],
+        capture_output=True,
+        text=True,
+    )
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.strip() or mounted.returncode}")
+    try:
+        yield disk
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], check=False)
+
+
+def test_a_full_real_disk_stops_the_run_with_one_line_and_it_resumes(small_disk):
+    """A thread fills the disk once the run has a checkpoint; the run is in this interpreter."""
+    folder, filler = small_disk / "run", small_disk / "filler"
+    overrides = [*LQR, "log.tensorboard=false", f"hydra.run.dir={folder}"]
+
+    def fill_the_disk_after_a_checkpoint():
+        wait_for(folder / CHECKPOINT, seconds=60)
+        with contextlib.suppress(OSError), open(filler, "wb") as file:
+            while True:
+                file.write(b"\0" * 65536)
+                file.flush()
+
+    filling = threading.Thread(target=fill_the_disk_after_a_checkpoint, daemon=True)
+    filling.start()
+    code, stderr = rwdr_train_in_process(*overrides, "iterations=2000")
+    filling.join(timeout=60)
+    lines = stderr.strip().splitlines()
+    assert code == 3, stderr[-2000:]
+    assert len(lines) == 1 and "Traceback" not in stderr, lines
+    assert f"cannot write {folder}" in lines[0] and "No space left on device" in lines[0]
+    recorded = (folder / "error.txt").exists()  # where the space a failed write freed allows
+    assert recorded or "error.txt not written: No space left on device" in lines[0]
+    assert not list(folder.glob("*.tmp"))
+
+    filler.unlink()
+    done = torch.load(folder / CHECKPOINT, weights_only=True)["iteration"]
+    code, stderr = rwdr_train_in_process(*overrides, f"iterations={done + 2}", "resume=true")
+    assert code == 0, stderr[-2000:]
+    assert int(read_metrics(folder)[-1]["iteration"]) == done + 2
+
+
+def test_a_refused_run_leaves_the_folders_hydra_record_as_it_was(finished_run, tmp_path):
+    """Hydra writes .hydra/ before the job runs: rwdr stages it and moves it into place only
+    once the run starts, so a resume, skip or start that is refused changes nothing there."""
+    folder = copy_run(finished_run, tmp_path / "run")
+    record = hydra_record(folder)
+    refused = [
+        ["iterations=6", "algo.epsilon=0.5", "resume=true"],  # another config's checkpoint
+        ["iterations=4", "algo.epsilon=0.5", "skip_finished=true"],  # another config's summary
+        ["iterations=6", "policy.kl_bound=0"],  # a config error found by validate()
+    ]
+    for overrides in refused:
+        code, stderr = rwdr_train_in_process(*LQR, *overrides, f"hydra.run.dir={folder}")
+        assert code == 2, (overrides, stderr)
+        assert hydra_record(folder) == record, overrides
+        assert not (folder / ".hydra.staged").exists()
+    code, stderr = rwdr_train_in_process(
+        *LQR, "iterations=6", "resume=true", f"hydra.run.dir={folder}"
+    )
+    assert code == 0, stderr[-2000:]
+    assert b"- iterations=6" in hydra_record(folder)["overrides.yaml"]  # the accepted run's
+    assert not (folder / ".hydra.staged").exists()
+
+
+def test_an_empty_run_dir_is_refused_and_nothing_is_written(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code, stderr = rwdr_train_in_process(*LQR, "hydra.run.dir=")
+    lines = stderr.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "hydra.run.dir is empty" in lines[0], lines
+    assert str(tmp_path) in lines[0]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_sweep_job_folder_outside_the_sweep_dir_is_refused(tmp_path):
+    """Hydra's own override_dirname keeps '/' in values: ``task.id=../../../x,task=gym`` puts
+    the job in the sweep's parent folder (Hydra has made that folder by then; nothing goes in)."""
+    sweep = tmp_path / "a" / "b" / "sweep"
+    code, stderr = rwdr_train_in_process(
+        "-m",
+        "task=gym",
+        "task.id=../../../x",
+        f"hydra.sweep.dir={sweep}",
+        "hydra.sweep.subdir=${hydra.job.override_dirname}",
+    )
+    assert code == 2, stderr[-2000:]
+    assert f"the job folder {sweep.parent / 'x,task=gym'} is outside hydra.sweep.dir" in stderr
+    assert "Traceback" not in stderr
+    written = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file())
+    assert written == [Path("a/b/sweep/multirun.yaml")]  # Hydra's, before any job

@@ -2,7 +2,9 @@
 
 Importing this module registers ``rwdr_tests/NaNReward-v0``: a 1-D point pushed towards 0 whose
 rewards become NaN once an instance has taken ``nan_after_steps`` steps (across episodes). Used as
-``task=gym task.id=tests.support.faulty_env:rwdr_tests/NaNReward-v0``.
+``task=gym task.id=tests.support.faulty_env:rwdr_tests/NaNReward-v0``. ``rwdr_tests/RaisingStep-v0``
+is the same point whose ``step`` raises once an instance has taken ``raise_after_steps`` steps (a
+user's env with a bug); ``rwdr_tests/BrokenEntryPoint-v0`` names a module that does not exist.
 """
 
 from __future__ import annotations
@@ -37,3 +39,19 @@ class NaNRewardEnv(gym.Env):
 
 
 gym.register("rwdr_tests/NaNReward-v0", entry_point=NaNRewardEnv)
+
+
+class RaisingStepEnv(NaNRewardEnv):
+    def __init__(self, raise_after_steps: int = 20):
+        super().__init__(nan_after_steps=10**9)
+        self.raise_after_steps = raise_after_steps
+
+    def step(self, action):
+        if self.steps >= self.raise_after_steps:
+            raise ZeroDivisionError("the env's own bug")
+        return super().step(action)
+
+
+gym.register("rwdr_tests/RaisingStep-v0", entry_point=RaisingStepEnv)
+# an id whose entry point cannot be imported (a registration that went stale)
+gym.register("rwdr_tests/BrokenEntryPoint-v0", entry_point="rwdr_no_such_module:Env")
