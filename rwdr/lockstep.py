@@ -368,6 +368,7 @@ def _run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str], hold
     from rwdr.objectives import make_algorithm
     from rwdr.policies import make_policy
     from rwdr.recorder import open_run_outputs, write_summary
+    from rwdr.runfolder import accept_run
 
     start = time.perf_counter()
     device = torch.device(cfg.device)
@@ -481,6 +482,7 @@ def _run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str], hold
             random=trial.random,
         )
         trial.outputs = (metrics, tensorboard)
+    accept_run(run_dir)  # the job writes its trials' outputs: its Hydra record is installed
     progress = tqdm(
         total=cfg.iterations,
         initial=done,
