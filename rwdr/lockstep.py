@@ -183,6 +183,9 @@ class EnvBlock:
     def set_rng_state(self, states) -> None:
         self.env.set_rng_state(states, block=self.block)
 
+    def __getattr__(self, name: str):  # specs and the rest: the env's
+        return getattr(self.env, name)
+
 
 @dataclass
 class Trial:
