@@ -11,6 +11,8 @@ defaults:
   - task: pixelworld   # last: a task may set other groups' values (tetherball: algo.epsilon)
   # rwdr prints its few lines to stderr and writes its results to files: no empty train.log
   - override hydra/job_logging: stdout
+  # multirun: each job in its own process, so that one killed by the OS fails alone (rwdr.launcher)
+  - override hydra/launcher: serial
 
 seed: 0
 device: cpu            # cpu | cuda[:N]
@@ -52,6 +54,10 @@ log:
   progress: true
 
 hydra:
+  callbacks:
+    # before any job of a multirun: two jobs in one folder, or one outside the sweep folder, refused
+    sweep_checks:
+      _target_: rwdr.launcher.SweepChecks
   job:
     chdir: false
     config:

@@ -24,7 +24,10 @@ def python_packages() -> set[str]:
 def test_every_package_is_installed_and_envs_only_under_rwdr():
     listed = set(SETUPTOOLS["packages"])
     assert python_packages() <= listed, python_packages() - listed
-    assert all(name == "rwdr" or name.startswith("rwdr.") for name in listed)
+    # and rwdr's launcher where Hydra 1.3 accepts launchers (rwdr.launcher)
+    plugin = {"hydra_plugins.rwdr_launcher"}
+    assert all(name == "rwdr" or name.startswith("rwdr.") for name in listed - plugin)
+    assert plugin <= listed and (ROOT / "hydra_plugins" / "rwdr_launcher" / "__init__.py").exists()
     assert SETUPTOOLS["package-dir"] == {"rwdr.envs": "envs", "rwdr.conf": "conf"}
 
 
