@@ -274,8 +274,12 @@ def label_by_overrides(runs: Sequence[Run]) -> None:
             run.method = ",".join(f"{k}={v}" for k, v in values)
 
 
+# error.txt alone: a job the launcher saw killed before it wrote anything (rwdr.launcher)
+_RUN_FILES = ("metrics.csv", "summary.json", ".hydra", "error.txt")
+
+
 def _is_run_dir(path: Path) -> bool:
-    return any((path / name).exists() for name in ("metrics.csv", "summary.json", ".hydra"))
+    return any((path / name).exists() for name in _RUN_FILES)
 
 
 def discover_runs(root: Path) -> list[Run]:
