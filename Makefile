@@ -44,7 +44,10 @@ bench: $(STAMP)
 bench-env: $(STAMP)
 	$(PY) -m rwdr.envs.bench
 
-# Fig. 4: six methods x SEEDS seeds, one job per core, resumable (finished runs are skipped).
+# Fig. 4: six methods x SEEDS seeds, one job per core, each in its own process (a job killed by
+# the OS fails alone, its reason in its folder's error.txt). Rerunning runs only the failed and
+# missing jobs: finished ones are skipped, a failed one resumes from its checkpoint. The report
+# runs even when jobs failed (it lists them); the target then exits with the sweep's status.
 # Seeds are the outer loop, so an interrupted sweep has the same seeds for every method.
 SWEEP_DIR ?= outputs/reproduce/pixelworld
 SEEDS ?= 20
@@ -53,12 +56,12 @@ REPRO_ARGS ?= iterations=50 eval.every=5
 reproduce-pixelworld: $(STAMP)
 	$(PY) -m rwdr.train -m hydra/launcher=parallel 'seed=range(0,$(SEEDS))' +method=$(METHODS) \
 		skip_finished=true resume=true log.progress=false $(REPRO_ARGS) \
-		hydra.sweep.dir=$(SWEEP_DIR) 'hydra.sweep.subdir="$${method}/seed=$${seed}"'
-	$(PY) -m rwdr.report $(SWEEP_DIR) --expected-seeds $(SEEDS)
+		hydra.sweep.dir=$(SWEEP_DIR) 'hydra.sweep.subdir="$${method}/seed=$${seed}"'; \
+	status=$$?; $(PY) -m rwdr.report $(SWEEP_DIR) --expected-seeds $(SEEDS) && exit $$status
 
-# Fig. 5: five methods x TB_TRIALS trials on tetherball, resumable like reproduce-pixelworld. Jobs run
-# one per core, so each simulates on one thread (task.nthread=1); seeds are the outer loop, so an
-# interrupted sweep has the same trials for every method.
+# Fig. 5: five methods x TB_TRIALS trials on tetherball, resumable and isolated like
+# reproduce-pixelworld. Jobs run one per core, so each simulates on one thread (task.nthread=1);
+# seeds are the outer loop, so an interrupted sweep has the same trials for every method.
 TB_SWEEP_DIR ?= outputs/reproduce/tetherball
 TB_TRIALS ?= 10
 TB_METHODS ?= none,pre_pca,cmi,pca,rwpca
@@ -68,8 +71,9 @@ reproduce-tetherball: $(STAMP)
 	$(PY) -m rwdr.train -m hydra/launcher=parallel task=$(TB_TASK) task.nthread=1 \
 		'seed=range(0,$(TB_TRIALS))' +method=$(TB_METHODS) skip_finished=true resume=true \
 		log.progress=false $(TB_ARGS) hydra.sweep.dir=$(TB_SWEEP_DIR) \
-		'hydra.sweep.subdir="$${method}/seed=$${seed}"'
-	$(PY) -m rwdr.report $(TB_SWEEP_DIR) --expected-seeds $(TB_TRIALS) --title "Tetherball (Fig. 5)"
+		'hydra.sweep.subdir="$${method}/seed=$${seed}"'; \
+	status=$$?; $(PY) -m rwdr.report $(TB_SWEEP_DIR) --expected-seeds $(TB_TRIALS) \
+		--title "Tetherball (Fig. 5)" && exit $$status
 
 report: $(STAMP)
 	$(PY) -m rwdr.report $(SWEEP_DIR) --expected-seeds $(SEEDS)
