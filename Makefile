@@ -45,9 +45,12 @@ bench-env: $(STAMP)
 	$(PY) -m rwdr.envs.bench
 
 # Fig. 4: six methods x SEEDS seeds. A job runs SEED_BLOCK seeds of one method in lockstep (trials=,
-# one process: docs/method.md, "Trials in lockstep"); jobs run one per core; SEEDS must be a multiple
-# of SEED_BLOCK. DDPG runs its own blocks of DDPG_BLOCK seeds (each trial holds a replay buffer of up
-# to 0.9 GB). Resumable: finished trials are skipped, interrupted ones resume from their checkpoints.
+# one process: docs/method.md, "Trials in lockstep"); jobs run one per core, each in its own process
+# (a job killed by the OS fails alone, its reason in its folder's error.txt); SEEDS must be a
+# multiple of SEED_BLOCK. DDPG runs its own blocks of DDPG_BLOCK seeds (each trial holds a replay
+# buffer of up to 0.9 GB). Rerunning runs only what is not finished: finished trials are skipped,
+# interrupted or failed ones resume from their checkpoints. The report runs even when jobs failed
+# (it lists them); the target then exits with the sweeps' status.
 # Trials land in $(SWEEP_DIR)/<method>/seeds=<a>-<b>/seed=<k>/.
 SWEEP_DIR ?= outputs/reproduce/pixelworld
 SEEDS ?= 20
@@ -61,13 +64,14 @@ SWEEP_LAYOUT = skip_finished=true resume=true log.progress=false hydra.sweep.dir
 reproduce-pixelworld: $(STAMP)
 	$(call check_blocks,$(SEEDS),$(SEED_BLOCK))$(call check_blocks,$(SEEDS),$(DDPG_BLOCK))
 	$(PY) -m rwdr.train -m hydra/launcher=parallel 'seed=range(0,$(SEEDS),$(SEED_BLOCK))' \
-		trials=$(SEED_BLOCK) +method=$(METHODS) $(REPRO_ARGS) $(SWEEP_LAYOUT)
+		trials=$(SEED_BLOCK) +method=$(METHODS) $(REPRO_ARGS) $(SWEEP_LAYOUT); \
+	status=$$?; \
 	$(PY) -m rwdr.train -m hydra/launcher=parallel 'seed=range(0,$(SEEDS),$(DDPG_BLOCK))' \
-		trials=$(DDPG_BLOCK) +method=ddpg $(REPRO_ARGS) $(SWEEP_LAYOUT)
-	$(PY) -m rwdr.report $(SWEEP_DIR) --expected-seeds $(SEEDS)
+		trials=$(DDPG_BLOCK) +method=ddpg $(REPRO_ARGS) $(SWEEP_LAYOUT) || status=$$?; \
+	$(PY) -m rwdr.report $(SWEEP_DIR) --expected-seeds $(SEEDS) && exit $$status
 
-# Fig. 5: five methods x TB_TRIALS trials on tetherball, in lockstep blocks like reproduce-pixelworld.
-# Jobs run one per core, so each simulates on one thread (task.nthread=1).
+# Fig. 5: five methods x TB_TRIALS trials on tetherball, in lockstep blocks, resumable and isolated
+# like reproduce-pixelworld. Jobs run one per core, so each simulates on one thread (task.nthread=1).
 TB_SWEEP_DIR ?= outputs/reproduce/tetherball
 TB_TRIALS ?= 10
 TB_BLOCK ?= $(TB_TRIALS)
@@ -78,8 +82,9 @@ reproduce-tetherball: $(STAMP)
 	$(call check_blocks,$(TB_TRIALS),$(TB_BLOCK))
 	$(PY) -m rwdr.train -m hydra/launcher=parallel task=$(TB_TASK) task.nthread=1 \
 		'seed=range(0,$(TB_TRIALS),$(TB_BLOCK))' trials=$(TB_BLOCK) +method=$(TB_METHODS) \
-		$(TB_ARGS) $(subst $(SWEEP_DIR),$(TB_SWEEP_DIR),$(SWEEP_LAYOUT))
-	$(PY) -m rwdr.report $(TB_SWEEP_DIR) --expected-seeds $(TB_TRIALS) --title "Tetherball (Fig. 5)"
+		$(TB_ARGS) $(subst $(SWEEP_DIR),$(TB_SWEEP_DIR),$(SWEEP_LAYOUT)); \
+	status=$$?; $(PY) -m rwdr.report $(TB_SWEEP_DIR) --expected-seeds $(TB_TRIALS) \
+		--title "Tetherball (Fig. 5)" && exit $$status
 
 report: $(STAMP)
 	$(PY) -m rwdr.report $(SWEEP_DIR) --expected-seeds $(SEEDS)

@@ -11,6 +11,8 @@ defaults:
   - task: pixelworld   # last: a task may set other groups' values (tetherball: algo.epsilon)
   # rwdr prints its few lines to stderr and writes its results to files: no empty train.log
   - override hydra/job_logging: stdout
+  # multirun: each job in its own process, so that one killed by the OS fails alone (rwdr.launcher)
+  - override hydra/launcher: serial
 
 seed: 0
 # trials=K: seeds seed .. seed+K-1 in lockstep in one process, one env of K x episodes rows; each
@@ -59,6 +61,10 @@ hydra:
   # and moved to .hydra/ once the run starts writing its outputs (rwdr.runfolder): a refused
   # resume or skip leaves the folder's .hydra/ as it was
   output_subdir: .hydra.staged
+  callbacks:
+    # before any job of a multirun: two jobs in one folder, or one outside the sweep folder, refused
+    sweep_checks:
+      _target_: rwdr.launcher.SweepChecks
   job:
     chdir: false
     config:

@@ -160,6 +160,8 @@ def problems(
             last = run.last_iteration
             at = f"last iteration {last}" if last is not None else "no iteration recorded"
             error = run.path / "error.txt"  # written by rwdr.train when a run stops on an error
+            if not error.exists() and (run.path.parent / ".hydra").is_dir():
+                error = run.path.parent / "error.txt"  # a trial of a trials=K job: the job's
             what = (
                 f"failed ({error.read_text().strip()})"
                 if error.exists()

@@ -275,10 +275,14 @@ def label_by_overrides(runs: Sequence[Run]) -> None:
             run.method = ",".join(f"{k}={v}" for k, v in values)
 
 
+# error.txt alone: a job the launcher saw killed before it wrote anything (rwdr.launcher)
+_RUN_FILES = ("metrics.csv", "summary.json", ".hydra", "error.txt")
+
+
 def _is_run_dir(path: Path) -> bool:
-    if any((path / name).exists() for name in ("metrics.csv", "summary.json")):
+    if any((path / name).exists() for name in _RUN_FILES[:2]):
         return True
-    return (path / ".hydra").is_dir() and not _is_lockstep_job(path)
+    return not _is_lockstep_job(path) and any((path / name).exists() for name in _RUN_FILES[2:])
 
 
 def _is_lockstep_job(path: Path) -> bool:
