@@ -774,7 +774,8 @@ def test_an_empty_run_dir_is_refused_and_nothing_is_written(tmp_path, monkeypatc
 
 def test_a_sweep_job_folder_outside_the_sweep_dir_is_refused(tmp_path):
     """Hydra's own override_dirname keeps '/' in values: ``task.id=../../../x,task=gym`` puts
-    the job in the sweep's parent folder (Hydra has made that folder by then; nothing goes in)."""
+    the job in the sweep's parent folder. The sweep's check (rwdr.launcher.SweepChecks) refuses
+    it before any job runs; the job's own check (rwdr.runfolder) is the second line."""
     sweep = tmp_path / "a" / "b" / "sweep"
     code, stderr = rwdr_train_in_process(
         "-m",
@@ -784,7 +785,9 @@ def test_a_sweep_job_folder_outside_the_sweep_dir_is_refused(tmp_path):
         "hydra.sweep.subdir=${hydra.job.override_dirname}",
     )
     assert code == 2, stderr[-2000:]
-    assert f"the job folder {sweep.parent / 'x,task=gym'} is outside hydra.sweep.dir" in stderr
+    line = stderr.strip().splitlines()[-1]
+    assert f"would write into {sweep.parent / 'x,task=gym'}" in line, line
+    assert "not a folder inside hydra.sweep.dir" in line
     assert "Traceback" not in stderr
     written = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file())
     assert written == [Path("a/b/sweep/multirun.yaml")]  # Hydra's, before any job
