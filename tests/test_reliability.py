@@ -790,4 +790,4 @@ def test_a_sweep_job_folder_outside_the_sweep_dir_is_refused(tmp_path):
     assert "not a folder inside hydra.sweep.dir" in line
     assert "Traceback" not in stderr
     written = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file())
-    assert written == [Path("a/b/sweep/multirun.yaml")]  # Hydra's, before any job
+    assert written == []  # refused before Hydra writes multirun.yaml
