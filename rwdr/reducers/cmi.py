@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import contextlib
 import math
+from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from rwdr.linalg import as_float64
 from rwdr.reducers.base import (
     _check_features,
     _check_fraction,
@@ -15,6 +18,7 @@ from rwdr.reducers.base import (
     _check_sample_vector,
     _check_weights,
     _Reducer,
+    _require_finite,
     count_components,
     sample_covariance,
     sorted_eigh,
@@ -28,9 +32,7 @@ from rwdr.reducers.base import (
 def uniform_bin_codes(features: Tensor, bins: int) -> Tensor:
     """Per-column equal-width bins over [min, max] -> codes in [0, bins) (constant -> 0)."""
     low = features.min(dim=0).values
-    span = features.max(dim=0).values - low
-    span = torch.where(span > 0, span, torch.ones_like(span))
-    return ((features - low) / span * bins).floor().clamp(0, bins - 1).to(torch.int64)
+    return uniform_bin_codes_of(features, low, features.max(dim=0).values - low, bins)
 
 
 def quantile_bin_codes(values: Tensor, bins: int) -> Tensor:
@@ -92,6 +94,9 @@ def single_intra_op_thread():
 class ConditionalInformationTable:
     """I(X_c; Y | X_s) for pairs of columns (c, s), by one bincount per chunk of pairs.
 
+    The dense path, for codes that are not sparse (continuous features): every sample of
+    every pair is counted.
+
     The counting indices go into two reused int32 workspaces of ``pairs_per_chunk`` rows:
     allocating fresh multi-megabyte index tensors per call cost ~6x more (page faults) than
     the counting itself, and int32 makes ``torch.bincount`` faster than int64.
@@ -134,14 +139,306 @@ class ConditionalInformationTable:
         return conditional_mutual_information_from_counts(counts.view(n_pairs, *self.cell_shape))
 
 
+# Above this fraction of entries off their column's reference code, the sparse counts cost more
+# than counting every sample of each pair, and the selection counts densely instead.
+SPARSE_FRACTION_LIMIT = 0.25
+# Rows sampled to guess each column's most frequent value (only speed depends on the guess).
+REFERENCE_SAMPLE_ROWS = 512
+
+
+@dataclass
+class SparseCodes:
+    """Discretised features as one reference code per column plus the entries that differ.
+
+    Pixel features sit at their background (or wall) code in almost every sample, so a pair's
+    joint table follows from the few samples where both columns are off their reference and
+    from per-column marginals. ``rows``, ``columns``, ``codes`` list those entries sorted by
+    row, then column. Every entry whose code differs from its column's reference is listed,
+    whichever reference was picked.
+    """
+
+    n_samples: int
+    bins: int
+    reference: np.ndarray  # [m] int64 code per column
+    rows: np.ndarray  # [nnz] int64
+    columns: np.ndarray  # [nnz] int64
+    codes: np.ndarray  # [nnz] int64
+
+    @property
+    def n_columns(self) -> int:
+        return self.reference.shape[0]
+
+    @classmethod
+    def from_features(cls, features: Tensor, bins: int, limit: float = SPARSE_FRACTION_LIMIT):
+        """The codes of :func:`uniform_bin_codes` for CPU ``features`` [N, m] (float32 or
+        float64), computed (in float64, as there) only where a value is off its column's
+        reference value; ``None`` when more than ``limit`` of the values are. Raises on NaN
+        or inf (they are off their reference, or are it, and reach a column's range)."""
+        reference = _frequent_values(features).numpy()
+        values = features.numpy()
+        off = values != reference
+        if np.count_nonzero(off) > limit * off.size:
+            return None
+        rows, columns = _nonzero(off)
+        off_values = values.reshape(-1)[rows * values.shape[1] + columns]
+        # a column's range: its reference value and its values off it
+        low, high = reference.copy(), reference.copy()
+        with np.errstate(invalid="ignore"):  # a NaN is refused just below
+            np.minimum.at(low, columns, off_values)
+            np.maximum.at(high, columns, off_values)
+        _require_finite(torch.from_numpy(low), torch.from_numpy(high))
+        low, high = low.astype(np.float64), high.astype(np.float64)
+
+        def binned(values: np.ndarray, column: np.ndarray) -> np.ndarray:
+            values, start, span = (
+                torch.from_numpy(a)
+                for a in (values.astype(np.float64), low[column], high[column] - low[column])
+            )
+            return uniform_bin_codes_of(values, start, span, bins).numpy()
+
+        codes = binned(off_values, columns)
+        reference = binned(reference, np.arange(values.shape[1]))
+        return cls._keep_off(values.shape[0], bins, reference, rows, columns, codes)
+
+    @classmethod
+    def from_codes(cls, codes: Tensor, bins: int, limit: float = SPARSE_FRACTION_LIMIT):
+        """From dense codes [m, N] in [0, bins); ``None`` when more than ``limit`` are off."""
+        by_sample = codes.detach().cpu().T.to(torch.int64).contiguous()
+        reference = _frequent_values(by_sample).numpy()
+        off = by_sample.numpy() != reference
+        if np.count_nonzero(off) > limit * off.size:
+            return None
+        rows, columns = _nonzero(off)
+        values = by_sample.numpy()[rows, columns]
+        return cls._keep_off(by_sample.shape[0], bins, reference, rows, columns, values)
+
+    @classmethod
+    def _keep_off(cls, n_samples, bins, reference, rows, columns, codes):
+        keep = codes != reference[columns]  # a value off its reference can share its bin
+        return cls(n_samples, bins, reference, rows[keep], columns[keep], codes[keep])
+
+    def dense(self) -> Tensor:
+        """[m, N] int64 codes."""
+        codes = np.repeat(self.reference[:, None], self.n_samples, axis=1)
+        codes[self.columns, self.rows] = self.codes
+        return torch.from_numpy(codes)
+
+
+def uniform_bin_codes_of(values: Tensor, low: Tensor, span: Tensor, bins: int) -> Tensor:
+    """:func:`uniform_bin_codes` of ``values`` given their columns' ``low`` and ``max - low``."""
+    span = torch.where(span > 0, span, torch.ones_like(span))
+    return ((values - low) / span * bins).floor().clamp(0, bins - 1).to(torch.int64)
+
+
+def _column_range(features: Tensor) -> tuple[Tensor, Tensor]:
+    """Column minima and maxima of CPU ``features`` [N, m], which must be finite (a NaN or an
+    inf reaches them). numpy's reductions over rows were ~10x faster than torch's here."""
+    values = features.numpy()
+    low, high = torch.from_numpy(values.min(axis=0)), torch.from_numpy(values.max(axis=0))
+    _require_finite(low, high)
+    return low, high
+
+
+def _frequent_values(by_sample: Tensor) -> Tensor:
+    """Each column's most frequent value among evenly spaced rows (a guess: any value works)."""
+    stride = max(1, by_sample.shape[0] // REFERENCE_SAMPLE_ROWS)
+    return torch.mode(by_sample[::stride], dim=0).values
+
+
+def _nonzero(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, columns) of the True entries of a sparse C-ordered [N, m] mask, row-major.
+
+    Scans the mask 8 entries at a time, as uint64 words: np.nonzero on the whole mask took
+    ~4x longer than the rest of building SparseCodes.
+    """
+    flat = mask.reshape(-1)
+    whole = flat.size // 8 * 8
+    words = np.flatnonzero(flat[:whole].view(np.uint64))
+    hit, byte = np.nonzero(flat[:whole].reshape(-1, 8)[words])
+    index = np.concatenate([words[hit] * 8 + byte, whole + np.flatnonzero(flat[whole:])])
+    return np.divmod(index, mask.shape[1])
+
+
+def _ragged_arange(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """concatenate(arange(s, s + n) for s, n in zip(starts, lengths)), without a Python loop."""
+    ends = np.cumsum(lengths)
+    return np.repeat(starts - (ends - lengths), lengths) + np.arange(ends[-1] if ends.size else 0)
+
+
+class SparseConditionalInformation:
+    """I(X_c; Y | X_s) of every column c for one given column s at a time, from SparseCodes.
+
+    The joint counts n(z, x, y) of s (z) and c (x) follow from the samples where both are off
+    their reference codes (listed through the rows where s is off) and from each column's
+    counts n(x, y). Each column keeps only the codes it takes (local codes, its reference
+    first), so the tables of s against every c fit in one [V_s, X, target_bins] array, X the
+    number of (column, local code) pairs (2-3 codes per pixel rather than ``bins``): first
+    every column's reference, then every local code 1, and so on.
+
+    The information is then computed with the arithmetic of
+    :func:`conditional_mutual_information_from_counts`, cell for cell, and summed by the same
+    torch reduction over the same dense [bins, target_bins, bins] layout per pair: the values
+    are bit-identical to :class:`ConditionalInformationTable`'s, so the greedy search makes
+    the same choices, ties included. A column s is computed for every c on its first request
+    (once s is selected, every remaining column needs it sooner or later).
+    """
+
+    def __init__(self, codes: SparseCodes, target: np.ndarray, target_bins: int):
+        m, n, bins = codes.n_columns, codes.n_samples, codes.bins
+        self.n_samples, self.bins, self.target_bins = n, bins, target_bins
+        rows, columns = codes.rows, codes.columns
+        target = target.astype(np.int64)
+        # local codes: 0 = the reference, then the other codes the column takes, ascending
+        present = np.zeros((m, bins), dtype=bool)
+        present[columns, codes.codes] = True
+        present[np.arange(m), codes.reference] = False
+        local_of = np.cumsum(present, axis=1)
+        self.n_local = n_local = present.sum(axis=1) + 1
+        widest = int(n_local.max())
+        # row in X of each (column, local code); -1 where the column has no such code
+        self.x_row = np.full((m, widest), -1, dtype=np.int64)
+        self.x_row[:, 0] = np.arange(m)
+        self.blocks = []  # (columns, first row) of each local code 1, 2, ...
+        start = m
+        for local in range(1, widest):
+            having = np.flatnonzero(n_local > local)
+            self.x_row[having, local] = start + np.arange(having.size)
+            self.blocks.append((having, start))
+            start += having.size
+        n_x = start
+        code = np.empty(n_x, dtype=np.int64)
+        code[:m] = codes.reference
+        taken_column, taken_code = np.nonzero(present)
+        code[self.x_row[taken_column, local_of[taken_column, taken_code]]] = taken_code
+        self.code = code  # [X] the code of each (column, local code)
+        local = local_of[columns, codes.codes]
+        x = self.x_row[columns, local]  # each off entry's row in X
+        # n(x, y) [X, Y]: the off entries, then the reference takes the rest
+        joint = np.bincount(x * target_bins + target[rows], minlength=n_x * target_bins)
+        joint = joint.reshape(n_x, target_bins)
+        joint[:m] = np.bincount(target, minlength=target_bins) - self._off_sums(joint[None])[0]
+        self.joint = joint
+        self.count_x = joint.sum(1)  # [X] samples per (column, code)
+        self.slab = n_x * target_bins  # cells per z
+        # entries by row (rows are sorted): their offset x * Y in a z-slab
+        self.row_start = np.searchsorted(rows, np.arange(n + 1))
+        self.entry_offset = x * target_bins
+        row_width = int(np.diff(self.row_start).max(initial=0))
+        # as a [N, widest row] table when rows are about as wide (pads count past the end)
+        self.row_entries = None
+        if n * row_width <= 2 * rows.size:
+            trash = widest * self.slab
+            self.row_entries = np.full((n, row_width), trash, dtype=np.int32)
+            within = np.arange(rows.size) - self.row_start[rows]
+            self.row_entries[rows, within] = self.entry_offset
+        # entries by column: the samples where each column is off, as z * slab + y offsets
+        order = np.argsort(columns.astype(np.int16) if m < 2**15 else columns, kind="stable")
+        self.column_start = np.searchsorted(columns[order], np.arange(m + 1))
+        self.rows_by_column = rows[order]
+        self.row_offset = local[order] * self.slab + target[rows[order]]
+        # each cell's place in the dense [m, bins, Y, bins] layout, but for its z code
+        column_of_x = np.zeros(n_x, dtype=np.int64)
+        column_of_x[:m] = np.arange(m)
+        for having, first in self.blocks:
+            column_of_x[first : first + having.size] = having
+        dense_row = (column_of_x * bins + code)[:, None] * target_bins + np.arange(target_bins)
+        self.dense_position = dense_row * bins  # [X, Y]
+        self.column_of_x = column_of_x
+        self.slot = np.full(m, -1)  # column of ``values`` holding each given column's results
+        self.values = np.empty((m, 0))
+        self.terms = torch.zeros(m, bins, target_bins, bins, dtype=torch.float64)
+        self.ratio = torch.ones(-(-widest * self.slab // 64) * 64, dtype=torch.float64)
+
+    def _off_sums(self, counts: np.ndarray) -> np.ndarray:
+        """[V, m, ...]: per column, ``counts`` [V, X, ...] summed over its non-reference rows."""
+        m = self.x_row.shape[0]
+        sums = np.zeros((counts.shape[0], m, *counts.shape[2:]), dtype=counts.dtype)
+        for having, first in self.blocks:
+            rows = counts[:, first : first + having.size]
+            if having.size == m:  # every column has this code: a plain slice
+                sums += rows
+            else:
+                sums[:, having] += rows
+        return sums
+
+    def marginal_counts(self) -> Tensor:
+        """[m, bins, Y] counts n(x, y) per column, for mutual_information_from_counts."""
+        m = self.x_row.shape[0]
+        counts = np.zeros((m * self.bins, self.target_bins), dtype=np.int64)
+        counts[self.column_of_x * self.bins + self.code] = self.joint
+        return torch.from_numpy(counts.reshape(m, self.bins, self.target_bins))
+
+    def __call__(self, columns: np.ndarray, given: np.ndarray) -> np.ndarray:
+        """I(X_c; Y | X_s) for the pairs (columns[i], given[i])."""
+        for s in np.unique(given[self.slot[given] < 0]):
+            filled = int((self.slot >= 0).sum())
+            if filled == self.values.shape[1]:
+                grown = np.empty((self.values.shape[0], max(16, 2 * filled)))
+                grown[:, :filled] = self.values
+                self.values = grown
+            self.values[:, filled] = self._column(int(s))
+            self.slot[s] = filled
+        return self.values[columns, self.slot[given]]
+
+    def _counts(self, s: int) -> tuple[np.ndarray, np.ndarray]:
+        """[V_s, X, Y] counts n(x_s = z, (c, x), y) for every column c, and [V_s, X] their
+        sums over y."""
+        span = slice(self.column_start[s], self.column_start[s + 1])
+        off_rows = self.rows_by_column[span]
+        if self.row_entries is not None:
+            keys = np.take(self.row_entries, off_rows, axis=0) + self.row_offset[span][:, None]
+            keys = keys.reshape(-1)
+        else:
+            starts = self.row_start[off_rows]
+            lengths = self.row_start[off_rows + 1] - starts
+            keys = self.entry_offset[_ragged_arange(starts, lengths)]
+            keys += np.repeat(self.row_offset[span], lengths)
+        v, y_bins = int(self.n_local[s]), self.target_bins
+        counts = np.bincount(keys, minlength=v * self.slab)[: v * self.slab]
+        counts = counts.reshape(v, -1, y_bins)
+        sums = np.bincount(keys // y_bins, minlength=counts.size // y_bins)[: counts.size // y_bins]
+        sums = sums.reshape(v, -1)
+        # both off: counted above. s at its reference (z = 0): the rest of n(x_c, y)
+        counts[0] = self.joint - counts[1:].sum(0)
+        sums[0] = self.count_x - sums[1:].sum(0)
+        # c at its reference (x = 0, the first m rows): the rest of n(x_s, y)
+        m, rows_s = self.x_row.shape[0], self.x_row[s, :v]
+        counts[:, :m] = self.joint[rows_s][:, None] - self._off_sums(counts)
+        sums[:, :m] = self.count_x[rows_s][:, None] - self._off_sums(sums)
+        return counts, sums
+
+    def _column(self, s: int) -> np.ndarray:
+        """I(X_c; Y | X_s) for every c: conditional_mutual_information_from_counts' arithmetic
+        (integer products are exact in int64 as in float64)."""
+        counts, count_xz = self._counts(s)
+        v = counts.shape[0]
+        count_yz = self.joint[self.x_row[s, :v]]  # [V_s, Y]
+        count_z = self.count_x[self.x_row[s, :v]]  # [V_s]
+        padded = self.ratio[: -(-counts.size // 64) * 64]  # whole vector blocks for torch.log
+        ratio = padded.numpy()[: counts.size].reshape(counts.shape)
+        denominator = np.einsum("zx,zy->zxy", count_xz, count_yz)
+        np.maximum(denominator, 1, out=denominator)
+        np.multiply(counts, count_z[:, None, None], out=ratio)
+        np.divide(ratio, denominator, out=ratio)
+        np.putmask(ratio, counts == 0, 1.0)  # 0 log 0 = 0 log 1
+        logs = torch.log(padded).numpy()[: counts.size].reshape(counts.shape)
+        position = self.dense_position + self.code[self.x_row[s, :v], None, None]
+        flat = self.terms.view(-1).numpy()
+        flat[position] = counts * logs
+        sums = self.terms.sum(dim=(-3, -2, -1)).numpy()
+        flat[position] = 0.0
+        return np.maximum(sums / float(self.n_samples), 0.0)
+
+
 def cmim_select(
-    codes: Tensor,
+    codes: Tensor | SparseCodes,
     target: Tensor,
     k: int,
     bins: int,
     target_bins: int,
     candidates_per_round: int = 16,
     pairs_per_chunk: int = 32,
+    sparse_limit: float = SPARSE_FRACTION_LIMIT,
 ) -> tuple[Tensor, Tensor]:
     """Greedy CMIM (Fleuret 2004): pick argmax_j min(I(X_j; Y), min_{s selected} I(X_j; Y|X_s)).
 
@@ -151,64 +448,84 @@ def cmim_select(
     until no remaining bound beats the best exact score. Exact ties at zero (columns that add
     nothing, constant ones included) are broken by the marginal information, then by index.
 
+    The information comes from :class:`SparseConditionalInformation` when the codes are
+    sparse (at most ``sparse_limit`` of the entries off their column's reference code, as
+    pixels are), else from :class:`ConditionalInformationTable`; both give the same values
+    bit for bit, so the choice only changes the speed.
+
     Args:
-        codes: [m, N] discretised features in [0, bins).
+        codes: [m, N] discretised features in [0, bins), or their :class:`SparseCodes`.
         target: [N] discretised target in [0, target_bins).
 
     Returns:
         (selected column indices [k] in selection order, marginal information [m]).
     """
-    n_columns = codes.shape[0]
-    marginal = marginal_information(codes, target, bins, target_bins)
-    table = ConditionalInformationTable(codes, target, bins, target_bins, pairs_per_chunk)
-    scores = marginal.clone()
-    scored_against = torch.zeros(n_columns, dtype=torch.int64)
-    available = torch.ones(n_columns, dtype=torch.bool)
-    selected: list[int] = []
-    for _ in range(k):
+    sparse = codes
+    if not isinstance(codes, SparseCodes):
+        sparse = SparseCodes.from_codes(codes, bins, sparse_limit)
+    target_numpy = target.cpu().numpy()
+    if sparse is not None:
+        information = SparseConditionalInformation(sparse, target_numpy, target_bins)
+        marginal = mutual_information_from_counts(information.marginal_counts())
+    else:
+        table = ConditionalInformationTable(codes, target, bins, target_bins, pairs_per_chunk)
+        marginal = marginal_information(codes, target, bins, target_bins)
+
+        def information(columns, given):
+            return table(torch.from_numpy(columns), torch.from_numpy(given)).numpy()
+
+    return torch.from_numpy(
+        _lazy_cmim(marginal.numpy(), k, information, candidates_per_round)
+    ), marginal
+
+
+def _lazy_cmim(marginal: np.ndarray, k: int, information, per_round: int) -> np.ndarray:
+    n_columns = marginal.shape[0]
+    scores = marginal.copy()
+    scored_against = np.zeros(n_columns, dtype=np.int64)
+    available = np.ones(n_columns, dtype=bool)
+    selected = np.zeros(k, dtype=np.int64)
+    for step in range(k):
         best = _lazy_cmim_step(
-            scores, scored_against, available, selected, table, candidates_per_round
+            scores, scored_against, available, selected[:step], information, per_round
         )
-        if float(scores[best]) <= 0.0:  # all remaining add nothing: prefer informative ones
-            best = _most_informative_remaining(marginal, available)
-        selected.append(best)
+        if scores[best] <= 0.0:  # all remaining add nothing: prefer informative ones
+            best = int(np.argmax(np.where(available, marginal, -1.0)))
+        selected[step] = best
         available[best] = False
-    return torch.tensor(selected, dtype=torch.int64), marginal
+    return selected
 
 
-def _lazy_cmim_step(scores, scored_against, available, selected, pair_information, per_round):
+def _lazy_cmim_step(scores, scored_against, available, selected, information, per_round):
     """Bring the top-bound columns up to date until the best exact score beats every bound."""
-    selected_tensor = torch.tensor(selected, dtype=torch.int64)
-    order = torch.argsort(torch.where(available, scores, -1.0), descending=True, stable=True)
+    # descending, ties in index order (negation is exact)
+    order = np.argsort(-np.where(available, scores, -1.0), kind="stable")
     order = order[: int(available.sum())]
     best, best_score, position = int(order[0]), -math.inf, 0
-    while position < order.shape[0] and float(scores[order[position]]) > best_score:
+    while position < order.shape[0] and scores[order[position]] > best_score:
         batch = order[position : position + per_round]
         batch = batch[scores[batch] > best_score]
         position += per_round
-        _update_scores(scores, scored_against, batch, selected_tensor, pair_information)
-        top = int(batch[torch.argmax(scores[batch])])
-        if float(scores[top]) > best_score:
+        _update_scores(scores, scored_against, batch, selected, information)
+        top = int(batch[np.argmax(scores[batch])])
+        if scores[top] > best_score:
             best, best_score = top, float(scores[top])
     return best
 
 
-def _update_scores(scores, scored_against, columns, selected, pair_information):
+def _update_scores(scores, scored_against, columns, selected, information):
     """scores[c] = min(scores[c], I(X_c; Y | X_s)) for the selected s that c has not seen."""
-    missing = [(int(c), s) for c in columns for s in selected[int(scored_against[c]) :].tolist()]
-    if missing:
-        pair_columns = torch.tensor([c for c, _ in missing], dtype=torch.int64)
-        pair_given = torch.tensor([s for _, s in missing], dtype=torch.int64)
-        information = pair_information(pair_columns, pair_given)
-        lowest = torch.full_like(scores, math.inf).scatter_reduce(
-            0, pair_columns, information, reduce="amin"
-        )
-        scores[columns] = torch.minimum(scores[columns], lowest[columns])
-    scored_against[columns] = len(selected)
-
-
-def _most_informative_remaining(marginal: Tensor, available: Tensor) -> int:
-    return int(torch.argmax(torch.where(available, marginal, -1.0)))
+    missing = selected.shape[0] - scored_against[columns]
+    if missing.sum() > 0:
+        pair_columns = np.repeat(columns, missing)
+        pair_given = selected[_ragged_arange(scored_against[columns], missing)]
+        values = information(pair_columns, pair_given)
+        has_pairs = missing > 0
+        first = np.cumsum(missing)[has_pairs] - missing[has_pairs]
+        lowest = np.minimum.reduceat(values, first)
+        touched = columns[has_pairs]
+        scores[touched] = np.minimum(scores[touched], lowest)
+    scored_against[columns] = selected.shape[0]
 
 
 class CMISelector(_Reducer):
@@ -225,8 +542,10 @@ class CMISelector(_Reducer):
     ``explained_variance`` on the first fit's batch (the paper matched pre-PCA's dimension),
     kept for later fits. Buffers: ``selected`` [k], ``mean`` [k], ``marginal_information`` [m]
     (I(X_j; Y) in nats per feature), ``fitted``. Every ``fit`` reselects. The greedy search
-    runs on the CPU, on one thread (see :func:`single_intra_op_thread`): N=25000, m=441,
-    k=256 took ~1.5-2 s on 2 cores.
+    runs on the CPU, on one thread (see :func:`single_intra_op_thread`), from the entries off
+    each pixel's background (:class:`SparseCodes`): a pixelworld batch (N=20000, m=441,
+    k=251) takes ~0.2 s per fit here, ~20x less than counting every sample of every pair,
+    with the same selection (docs/results/commands/bench_cmi.py).
 
     >>> import torch
     >>> from rwdr.reducers import CMISelector
@@ -284,7 +603,7 @@ class CMISelector(_Reducer):
             return self.k
         if bool(self.fitted):
             return self.selected.shape[0]
-        eigenvalues, _ = sorted_eigh(sample_covariance(features))
+        eigenvalues, _ = sorted_eigh(sample_covariance(as_float64(features)))
         return count_components(
             eigenvalues, self.explained_variance_threshold, self.eigenvalue_tolerance
         )
@@ -296,19 +615,34 @@ class CMISelector(_Reducer):
             return _check_weights(weights, n_samples, device)
         raise ValueError("CMISelector.fit needs returns or weights to select features against")
 
+    def _codes(self, features: Tensor) -> SparseCodes | Tensor:
+        """SparseCodes, or dense [m, N] codes when most values are off their reference (as
+        continuous features are). float64 only where the arithmetic needs it (codes, mean):
+        a float64 copy of the whole batch would cost more than the selection."""
+        on_cpu = features.cpu()
+        if on_cpu.dtype not in (torch.float32, torch.float64):
+            on_cpu = as_float64(on_cpu)
+        codes = SparseCodes.from_features(on_cpu, self.bins)
+        if codes is not None:
+            return codes
+        _column_range(on_cpu)  # the finiteness check
+        return uniform_bin_codes(as_float64(on_cpu), self.bins).T.contiguous()
+
     @torch.no_grad()
     def fit(self, features: Tensor, weights: Tensor | None = None, returns: Tensor | None = None):
-        features = _check_features(features, self.n_features)
+        features = _check_features(features, self.n_features, check_finite=False, float64=False)
+        with single_intra_op_thread():
+            codes = self._codes(features)  # raises on NaN or inf, before any target error
         target = self._target(weights, returns, features.shape[0], features.device)
         k = self._number_to_select(features)
-        codes = uniform_bin_codes(features, self.bins).T.contiguous().cpu()
         target_codes = quantile_bin_codes(target, self.target_bins).cpu()
         with single_intra_op_thread():
             selected, marginal = cmim_select(
                 codes, target_codes, k, self.bins, self.target_bins, self.candidates_per_round
             )
+        chosen = features.index_select(1, selected.to(features.device))  # = features[:, selected]
+        self._store("mean", as_float64(chosen).mean(dim=0))
         self._store("selected", selected)
-        self._store("mean", features[:, selected.to(features.device)].mean(dim=0))
         self._store("marginal_information", marginal)
         self._store("fitted", torch.tensor(True))
         return self
