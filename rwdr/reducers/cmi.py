@@ -380,9 +380,9 @@ class SparseConditionalInformation:
             self.slot[s] = filled
         return self.values[columns, self.slot[given]]
 
-    def _counts(self, s: int) -> tuple[np.ndarray, np.ndarray]:
-        """[V_s, X, Y] counts n(x_s = z, (c, x), y) for every column c, and [V_s, X] their
-        sums over y."""
+    def _counts(self, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """[V_s, X, Y] counts n(x_s = z, (c, x), y) for every column c, [V_s, X] their sums
+        over y, and the rows of X of the columns off their reference where s is."""
         span = slice(self.column_start[s], self.column_start[s + 1])
         off_rows = self.rows_by_column[span]
         if self.row_entries is not None:
@@ -398,6 +398,8 @@ class SparseConditionalInformation:
         counts = counts.reshape(v, -1, y_bins)
         sums = np.bincount(keys // y_bins, minlength=counts.size // y_bins)[: counts.size // y_bins]
         sums = sums.reshape(v, -1)
+        meeting = np.zeros(self.x_row.shape[0], dtype=bool)
+        meeting[self.column_of_x[sums[1:].any(0)]] = True
         # both off: counted above. s at its reference (z = 0): the rest of n(x_c, y)
         counts[0] = self.joint - counts[1:].sum(0)
         sums[0] = self.count_x - sums[1:].sum(0)
@@ -405,15 +407,41 @@ class SparseConditionalInformation:
         m, rows_s = self.x_row.shape[0], self.x_row[s, :v]
         counts[:, :m] = self.joint[rows_s][:, None] - self._off_sums(counts)
         sums[:, :m] = self.count_x[rows_s][:, None] - self._off_sums(sums)
-        return counts, sums
+        return counts, sums, np.flatnonzero(meeting[self.column_of_x])
 
     def _column(self, s: int) -> np.ndarray:
-        """I(X_c; Y | X_s) for every c: conditional_mutual_information_from_counts' arithmetic
-        (integer products are exact in int64 as in float64)."""
-        counts, count_xz = self._counts(s)
-        v = counts.shape[0]
-        count_yz = self.joint[self.x_row[s, :v]]  # [V_s, Y]
-        count_z = self.count_x[self.x_row[s, :v]]  # [V_s]
+        """I(X_c; Y | X_s) for every c: conditional_mutual_information_from_counts' arithmetic.
+
+        A column c that is never off its reference where s is has n(z, x_c = 0, y) =
+        n(z, y), n(z, x_c = 0) = n(z) for every z off s's reference: there the ratio is
+        n(z, y) n(z) / (n(z) n(z, y)) = 1 exactly and the term 0, as in the dense formula, so
+        only the reference slab z = 0 is computed for it.
+        """
+        counts, count_xz, meeting = self._counts(s)
+        rows_s = self.x_row[s, : counts.shape[0]]
+        count_yz, count_z, code_s = self.joint[rows_s], self.count_x[rows_s], self.code[rows_s]
+        flat = self.terms.view(-1).numpy()
+        reference = self._add_terms(
+            flat, counts[:1], count_z[:1], count_xz[:1], count_yz[:1], code_s[:1], slice(None)
+        )
+        others = self._add_terms(
+            flat,
+            counts[1:, meeting],
+            count_z[1:],
+            count_xz[1:, meeting],
+            count_yz[1:],
+            code_s[1:],
+            meeting,
+        )
+        sums = self.terms.sum(dim=(-3, -2, -1)).numpy()
+        flat[reference] = 0.0
+        flat[others] = 0.0
+        return np.maximum(sums / float(self.n_samples), 0.0)
+
+    def _add_terms(self, flat, counts, count_z, count_xz, count_yz, code_z, rows) -> np.ndarray:
+        """Write n log(n n(z) / (n(x, z) n(y, z))) of the cells [z, x, y] of ``counts`` (rows
+        ``rows`` of X) into the dense terms; return where (integer products are exact in int64
+        as in float64)."""
         padded = self.ratio[: -(-counts.size // 64) * 64]  # whole vector blocks for torch.log
         ratio = padded.numpy()[: counts.size].reshape(counts.shape)
         denominator = np.einsum("zx,zy->zxy", count_xz, count_yz)
@@ -422,12 +450,9 @@ class SparseConditionalInformation:
         np.divide(ratio, denominator, out=ratio)
         np.putmask(ratio, counts == 0, 1.0)  # 0 log 0 = 0 log 1
         logs = torch.log(padded).numpy()[: counts.size].reshape(counts.shape)
-        position = self.dense_position + self.code[self.x_row[s, :v], None, None]
-        flat = self.terms.view(-1).numpy()
+        position = self.dense_position[rows] + code_z[:, None, None]
         flat[position] = counts * logs
-        sums = self.terms.sum(dim=(-3, -2, -1)).numpy()
-        flat[position] = 0.0
-        return np.maximum(sums / float(self.n_samples), 0.0)
+        return position
 
 
 def cmim_select(
