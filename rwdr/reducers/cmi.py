@@ -32,7 +32,9 @@ from rwdr.reducers.base import (
 def uniform_bin_codes(features: Tensor, bins: int) -> Tensor:
     """Per-column equal-width bins over [min, max] -> codes in [0, bins) (constant -> 0)."""
     low = features.min(dim=0).values
-    return uniform_bin_codes_of(features, low, features.max(dim=0).values - low, bins)
+    span = features.max(dim=0).values - low
+    span = torch.where(span > 0, span, torch.ones_like(span))
+    return ((features - low) / span * bins).floor().clamp(0, bins - 1).to(torch.int64)
 
 
 def quantile_bin_codes(values: Tensor, bins: int) -> Tensor:
@@ -179,8 +181,9 @@ class SparseCodes:
         off = values != reference
         if np.count_nonzero(off) > limit * off.size:
             return None
-        rows, columns = _nonzero(off)
-        off_values = values.reshape(-1)[rows * values.shape[1] + columns]
+        index = _flat_nonzero(off)
+        rows, columns = np.divmod(index, values.shape[1])
+        off_values = values.reshape(-1)[index]
         # a column's range: its reference value and its values off it
         low, high = reference.copy(), reference.copy()
         with np.errstate(invalid="ignore"):  # a NaN is refused just below
@@ -188,13 +191,13 @@ class SparseCodes:
             np.maximum.at(high, columns, off_values)
         _require_finite(torch.from_numpy(low), torch.from_numpy(high))
         low, high = low.astype(np.float64), high.astype(np.float64)
+        span = high - low
+        span[span <= 0] = 1.0
 
         def binned(values: np.ndarray, column: np.ndarray) -> np.ndarray:
-            values, start, span = (
-                torch.from_numpy(a)
-                for a in (values.astype(np.float64), low[column], high[column] - low[column])
-            )
-            return uniform_bin_codes_of(values, start, span, bins).numpy()
+            # uniform_bin_codes' float64 operations, in its order (IEEE: the same results)
+            scaled = (values.astype(np.float64) - low[column]) / span[column] * bins
+            return np.clip(np.floor(scaled), 0, bins - 1).astype(np.int64)
 
         codes = binned(off_values, columns)
         reference = binned(reference, np.arange(values.shape[1]))
@@ -208,8 +211,9 @@ class SparseCodes:
         off = by_sample.numpy() != reference
         if np.count_nonzero(off) > limit * off.size:
             return None
-        rows, columns = _nonzero(off)
-        values = by_sample.numpy()[rows, columns]
+        index = _flat_nonzero(off)
+        rows, columns = np.divmod(index, off.shape[1])
+        values = by_sample.numpy().reshape(-1)[index]
         return cls._keep_off(by_sample.shape[0], bins, reference, rows, columns, values)
 
     @classmethod
@@ -222,12 +226,6 @@ class SparseCodes:
         codes = np.repeat(self.reference[:, None], self.n_samples, axis=1)
         codes[self.columns, self.rows] = self.codes
         return torch.from_numpy(codes)
-
-
-def uniform_bin_codes_of(values: Tensor, low: Tensor, span: Tensor, bins: int) -> Tensor:
-    """:func:`uniform_bin_codes` of ``values`` given their columns' ``low`` and ``max - low``."""
-    span = torch.where(span > 0, span, torch.ones_like(span))
-    return ((values - low) / span * bins).floor().clamp(0, bins - 1).to(torch.int64)
 
 
 def _column_range(features: Tensor) -> tuple[Tensor, Tensor]:
@@ -245,18 +243,14 @@ def _frequent_values(by_sample: Tensor) -> Tensor:
     return torch.mode(by_sample[::stride], dim=0).values
 
 
-def _nonzero(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(rows, columns) of the True entries of a sparse C-ordered [N, m] mask, row-major.
-
-    Scans the mask 8 entries at a time, as uint64 words: np.nonzero on the whole mask took
-    ~4x longer than the rest of building SparseCodes.
-    """
+def _flat_nonzero(mask: np.ndarray) -> np.ndarray:
+    """np.flatnonzero of a sparse mask, scanning it 8 entries at a time as uint64 words
+    (np.flatnonzero took ~4x longer than the rest of building SparseCodes)."""
     flat = mask.reshape(-1)
     whole = flat.size // 8 * 8
     words = np.flatnonzero(flat[:whole].view(np.uint64))
     hit, byte = np.nonzero(flat[:whole].reshape(-1, 8)[words])
-    index = np.concatenate([words[hit] * 8 + byte, whole + np.flatnonzero(flat[whole:])])
-    return np.divmod(index, mask.shape[1])
+    return np.concatenate([words[hit] * 8 + byte, whole + np.flatnonzero(flat[whole:])])
 
 
 def _ragged_arange(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
@@ -328,7 +322,8 @@ class SparseConditionalInformation:
         self.row_entries = None
         if n * row_width <= 2 * rows.size:
             trash = widest * self.slab
-            self.row_entries = np.full((n, row_width), trash, dtype=np.int32)
+            small = np.int16 if trash < 2**15 else np.int32  # a smaller table, fewer misses
+            self.row_entries = np.full((n, row_width), trash, dtype=small)
             within = np.arange(rows.size) - self.row_start[rows]
             self.row_entries[rows, within] = self.entry_offset
         # entries by column: the samples where each column is off, as z * slab + y offsets
@@ -401,8 +396,8 @@ class SparseConditionalInformation:
         meeting = np.zeros(self.x_row.shape[0], dtype=bool)
         meeting[self.column_of_x[sums[1:].any(0)]] = True
         # both off: counted above. s at its reference (z = 0): the rest of n(x_c, y)
-        counts[0] = self.joint - counts[1:].sum(0)
-        sums[0] = self.count_x - sums[1:].sum(0)
+        np.subtract(self.joint, counts[1] if v == 2 else counts[1:].sum(0), out=counts[0])
+        np.subtract(self.count_x, sums[1] if v == 2 else sums[1:].sum(0), out=sums[0])
         # c at its reference (x = 0, the first m rows): the rest of n(x_s, y)
         m, rows_s = self.x_row.shape[0], self.x_row[s, :v]
         counts[:, :m] = self.joint[rows_s][:, None] - self._off_sums(counts)
