@@ -615,7 +615,8 @@ def test_cmi_uncentred_forward_is_plain_selection():
 
 @pytest.mark.slow  # a wall-clock assertion: make test-slow
 def test_cmi_full_size_is_reasonably_fast():
-    """N=25000 samples, m=441 pixel-like features, k=256 (the paper's pixelworld setting)."""
+    """N=25000 samples, m=441 pixel-like features, k=256 (the paper's pixelworld setting):
+    ~0.3 s here since issue 16 (it was ~4 s), 3 s allowing for a busy machine."""
     g = torch.Generator().manual_seed(0)
     position = torch.randint(0, 441, (25000,), generator=g)
     pixels = torch.zeros(25000, 441)
@@ -626,7 +627,7 @@ def test_cmi_full_size_is_reasonably_fast():
     reducer = CMISelector(441, k=256).fit(pixels, returns=returns)
     elapsed = time.perf_counter() - start
     assert reducer.n_components == 256 and len(set(reducer.selected.tolist())) == 256
-    assert elapsed < 20.0
+    assert elapsed < 3.0
 
 
 # ----------------------------------------------------------------------------------------------
