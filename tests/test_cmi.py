@@ -224,14 +224,15 @@ def test_selection_equals_reference_on_pixelworld_batches(batches, seed, target)
 
 def test_selection_equals_reference_with_ties_and_constant_columns(batches):
     """Duplicated columns (exact ties at every step), constant ones (zero information, picked
-    by the tie rule) and a column equal to another up to its codes (same table, new layout)."""
+    by the tie rule) and a negated column (its codes mirrored: the same counts in another
+    layout, so equal information up to rounding)."""
     features, returns, _ = batches[0]
     constant = torch.full((features.shape[0], 3), 7.0)
-    relabelled = torch.where(features[:, 100:101] == 0, 3.0, features[:, 100:101])
-    features = torch.cat([features[:, :200], features[:, 150:200], constant, relabelled], 1)
+    mirrored = -features[:, 100:101]
+    features = torch.cat([features[:, :200], features[:, 150:200], constant, mirrored], 1)
     selector = assert_fit_matches_reference(features, 240, returns=returns)
     selected = selector.selected.tolist()
-    assert {100, 253} <= set(selected)  # the relabelled copy too
+    assert {100, 253} <= set(selected)  # the mirrored copy too
     assert any(j in selected and j + 50 in selected for j in range(150, 200))  # both copies
     assert (selector.marginal_information[selector.selected] == 0).any()  # the zero-tie rule
 
@@ -290,12 +291,10 @@ def test_sparse_information_is_bit_identical_to_the_dense_tables(batches):
     codes = _reference_uniform_bin_codes(features.double(), 8).T.contiguous()
     target = _reference_quantile_bin_codes(returns, 8)
     off = (codes != torch.mode(codes, dim=1).values[:, None]).sum(1)
-    # the given columns: the busiest (wall row), a rarely visited one, a 3-code one, others
-    given = [
-        int(off.argmax()),
-        int(off.argmin()),
-        int(torch.nonzero(codes.amax(1) - codes.amin(1) > 0)[0]),
-    ]
+    n_codes = sum((codes == value).any(1).long() for value in range(8))
+    # the given columns: the busiest (wall row), a rarely visited one, 3 codes, 1 code, others
+    given = [int(off.argmax()), int((off == off[off > 0].min()).nonzero()[0])]
+    given += [int(torch.nonzero(n_codes == 3)[0]), int(torch.nonzero(n_codes == 1)[0])]
     given += [0, 220, 440, 230]
     ours, expected, sparse = _information_pairs(codes, target, given)
     assert sparse.row_entries is not None  # pixel rows are about equally wide
