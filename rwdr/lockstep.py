@@ -106,7 +106,12 @@ class LockstepPolicy(TensorDictModuleBase):
     Where every reducer is affine the means are one batched product ``phi_k @ M_k + c_k``
     ([K, E, m] x [K, m, a]); otherwise each trial's policy maps its block. Under RANDOM
     exploration trial k's noise is drawn from ``generators[k]``, as many normals in the same
-    order as its single run draws from the global stream.
+    order as its single run draws from the global stream, and scaled for all trials at once.
+
+    The stacked maps and scales are a snapshot of the trials' controllers: :meth:`refresh`
+    takes a new one, and must follow every change of a reducer or head (the lockstep refit
+    and a checkpoint's restore call it). Checking K controllers for changes on every step
+    cost ~0.6 ms a step at K = 10.
     """
 
     def __init__(self, policies: list[LinearGaussianPolicy], generators: list[torch.Generator]):
@@ -114,59 +119,67 @@ class LockstepPolicy(TensorDictModuleBase):
         first = policies[0]
         if first.log_prob_key is not None:
             raise ValueError("LockstepPolicy samples without log-probabilities")
+        if len({p.head.is_diagonal for p in policies}) != 1:
+            raise ValueError("LockstepPolicy needs one covariance type for all trials")
         self.policies = torch.nn.ModuleList(policies)
         self.generators = generators
         self.observation_key, self.action_key = first.observation_key, first.action_key
         self.scale_key = first.head.scale_key
+        self.diagonal = first.head.is_diagonal
         self.in_keys = list(first.in_keys)
         self.out_keys = list(first.out_keys)
-        self._stacked: tuple | None = None
+        self._snapshot: tuple | None = None
 
-    def _stacked_maps(self, width: int):
-        """(M [K, m, a], c [K, 1, a]), or None where a reducer is not affine or not of
-        ``width`` inputs; restacked only when a trial's map changed."""
+    def refresh(self) -> None:
+        """Snapshot the K controllers: (M [K, m, a], c [K, 1, a]) where every reducer is affine
+        (else None), and the scales ([K, 1, a] stds, or [K, 1, a, a] Cholesky factors)."""
         maps = [policy._mean_map() for policy in self.policies]
-        if any(m is None or m[0].shape[0] != width for m in maps):
-            return None
-        cached = self._stacked
-        if cached is not None and all(a is b for a, b in zip(cached[0], maps, strict=True)):
-            return cached[1]
-        stacked = (torch.stack([m[0] for m in maps]), torch.stack([m[1] for m in maps])[:, None])
-        self._stacked = (maps, stacked)
-        return stacked
+        stacked = None
+        if all(m is not None for m in maps) and len({m[0].shape for m in maps}) == 1:
+            stacked = (
+                torch.stack([m[0] for m in maps]),
+                torch.stack([m[1] for m in maps])[:, None],
+            )
+        factors = [policy.head.scale_tril for policy in self.policies]
+        scale = torch.stack([f.diagonal() if self.diagonal else f for f in factors])[:, None]
+        self._snapshot = (stacked, scale)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self._snapshot is None:
+            self.refresh()
+        stacked, scale = self._snapshot
         observation = tensordict.get(self.observation_key)
         trials = len(self.policies)
         blocks = observation.reshape(trials, -1, observation.shape[-1])
-        stacked = (
-            self._stacked_maps(observation.shape[-1]) if observation.is_floating_point() else None
-        )
-        if stacked is not None:
+        if (
+            stacked is not None
+            and observation.is_floating_point()
+            and stacked[0].shape[1] == observation.shape[-1]
+        ):
             M, c = stacked
-            locs = torch.baddbmm(c, blocks.to(M.dtype), M).unbind(0)
+            loc = torch.baddbmm(c, blocks.to(M.dtype), M)
+        else:  # the modules in turn (their errors name a wrong width)
+            loc = torch.stack(
+                [
+                    policy._loc_and_scale(block)[0]
+                    for policy, block in zip(self.policies, blocks, strict=True)
+                ]
+            )
+        rows, actions = observation.shape[:-1], loc.shape[-1]
+        if interaction_type() in (None, InteractionType.RANDOM):
+            noise = torch.empty_like(loc)
+            for block, generator in zip(noise, self.generators, strict=True):
+                block.normal_(generator=generator)  # the single run's draw, from its stream
+            if self.diagonal:  # LinearGaussianPolicy's loc + noise * std
+                action = loc + noise * scale
+            else:  # MultivariateNormal.rsample's loc + L @ eps
+                action = loc + torch.matmul(scale, noise.unsqueeze(-1)).squeeze(-1)
         else:
-            locs = [
-                policy._loc_and_scale(block)[0]
-                for policy, block in zip(self.policies, blocks, strict=True)
-            ]
-        random = interaction_type() in (None, InteractionType.RANDOM)
-        scales, actions = [], []
-        for policy, generator, loc in zip(self.policies, self.generators, locs, strict=True):
-            scale = policy.head.scale_for(loc)
-            if not random:
-                action = loc
-            elif policy.head.is_diagonal:  # LinearGaussianPolicy's draw, from the trial's stream
-                action = loc + torch.empty_like(loc).normal_(generator=generator) * scale
-            else:  # MultivariateNormal.rsample's
-                eps = torch.empty_like(loc).normal_(generator=generator)
-                action = loc + torch.matmul(scale, eps.unsqueeze(-1)).squeeze(-1)
-            scales.append(scale)
-            actions.append(action)
-        rows = observation.shape[:-1]
-        tensordict.set("loc", torch.stack(locs).reshape(*rows, -1))
-        tensordict.set(self.scale_key, torch.stack(scales).reshape(*rows, *scales[0].shape[1:]))
-        tensordict.set(self.action_key, torch.stack(actions).reshape(*rows, -1))
+            action = loc
+        shape = (*loc.shape, *scale.shape[3:])
+        tensordict.set("loc", loc.reshape(*rows, actions))
+        tensordict.set(self.scale_key, scale.expand(shape).reshape(*rows, *shape[2:]))
+        tensordict.set(self.action_key, action.reshape(*rows, actions))
         return tensordict
 
 
@@ -226,9 +239,10 @@ class LockstepStepper(OptimizationStepper):
     """Each live trial's refit on its block, inside its own random streams. A trial whose
     batch is not finite stops (``on_failure``); the others go on."""
 
-    def __init__(self, trials: list[Trial], on_failure):
+    def __init__(self, trials: list[Trial], on_failure, policy: LockstepPolicy):
         self.trials = trials
         self.on_failure = on_failure  # (trial, message) -> None
+        self.policy = policy
 
     def step(self, trainer: Trainer, batch: TensorDictBase) -> TensorDictBase:
         blocks = trial_blocks(batch, len(self.trials))
@@ -243,6 +257,7 @@ class LockstepStepper(OptimizationStepper):
                     self.on_failure(trial, str(error))
                     continue
             kls.append(result.get("kl"))
+        self.policy.refresh()  # the next batch samples the refitted controllers
         kl = torch.stack(kls).nanmean() if kls else torch.tensor(math.nan)
         return TensorDict(kl=kl)
 
@@ -437,7 +452,7 @@ def _run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str], hold
         optim_steps_per_batch=1,
         loss_module=trials[0].stepper.algorithm,
         optimizer=None,
-        optimization_stepper=LockstepStepper(trials, fail),
+        optimization_stepper=LockstepStepper(trials, fail, policy),
         progress_bar=False,
         logger=None,
     )
@@ -501,6 +516,7 @@ def _run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str], hold
             if checkpoint is not None:  # after the collector's first reset, as a single run
                 trial.checkpointer.restore(checkpoint)
                 trial.stopped = trial.log.converged or trial.log.iteration >= cfg.iterations
+        policy.refresh()  # the restored controllers
         if done == 0 and cfg.eval.at_start:
             for trial in trials:
                 trial.log.evaluate_start(trial.reducer.n_components)

@@ -284,3 +284,43 @@ def test_a_trial_folder_held_by_another_run_is_refused(tmp_path):
         code, stderr = rwdr_train_in_process(*LQR, "trials=3", f"hydra.run.dir={tmp_path}")
     assert code == 2 and "in use by another rwdr run" in stderr.strip().splitlines()[-1]
     assert not (tmp_path / "seed=0" / "metrics.csv").exists()
+
+
+@pytest.mark.parametrize("covariance", ["diag", "full"])
+def test_lockstep_policy_draws_what_each_single_policy_draws(covariance):
+    """Trial k's rows get the loc, scale and action its own policy gives from the global stream
+    seeded as trial k's generator: the same scale and noise draws bit for bit, the batched mean
+    to float rounding (baddbmm and addmm may round differently at these small sizes; the runs'
+    sizes round the same, as the bit-identity tests above show)."""
+    from tensordict import TensorDict
+
+    from rwdr.lockstep import LockstepPolicy
+    from rwdr.policies import LinearGaussianHead, make_policy
+    from rwdr.reducers import make_reducer
+
+    trials, rows, features = 3, 5, 7
+    policies = []
+    for k in range(trials):
+        reducer = make_reducer("pca", features, max_components=3)
+        reducer.fit(torch.randn(40, features))
+        head = LinearGaussianHead(3, 2, covariance=covariance)
+        head.fit(reducer(torch.randn(40, features)), torch.randn(40, 2), torch.rand(40) + k)
+        policies.append(make_policy(reducer, head, return_log_prob=False))
+    observation = torch.randn(trials * rows, features)
+    generators = [torch.Generator().manual_seed(10 + k) for k in range(trials)]
+    together = LockstepPolicy(policies, generators)(
+        TensorDict(observation=observation.clone(), batch_size=[trials * rows])
+    )
+    for k, policy in enumerate(policies):
+        torch.manual_seed(10 + k)
+        alone = policy(
+            TensorDict(
+                observation=observation[k * rows : (k + 1) * rows].clone(), batch_size=[rows]
+            )
+        )
+        mine = together[k * rows : (k + 1) * rows]
+        assert torch.equal(mine.get(policy.head.scale_key), alone.get(policy.head.scale_key))
+        torch.testing.assert_close(mine.get("loc"), alone.get("loc"), rtol=1e-6, atol=1e-6)
+        noise, expected = mine["action"] - mine["loc"], alone["action"] - alone["loc"]
+        torch.testing.assert_close(noise, expected, rtol=1e-5, atol=1e-6)
+        assert noise.abs().min() > 0
