@@ -1,6 +1,7 @@
 """The DDPG baseline (docs/method.md "Baselines"): outputs of a tiny run, the architecture, the
-optimisers, the
-soft target update, the TD(0) target, OU exploration, and learning on a contextual bandit."""
+optimisers, the soft target update, the TD(0) target, OU exploration, learning on a contextual
+bandit, the replay storage, and trials in lockstep (the stacked learner against separate
+DDPGAgents, lockstep runs against single runs)."""
 
 import csv
 import json
@@ -13,19 +14,27 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rwdr.baselines.ddpg import (
     FINAL_LAYER_INIT,
+    LOSS_KEYS,
     TRANSITION_KEYS,
+    UPDATE_STATS,
+    BlockNoise,
+    LockstepDDPG,
     bytes_per_transition,
     compacts_observations,
+    continued_generator,
     discounted_returns_to_go,
     make_agent,
     make_replay_buffer,
+    run_ddpg,
+    run_ddpg_trials,
 )
+from rwdr.builders import seed_everything
 from rwdr.config import ConfigError, register_configs
 from rwdr.recorder import BASE_COLUMNS
 from rwdr.tasks import make_task
@@ -447,3 +456,257 @@ def test_bytes_per_transition_fit_a_million_in_under_a_gigabyte():
     # the bench computes the full protocol's storage from the same buffer
     assert ddpg_buffer_gb(FULL) == pytest.approx(1e6 * 904 / 1024**3)
     assert ddpg_buffer_gb(FULL) <= FULL.memory_limit_gb
+
+
+# -- trials in lockstep ------------------------------------------------------------------------
+LOCKSTEP_SEEDS = [3, 0, 11]
+
+
+def seeded_agents(cfg, task, seeds):
+    """One make_agent per seed, each right after seed_everything(seed), as a single run."""
+    spec = task.make_env(1, 0).action_spec_unbatched
+    agents = []
+    for seed in seeds:
+        seed_everything(seed)
+        agents.append(make_agent(cfg.baseline, task.n_features, spec, CPU))
+    return agents
+
+
+def lockstep_learner(cfg, task, seeds):
+    agents = seeded_agents(cfg, task, seeds)
+    generators = [torch.Generator() for _ in seeds]
+    return LockstepDDPG(agents, generators, cfg.baseline.tau, cfg.baseline.gamma)
+
+
+def assert_trial_equals_agent(learner, k, agent):
+    """Trial k's online and target networks and Adam moments, bit for bit those of ``agent``."""
+    pairs = [
+        (learner.actor, agent.actor.module),
+        (learner.critic, agent.critic.module),
+        (learner.target_actor, agent.loss.target_actor_network_params),
+        (learner.target_critic, agent.loss.target_value_network_params),
+    ]
+    for stacked, single in pairs:
+        if isinstance(single, TensorDictBase):  # DDPGLoss's target params: "module.<name>"
+            mine = {k.split(".", 1)[1]: v for k, v in single.flatten_keys(".").items()}
+        else:
+            mine = dict(single.named_parameters())
+        for name, p in stacked.named_parameters():
+            assert torch.equal(p[k], mine[name]), name
+    for trial_adam, adam in zip(
+        learner.optimizers, (agent.critic_optimizer, agent.actor_optimizer), strict=True
+    ):
+        for k_slice, p in zip(trial_adam.slices[k], adam.param_groups[0]["params"], strict=True):
+            ours, theirs = trial_adam.optimizer.state[k_slice], adam.state[p]
+            assert ours.keys() == theirs.keys()  # none before the first step
+            for key in ours:
+                assert torch.equal(ours[key], theirs[key]), key
+
+
+def test_lockstep_updates_equal_separate_ddpg_updates():
+    """K = 3 stacked learners against 3 DDPGAgents (TorchRL's DDPGLoss, SoftUpdate, two Adams)
+    of the same seeds, on the same minibatches: after 10 updates every parameter, target and
+    Adam moment, and each update's losses and mean Q, are the same bits (well within 1e-6)."""
+    cfg = ddpg_config()
+    task = make_task(cfg.task, CPU)
+    spec = task.make_env(1, 0).action_spec_unbatched
+    learner = lockstep_learner(cfg, task, LOCKSTEP_SEEDS)
+    agents = seeded_agents(cfg, task, LOCKSTEP_SEEDS)
+    assert_trial_equals_agent(learner, 2, agents[2])  # the init of seed 11 alone
+    for _ in range(10):
+        batches = [random_transitions(64, task.n_features, spec) for _ in LOCKSTEP_SEEDS]
+        for batch in batches[:2]:
+            batch["next", "terminated"][::3] = True  # TD(0) stops at terminal steps
+        stats = learner.update(torch.stack(batches).select(*LOSS_KEYS), [True] * 3)
+        for k, (agent, batch) in enumerate(zip(agents, batches, strict=True)):
+            expected = agent.update(batch.clone())
+            for j, key in enumerate(UPDATE_STATS):
+                assert torch.equal(stats[k, j], expected[key]), key
+    for k, agent in enumerate(agents):
+        assert_trial_equals_agent(learner, k, agent)
+    moved = learner.actor.body[0].weight[0] != agents[1].actor.module.body[0].weight
+    assert moved.any()  # the trials learn apart
+
+
+def test_a_trial_with_fewer_updates_sits_the_last_steps_out():
+    """``train`` with 6, 2 and 0 updates (trials' counts differ with their first episodes'
+    lengths), each trial sampling its own seeded buffer: each trial ends exactly where its own
+    agent does after that many updates, and the one without updates where it started."""
+    cfg = ddpg_config()
+    task = make_task(cfg.task, CPU)
+    spec = task.make_env(1, 0).action_spec_unbatched
+    counts = [6, 2, 0]
+    data = [random_transitions(200, task.n_features, spec) for _ in LOCKSTEP_SEEDS]
+
+    def buffers():
+        out = [make_replay_buffer(cfg.baseline, 200, CPU, seed) for seed in LOCKSTEP_SEEDS]
+        for buffer, transitions in zip(out, data, strict=True):
+            buffer.extend(transitions)
+        return out
+
+    learner = lockstep_learner(cfg, task, LOCKSTEP_SEEDS)
+    means = learner.train(buffers(), counts)
+    agents = seeded_agents(cfg, task, LOCKSTEP_SEEDS)
+    for k, (agent, buffer, n) in enumerate(zip(agents, buffers(), counts, strict=True)):
+        stats = [agent.update(buffer.sample()) for _ in range(n)]
+        assert_trial_equals_agent(learner, k, agent)
+        if n == 0:
+            assert means[k] == {}
+            continue
+        expected = torch.stack(stats).mean()
+        assert means[k] == {key: expected[key].item() for key in UPDATE_STATS}
+    assert learner.optimizers[0].optimizer.state[learner.optimizers[0].slices[2][0]] == {}
+
+
+def test_block_noise_is_torchrl_ou_noise_per_block():
+    """BlockNoise on 2 row blocks, block k drawing from a copy of the global generator seeded
+    with seed k, against TorchRL's OU module on each block alone from that global state: the
+    same actions, noise and step counts, bit for bit, through an episode reset of some rows
+    and actions clipped at the box."""
+    cfg, task, agent = pixelworld_agent()
+    rows, n_actions = 3, 2
+    seeds = [5, 6]
+    generators = []
+    for seed in seeds:
+        torch.manual_seed(seed)
+        generators.append(continued_generator(seed, CPU))
+    noise = BlockNoise(agent.noise, generators)
+    observations = torch.randn(8, rows * len(seeds), n_actions) * 0.04
+
+    def steps(module, actions, is_init):
+        td = TensorDict(batch_size=[actions.shape[1]])
+        out = []
+        for t in range(actions.shape[0]):
+            td.set("action", actions[t].clone())
+            td.set("is_init", is_init[t].unsqueeze(-1))
+            td = module(td)
+            out.append(td.select("action", "_ou_prev_noise", "_ou_steps").clone())
+        return torch.stack(out)
+
+    is_init = torch.zeros(8, rows * len(seeds), dtype=torch.bool)
+    is_init[0] = True
+    is_init[4, ::2] = True  # some rows start a new episode
+    observations[5, 0] = 1.0  # far outside the box: clipped
+    joint = steps(noise, observations, is_init)
+    for k, seed in enumerate(seeds):
+        torch.manual_seed(seed)
+        block = slice(k * rows, (k + 1) * rows)
+        alone = steps(agent.noise, observations[:, block], is_init[:, block])
+        for key in ("action", "_ou_prev_noise", "_ou_steps"):
+            assert torch.equal(joint[key][:, block], alone[key]), key
+    assert joint["action"].abs().max() <= cfg.task.max_speed
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = TensorDict(action=observations[0].clone(), batch_size=[6])
+        assert torch.equal(noise(td)["action"], observations[0])
+
+
+LOCKSTEP_RUN = (
+    "task.episodes=4",
+    "task.horizon=20",
+    "iterations=2",
+    "eval.every=1",
+    "eval.episodes=4",
+    "baseline.updates_per_step=0.25",
+    "log.progress=false",
+)
+TIMING_COLUMNS = {"seconds", "update_seconds"}
+TIMING_SUMMARY = {"wall_seconds", "seconds_per_update"}
+
+
+def read_run(run_dir: Path):
+    with open(run_dir / "metrics.csv") as file:
+        rows = list(csv.DictReader(file))
+    rows = [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in rows]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    return rows, {k: v for k, v in summary.items() if k not in TIMING_SUMMARY}
+
+
+@pytest.fixture(scope="module")
+def lockstep_runs(tmp_path_factory):
+    """Short pixelworld DDPG runs: seeds [3, 0, 11] and [3, 0, 12] in lockstep (tensorboard
+    on for the first), and single runs of seeds 3 and 11."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("lockstep")
+    task = make_task(ddpg_config(*LOCKSTEP_RUN).task, CPU)
+    runs = {}
+    for name, seeds, board in (("a", [3, 0, 11], True), ("b", [3, 0, 12], False)):
+        cfg = ddpg_config(*LOCKSTEP_RUN, f"log.tensorboard={board}", "log.video_every=0")
+        trials = [(seed, root / name / f"seed={seed}") for seed in seeds]
+        summaries = run_ddpg_trials(cfg, task, trials)
+        runs[name] = {seed: run_dir for seed, run_dir in trials}
+        assert [s["iterations"] for s in summaries] == [2, 2, 2]
+    for seed in (3, 11):
+        cfg = ddpg_config(
+            *LOCKSTEP_RUN, "log.tensorboard=true", "log.video_every=0", f"seed={seed}"
+        )
+        run_ddpg(cfg, task, root / "single" / f"seed={seed}")
+    torch.set_num_threads(threads)
+    return runs, root / "single"
+
+
+def test_lockstep_trials_are_their_single_runs(lockstep_runs):
+    """Trials 0 and 2 of a K = 3 lockstep run write the metrics and summaries of the single
+    runs of their seeds, bit for bit (all but the timings): the first batch, the replay,
+    the updates, the critic check and the evaluations."""
+    runs, single = lockstep_runs
+    for seed in (3, 11):
+        rows, summary = read_run(runs["a"][seed])
+        single_rows, single_summary = read_run(single / f"seed={seed}")
+        assert rows == single_rows
+        assert summary == single_summary  # its config included: the trial's seed
+        assert summary["config"]["seed"] == seed
+        assert [r["iteration"] for r in rows] == ["0", "1", "2"]
+        assert all(r["updates"] == "20" and r["critic_loss"] != "" for r in rows[1:])
+
+
+def test_lockstep_trials_do_not_leak_into_each_other(lockstep_runs):
+    """Changing trial 2's seed (11 -> 12) leaves trials 0 and 1 unchanged, to the bit."""
+    runs, _ = lockstep_runs
+    for seed in (3, 0):
+        (rows_a, summary_a), (rows_b, summary_b) = (
+            read_run(runs["a"][seed]),
+            read_run(runs["b"][seed]),
+        )
+        assert rows_a == rows_b
+        summary_a.pop("config"), summary_b.pop("config")  # log.tensorboard differs
+        assert summary_a == summary_b
+    rows_11, _ = read_run(runs["a"][11])
+    rows_12, _ = read_run(runs["b"][12])
+    assert rows_11[1]["train_return"] != rows_12[1]["train_return"]
+    assert rows_11[1]["q_pred"] != rows_12[1]["q_pred"]
+
+
+def test_each_trial_folder_holds_what_a_single_run_writes(lockstep_runs):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    runs, single = lockstep_runs
+
+    def files(run_dir):
+        return sorted(
+            str(p.relative_to(run_dir).parent / ("<events>" if "tfevents" in p.name else p.name))
+            for p in run_dir.rglob("*")
+            if p.is_file()
+        )
+
+    def scalars(run_dir):
+        events = EventAccumulator(str(run_dir / "tensorboard"))
+        events.Reload()
+        tags = sorted(events.Tags()["scalars"])
+        return {tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in tags}
+
+    lockstep, alone = runs["a"][11], single / "seed=11"
+    assert (
+        files(lockstep)
+        == files(alone)
+        == [
+            "metrics.csv",
+            "summary.json",
+            "tensorboard/<events>",
+        ]
+    )
+    ours, theirs = scalars(lockstep), scalars(alone)
+    assert ours.keys() == theirs.keys() and "ddpg/critic_loss" in ours
+    for tag in ours:
+        if not tag.startswith("time/"):
+            assert ours[tag] == theirs[tag], tag

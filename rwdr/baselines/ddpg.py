@@ -34,28 +34,42 @@ default ``dt`` 0.01, as in OpenAI baselines) at full strength throughout: its ``
 annealed by ``OrnsteinUhlenbeckProcessModule.step``, which is never called, and its ``sigma``
 is not annealed (no ``sigma_min``). ``InitTracker`` resets the noise at each episode start. The
 noise is off under DETERMINISTIC exploration, and evaluation calls the actor alone.
+
+Trials in lockstep (:func:`run_ddpg_trials`; a single run is its K = 1 case): K seeds share one
+env of K row blocks, one collector and one evaluation; the K learners are one
+:class:`LockstepDDPG` (stacked networks, one backward pass, each trial its own Adam state, replay
+buffer and OU generator). Each trial is initialised as the single run of its seed and takes that
+run's updates, written out for the stack (``DDPGLoss`` + ``SoftUpdate`` + Adam, one trial each,
+serve as the reference in tests/test_ddpg.py): on the CPU with one thread a trial's outputs are
+its single run's, bit for bit.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
+import torch.nn.functional as F
 from omegaconf import DictConfig
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictSequential
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import expand_as_right, expand_right
 from torch import nn
+from torch.func import functional_call
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer, TensorSpec
 from torchrl.envs import DTypeCastTransform, InitTracker, TransformedEnv
+from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import Actor, OrnsteinUhlenbeckProcessModule, ValueOperator
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
-from rwdr.builders import EVAL_SEED_OFFSET, make_collector
+from rwdr.builders import EVAL_SEED_OFFSET, make_collector, seed_everything
 from rwdr.config import ConfigError, command_line_overrides
-from rwdr.evaluate import evaluate, evaluation_columns
+from rwdr.evaluate import evaluate_trials, evaluation_columns
 from rwdr.recorder import namespaced_scalars, open_run_outputs, write_summary
 from rwdr.refit import episode_batch, first_episode_mask
 from rwdr.tasks import Task
@@ -300,17 +314,16 @@ def discounted_returns_to_go(reward: torch.Tensor, valid: torch.Tensor, gamma: f
     return returns
 
 
-@torch.no_grad()
-def critic_check(agent: DDPGAgent, batch: TensorDictBase, gamma: float) -> dict[str, float]:
-    """Q of the batch's first-episode steps against their discounted Monte-Carlo returns.
+def critic_check(q: torch.Tensor, batch: TensorDictBase, gamma: float) -> dict[str, float]:
+    """Q [B, T] of the batch's (state, action taken) pairs against their discounted Monte-Carlo
+    returns, over the first-episode steps.
 
-    ``q_pred`` / ``discounted_return``: means over all those steps (state, action taken);
+    ``q_pred`` / ``discounted_return``: means over all those steps;
     ``q_initial`` / ``discounted_return_initial``: the same at each episode's first step.
     """
     valid = first_episode_mask(batch.get(("next", "done")).squeeze(-1))
     reward = batch.get(("next", "reward")).squeeze(-1)
     returns = discounted_returns_to_go(reward, valid, gamma)
-    q = agent.critic(batch.select("observation", "action")).get("state_action_value").squeeze(-1)
     return {
         "q_pred": q[valid].mean().item(),
         "discounted_return": returns[valid].mean().item(),
@@ -343,121 +356,466 @@ DDPG_COLUMNS = (
 )
 
 
+# -- trials in lockstep: K learners as one -----------------------------------------------------
+class StackedLinear(nn.Module):
+    """K ``nn.Linear`` layers of one shape as one: weight [K, out, in], bias [K, out], mapping
+    [K, B, in] to [K, B, out], slice k bit for bit what layer k gives alone, gradients included.
+
+    On the CPU (one thread) ``baddbmm`` splits along K into the very ``addmm`` that ``nn.Linear``
+    calls, and so does its backward, except where a gradient's matmul has one row: the
+    one-output layer (the critic's) runs as K ``F.linear`` calls instead. ``vmap`` of
+    ``nn.Linear`` (``torch.func.functional_call`` on stacked parameters) rounds otherwise, by
+    1e-7 even at K = 1 (measured), which would set a trial in lockstep apart from its single
+    run within an iteration. tests/test_ddpg.py checks the bits.
+    """
+
+    def __init__(self, layers: list[nn.Linear]):
+        super().__init__()
+        self.weight = nn.Parameter(torch.stack([layer.weight.detach() for layer in layers]))
+        self.bias = nn.Parameter(torch.stack([layer.bias.detach() for layer in layers]))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.weight.shape[1] == 1:
+            trials = zip(x.unbind(0), self.weight.unbind(0), self.bias.unbind(0), strict=True)
+            return torch.stack([F.linear(*trial) for trial in trials])
+        return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight.transpose(1, 2))
+
+
+def stack_networks(nets: list[nn.Module]) -> nn.Module:
+    """``nets[0]``'s architecture running all K nets at once on [K, B, ...] inputs: each of its
+    ``nn.Linear`` layers becomes the :class:`StackedLinear` of the K nets' layers; the rest of
+    the forward (ReLU, tanh, cat, the ActionBox) is the nets' own and broadcasts over K."""
+    ensemble = copy.deepcopy(nets[0])
+    for name, module in nets[0].named_modules():
+        if isinstance(module, nn.Linear):
+            ensemble.set_submodule(name, StackedLinear([net.get_submodule(name) for net in nets]))
+        elif any(True for _ in module.parameters(recurse=False)):
+            raise TypeError(f"stack_networks: {name!r} holds parameters outside nn.Linear")
+    return ensemble
+
+
+class LockstepActor(TensorDictModuleBase):
+    """The K actors of a :func:`stack_networks` ensemble on a tensordict of K equal row blocks,
+    block k trial k's: ``observation`` [K * B, ..., n] -> ``action`` [K * B, ..., a]."""
+
+    def __init__(self, actors: nn.Module, trials: int):
+        super().__init__()
+        self.actors = actors
+        self.trials = trials
+        self.in_keys = ["observation"]
+        self.out_keys = ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = tensordict.get("observation")
+        action = self.actors(observation.reshape(self.trials, -1, observation.shape[-1]))
+        return tensordict.set("action", action.reshape(*observation.shape[:-1], -1))
+
+
+class BlockNoise(TensorDictModuleBase):
+    """TorchRL's OU exploration ``noise`` (its parameters, keys, update and action clipping) on K
+    row blocks: block k draws its Gaussian increments from ``generators[k]``, where trial k alone
+    draws them from the global generator. Off unless exploration is RANDOM, as ``noise``."""
+
+    def __init__(self, noise: OrnsteinUhlenbeckProcessModule, generators: list[torch.Generator]):
+        super().__init__()
+        self.noise = noise
+        self.generators = generators
+        self.in_keys = list(noise.in_keys)
+        self.out_keys = list(noise.out_keys)
+
+    def increments(self, like: torch.Tensor) -> torch.Tensor:
+        rows = like.shape[0] // len(self.generators)
+        shape = (rows, *like.shape[1:])
+        return torch.cat(
+            [
+                torch.randn(shape, generator=g, device=like.device, dtype=like.dtype)
+                for g in self.generators
+            ]
+        )
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if exploration_type() not in (ExplorationType.RANDOM, None):
+            return tensordict
+        ou, key = self.noise.ou, self.noise.ou.key
+        is_init = tensordict.get(self.noise.is_init_key).squeeze(-1)
+        action = tensordict.get(key)
+        if ou.steps_key in tensordict.keys():
+            noise = tensordict.get(ou.noise_key).clone()
+            steps = tensordict.get(ou.steps_key).clone()
+        else:
+            noise = torch.zeros(action.shape, device=action.device)
+            steps = torch.zeros(tensordict.batch_size, dtype=torch.long, device=action.device)
+        # the exact sequence of _OrnsteinUhlenbeckProcess.add_sample (torchrl 0.14)
+        noise = torch.masked_fill(noise, expand_right(is_init, noise.shape), 0)
+        steps = torch.masked_fill(steps, expand_right(is_init, steps.shape), 0)
+        prev = noise + ou.x0
+        noise = (
+            prev
+            + ou.theta * (ou.mu - prev) * ou.dt
+            + ou.current_sigma(expand_as_right(steps, prev))
+            * np.sqrt(ou.dt)
+            * self.increments(prev)
+        )
+        tensordict.set(ou.noise_key, noise - ou.x0)
+        action = action + self.noise.eps * noise
+        if self.noise.safe:  # its forward hook: the action projected into the box
+            action = self.noise.spec[key].project(action)
+        tensordict.set(key, action)
+        tensordict.set(ou.steps_key, steps + 1)
+        return tensordict
+
+
+def continued_generator(seed: int, device: torch.device) -> torch.Generator:
+    """The generator a single run of ``seed`` draws its OU noise from, at this point: on the
+    CPU a copy of the global generator (seeded with ``seed``, then drawn by the network init);
+    on a GPU the device's generator as ``torch.manual_seed(seed)`` left it (the init ran on
+    the CPU)."""
+    if device.type == "cpu":
+        generator = torch.Generator()
+        generator.set_state(torch.get_rng_state())
+        return generator
+    return torch.Generator(device).manual_seed(seed)
+
+
+# The minibatch entries the loss reads
+LOSS_KEYS = (
+    "observation",
+    "action",
+    ("next", "observation"),
+    ("next", "reward"),
+    ("next", "terminated"),
+)
+# Columns of LockstepDDPG.update's [K, 3] statistics
+UPDATE_STATS = ("critic_loss", "actor_loss", "q_sampled")
+
+
+class LockstepDDPG:
+    """K DDPG learners as one: actors, critics and targets stacked (:func:`stack_networks`),
+    one loss and one backward pass for all K, each trial its own Adam state and step count.
+
+    An update is ``DDPGAgent.update`` for every trial at once (``DDPGLoss`` with TD(0), the
+    critic's and the actor's Adam, ``SoftUpdate``), written out for the stack: bit for bit on
+    the CPU with one thread (tests/test_ddpg.py). ``agents[k]`` gives trial k's initial
+    networks; the optimiser settings, the OU noise and its generators are shared as given.
+    """
+
+    def __init__(
+        self,
+        agents: list[DDPGAgent],
+        generators: list[torch.Generator],
+        tau: float,
+        gamma: float,
+    ):
+        self.trials = len(agents)
+        self.actor = stack_networks([agent.actor.module for agent in agents])
+        self.critic = stack_networks([agent.critic.module for agent in agents])
+        self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)
+        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        device = self.actor.box.center.device
+        self.gamma = torch.tensor(gamma, device=device)  # float32, as TD0Estimator's
+        self.lerp_weight = 1 - (1 - tau)  # as SoftUpdate(tau), whose eps is 1 - tau
+        self.policy = LockstepActor(self.actor, self.trials)
+        noise = BlockNoise(agents[0].noise, generators)
+        self.exploration = TensorDictSequential(self.policy, noise)
+        self.optimizers = [
+            TrialAdam(self.critic, self.trials, agents[0].critic_optimizer),
+            TrialAdam(self.actor, self.trials, agents[0].actor_optimizer),
+        ]
+        self.online = [*self.actor.parameters(), *self.critic.parameters()]
+        self.targets = [*self.target_actor.parameters(), *self.target_critic.parameters()]
+
+    def q(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Q [K * B, ...] of K row blocks of observations and actions, block k trial k's."""
+        blocks = (self.trials, -1)
+        q = self.critic(
+            observation.reshape(*blocks, observation.shape[-1]),
+            action.reshape(*blocks, action.shape[-1]),
+        )
+        return q.reshape(observation.shape[:-1])
+
+    def update(self, batch: TensorDictBase, active: list[bool]) -> torch.Tensor:
+        """One gradient step of the ``active`` trials on their minibatches ``batch`` [K, N]
+        (an inactive trial's rows are computed and dropped), then their soft target updates.
+
+        Returns [K, 3]: each trial's critic loss, actor loss and mean Q of the minibatch
+        (:data:`UPDATE_STATS`).
+        """
+        observation = batch.get("observation")
+        with torch.no_grad():  # TD(0) with the target actor and critic
+            next_observation = batch.get(("next", "observation"))
+            next_q = self.target_critic(next_observation, self.target_actor(next_observation))
+            alive = (~batch.get(("next", "terminated"))).int()
+            target = (batch.get(("next", "reward")) + self.gamma * alive * next_q).squeeze(-1)
+        q = self.critic(observation, batch.get("action")).squeeze(-1)
+        critic_loss = F.mse_loss(q, target, reduction="none").mean(-1)
+        # the actor's loss reads the critic with its weights held fixed
+        fixed = {name: p.detach() for name, p in self.critic.named_parameters()}
+        q_actor = functional_call(self.critic, fixed, (observation, self.actor(observation)))
+        actor_loss = (-q_actor.squeeze(-1)).mean(-1)
+        for p in self.online:
+            p.grad = None
+        (actor_loss + critic_loss).sum().backward()
+        for optimizer in self.optimizers:
+            optimizer.step(active)
+        self.soft_update(active)
+        return torch.stack([critic_loss.detach(), actor_loss.detach(), q.detach().mean(-1)], -1)
+
+    @torch.no_grad()
+    def soft_update(self, active: list[bool]) -> None:
+        for target, online in zip(self.targets, self.online, strict=True):
+            if all(active):
+                target.lerp_(online, self.lerp_weight)
+                continue
+            for k in (k for k, on in enumerate(active) if on):
+                target[k].lerp_(online[k], self.lerp_weight)
+
+    def train(self, buffers: list[TensorDictReplayBuffer], counts: list[int]) -> list[dict]:
+        """``counts[k]`` updates of trial k, each on a minibatch of its own buffer, in lockstep:
+        a trial with fewer updates sits the last steps out. Each trial's mean critic loss,
+        actor loss and Q over its updates ({} for none)."""
+        stats = []
+        for step in range(max(counts, default=0)):
+            active = [step < n for n in counts]
+            samples = [
+                buffer.sample().select(*LOSS_KEYS) if on else None
+                for buffer, on in zip(buffers, active, strict=True)
+            ]
+            # an inactive trial computes on another's minibatch, and its results are dropped
+            filler = next(sample for sample in samples if sample is not None)
+            batch = torch.stack([filler if sample is None else sample for sample in samples])
+            stats.append(self.update(batch, active))
+        means = []
+        for k, n in enumerate(counts):
+            if n == 0:
+                means.append({})
+                continue
+            trial = torch.stack(stats[:n])[:, k]  # as DDPGAgent's per-update scalars, stacked
+            columns = (trial[:, j].contiguous().mean().item() for j in range(len(UPDATE_STATS)))
+            means.append(dict(zip(UPDATE_STATS, columns, strict=True)))
+        return means
+
+
+class TrialAdam:
+    """Adam, configured as ``like``, over the K trials' slices of ``net``'s stacked parameters:
+    each slice its own moments and step count, so that a trial that sits a step out keeps its
+    state and bias correction exactly as its own Adam would (one Adam on the whole stack would
+    count that step for it)."""
+
+    def __init__(self, net: nn.Module, trials: int, like: torch.optim.Optimizer):
+        self.params = list(net.parameters())
+        self.slices = [[p.detach()[k] for p in self.params] for k in range(trials)]
+        self.optimizer = torch.optim.Adam(
+            [s for trial in self.slices for s in trial], **like.defaults
+        )
+
+    def step(self, active: list[bool]) -> None:
+        """Each active trial's step on the stack's gradients; the others are left as they are."""
+        for k, (slices, on) in enumerate(zip(self.slices, active, strict=True)):
+            for k_slice, p in zip(slices, self.params, strict=True):
+                k_slice.grad = p.grad[k] if on else None
+        self.optimizer.step()
+
+
+def make_lockstep_learner(
+    baseline: DictConfig, seeds: list[int], n_features: int, action_spec: Bounded, device
+) -> LockstepDDPG:
+    """The trials' learners as one :class:`LockstepDDPG`, trial k's networks initialised and
+    its noise seeded as in the single run of ``seeds[k]``: rwdr.train seeds the global
+    generators (``seed_everything``), the task and its envs draw nothing from them (their
+    envs carry their own), :func:`make_agent` draws the init, and the OU noise continues that
+    stream (:func:`continued_generator`)."""
+    agents, generators = [], []
+    for seed in seeds:
+        seed_everything(seed)
+        agents.append(make_agent(baseline, n_features, action_spec, device))
+        generators.append(continued_generator(seed, device))
+    return LockstepDDPG(agents, generators, baseline.tau, baseline.gamma)
+
+
 # -- the run -----------------------------------------------------------------------------------
 def run_ddpg(cfg: DictConfig, task: Task, run_dir: Path) -> dict:
-    """``cfg.iterations`` iterations of collect -> replay -> updates -> (evaluate); the summary."""
+    """One DDPG run: :func:`run_ddpg_trials` of the single trial ``cfg.seed``."""
+    return run_ddpg_trials(cfg, task, [(cfg.seed, run_dir)])[0]
+
+
+def lockstep_seed(seeds: list[int]) -> int | list[int]:
+    """An env's seed for these trials: one trial's seed as is (every task's env takes it), K
+    seeds as the list of K row blocks (rwdr.envs.specs.seed_blocks)."""
+    return seeds[0] if len(seeds) == 1 else list(seeds)
+
+
+def trial_config(cfg: DictConfig, seed: int) -> DictConfig:
+    """``cfg`` as the single run of ``seed`` has it: the config a trial's outputs record."""
+    config = copy.deepcopy(cfg)
+    config.seed = seed
+    return config
+
+
+@dataclass
+class TrialOutputs:
+    """One trial's folder (metrics.csv, TensorBoard, progress bar, summary) and running totals."""
+
+    seed: int
+    run_dir: Path
+    config: DictConfig
+    metrics: object
+    tensorboard: object
+    progress: object
+    env_steps: int = 0
+    episodes: int = 0
+    updates: int = 0
+    update_seconds: float = 0.0
+    eval_history: list = field(default_factory=list)
+    start_row: dict = field(default_factory=dict)
+    row: dict = field(default_factory=dict)
+
+    def write(self, row: dict, success_names: list[str]) -> None:
+        self.row = row
+        self.metrics.write(row)
+        if self.tensorboard is not None:
+            self.tensorboard.scalars(_tensorboard_scalars(row, success_names), row["env_steps"])
+        self.progress.update(1)
+        self.progress.set_postfix(ret=f"{row['train_return']:.1f}", q=f"{row['q_initial']:.1f}")
+
+
+def run_ddpg_trials(cfg: DictConfig, task: Task, trials: list[tuple[int, Path]]) -> list[dict]:
+    """K DDPG runs in lockstep, one per (seed, run folder) of ``trials``; their summaries.
+
+    One env of K * ``task.episodes`` rows (block k seeded as trial k's env alone), one
+    :class:`LockstepDDPG` (trial k's init and OU noise those of its single run), one replay
+    buffer per trial (its own sampling generator), one evaluation of all K per evaluation
+    point. Each trial writes what a single run writes, to its folder: trial k's numbers are
+    those of the single run of its seed, bit for bit on the CPU with one thread. The columns
+    ``seconds`` and ``update_seconds`` and the summary's ``wall_seconds`` hold a trial's share
+    of the lockstep's time (1/K of it).
+    """
     start = time.perf_counter()
     b = cfg.baseline
     device = torch.device(cfg.device)
-    train_env = TransformedEnv(task.make_env(task.episodes, cfg.seed), InitTracker())
-    eval_env = task.make_env(cfg.eval.episodes, cfg.seed + EVAL_SEED_OFFSET)
-    agent = make_agent(b, task.n_features, train_env.action_spec_unbatched, device)
-    frames = task.episodes * task.horizon
-    collector = make_collector(train_env, agent.exploration, frames)
+    seeds = [seed for seed, _ in trials]
+    n_trials = len(trials)
+    rows = task.episodes
+    train_env = TransformedEnv(task.make_env(n_trials * rows, lockstep_seed(seeds)), InitTracker())
+    eval_seeds = [seed + EVAL_SEED_OFFSET for seed in seeds]
+    eval_env = task.make_env(n_trials * cfg.eval.episodes, lockstep_seed(eval_seeds))
+    learner = make_lockstep_learner(
+        b, seeds, task.n_features, train_env.action_spec_unbatched, device
+    )
+    frames = rows * task.horizon
+    collector = make_collector(train_env, learner.exploration, n_trials * frames)
     capacity = min(b.buffer_size, cfg.iterations * frames)
     compact = compacts_observations(b, cfg.task, train_env.observation_spec["observation"])
-    buffer = make_replay_buffer(b, capacity, device, cfg.seed, compact)
+    buffers = [make_replay_buffer(b, capacity, device, seed, compact) for seed in seeds]
     warmup = max(b.batch_size, b.warmup_steps)
     success_names = list(task.success_keys)
 
-    metrics, tensorboard, progress = open_run_outputs(
-        run_dir,
-        cfg,
-        success_names,
-        f"{task.name} ddpg",
-        DDPG_COLUMNS,
-        overrides=command_line_overrides(),
-    )
-    env_steps = episodes_seen = updates_total = 0
-    update_seconds_total = 0.0
-    eval_history: list[float] = []
-    row: dict = {}
+    overrides = command_line_overrides()
+    outputs = []
+    for seed, run_dir in trials:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        config = trial_config(cfg, seed)
+        name = f"{task.name} ddpg" if n_trials == 1 else f"{task.name} ddpg seed={seed}"
+        files = open_run_outputs(
+            run_dir, config, success_names, name, DDPG_COLUMNS, overrides=overrides
+        )
+        outputs.append(TrialOutputs(seed, run_dir, config, *files))
+
+    def evaluate_actors() -> list[dict]:
+        evaluations = evaluate_trials(
+            eval_env, learner.policy, task.horizon, n_trials, task.success_keys
+        )
+        return [evaluation_columns(evaluation) for evaluation in evaluations]
+
     clock = time.perf_counter()
-
-    def evaluate_actor() -> dict:
-        return evaluation_columns(evaluate(eval_env, agent.actor, task.horizon, task.success_keys))
-
-    start_row = {}
     try:
         if cfg.eval.at_start:  # row 0: the untrained actor, as for the REPS learner
-            start_row = {"iteration": 0, "env_steps": 0, "episodes": 0, "dims": task.n_features}
-            start_row.update(evaluate_actor())
-            start_row["seconds"] = time.perf_counter() - clock
-            metrics.write(start_row)
+            evaluations = evaluate_actors()
+            seconds = (time.perf_counter() - clock) / n_trials
+            for out, evaluation in zip(outputs, evaluations, strict=True):
+                out.start_row = {"iteration": 0, "env_steps": 0, "episodes": 0}
+                out.start_row.update(dims=task.n_features, **evaluation, seconds=seconds)
+                out.metrics.write(out.start_row)
             clock = time.perf_counter()
         for iteration, batch in enumerate(collector, start=1):
-            episodes = episode_batch(batch, task.success_keys)
-            transitions = episodes.samples.select(*TRANSITION_KEYS)
-            buffer.extend(transitions)
-            env_steps += batch.numel()
-            episodes_seen += episodes.episode_returns.numel()
-
-            n_updates = round(b.updates_per_step * transitions.numel())
-            if len(buffer) < warmup:
-                n_updates = 0
+            blocks = batch.split(rows)
+            episodes = [episode_batch(block, task.success_keys) for block in blocks]
+            counts = []
+            for out, buffer, block, trial in zip(outputs, buffers, blocks, episodes, strict=True):
+                transitions = trial.samples.select(*TRANSITION_KEYS)
+                buffer.extend(transitions)
+                out.env_steps += block.numel()
+                out.episodes += trial.episode_returns.numel()
+                n_updates = round(b.updates_per_step * transitions.numel())
+                counts.append(0 if len(buffer) < warmup else n_updates)
             tick = time.perf_counter()
-            stats = [agent.update(buffer.sample()) for _ in range(n_updates)]
-            update_seconds = time.perf_counter() - tick
-            updates_total += n_updates
-            update_seconds_total += update_seconds
-
-            row = {
-                "iteration": iteration,
-                "env_steps": env_steps,
-                "episodes": episodes_seen,
-                "train_return": episodes.episode_returns.mean().item(),
-                "dims": task.n_features,
-                "eta": None,
-                "kl": None,
-                "skipped": 0,
-                **{f"train_{k}": v for k, v in episodes.successes.items()},
-                "updates": n_updates,
-                "buffer": len(buffer),
-                "update_seconds": update_seconds,
-                **critic_check(agent, batch, b.gamma),
-            }
-            if stats:
-                means = torch.stack(stats).mean()
-                row.update({k: means[k].item() for k in ("critic_loss", "actor_loss", "q_sampled")})
+            stats = learner.train(buffers, counts)
+            update_seconds = (time.perf_counter() - tick) / n_trials
+            with torch.no_grad():
+                q = learner.q(batch.get("observation"), batch.get("action"))
             final = iteration >= cfg.iterations
+            evaluations = None
             if iteration % cfg.eval.every == 0 or final:
-                row.update(evaluate_actor())
-                eval_history.append(row["eval_return"])
-            row["seconds"] = time.perf_counter() - clock
+                evaluations = evaluate_actors()
+            seconds = (time.perf_counter() - clock) / n_trials
             clock = time.perf_counter()
-            metrics.write(row)
-            if tensorboard is not None:
-                tensorboard.scalars(_tensorboard_scalars(row, success_names), env_steps)
-            progress.update(1)
-            progress.set_postfix(ret=f"{row['train_return']:.1f}", q=f"{row['q_initial']:.1f}")
+            for k, out in enumerate(outputs):
+                out.updates += counts[k]
+                out.update_seconds += update_seconds
+                row = {
+                    "iteration": iteration,
+                    "env_steps": out.env_steps,
+                    "episodes": out.episodes,
+                    "train_return": episodes[k].episode_returns.mean().item(),
+                    "dims": task.n_features,
+                    "eta": None,
+                    "kl": None,
+                    "skipped": 0,
+                    **{f"train_{name}": v for name, v in episodes[k].successes.items()},
+                    "updates": counts[k],
+                    "buffer": len(buffers[k]),
+                    "update_seconds": update_seconds,
+                    **critic_check(q.split(rows)[k], blocks[k], b.gamma),
+                    **stats[k],
+                }
+                if evaluations is not None:
+                    row.update(evaluations[k])
+                    out.eval_history.append(row["eval_return"])
+                row["seconds"] = seconds
+                out.write(row, success_names)
             if final:
                 break
     finally:
         collector.shutdown()
-        progress.close()
-        metrics.close()
+        for out in outputs:
+            out.progress.close()
+            out.metrics.close()
 
-    summary = {
-        "start_eval_return": start_row.get("eval_return"),
-        "final_eval_return": eval_history[-1] if eval_history else None,
-        "best_eval_return": max(eval_history) if eval_history else None,
-        "dims": task.n_features,
-        "iterations": row.get("iteration", 0),
-        "env_steps": env_steps,
-        "converged": False,
-        "skipped": 0,
-        "wall_seconds": time.perf_counter() - start,
-        **{f"final_eval_{k}": row.get(f"eval_{k}") for k in success_names},
-        "updates": updates_total,
-        "seconds_per_update": update_seconds_total / updates_total if updates_total else None,
-        "buffer_transitions": len(buffer),
-        "final_train_return": row.get("train_return"),
-        **{
-            f"final_{k}": row.get(k)
-            for k in ("q_pred", "discounted_return", "q_initial", "discounted_return_initial")
-        },
-    }
-    if tensorboard is not None:
-        tensorboard.close()
-    write_summary(run_dir / "summary.json", summary, cfg)
-    return summary
+    wall_seconds = (time.perf_counter() - start) / n_trials
+    summaries = []
+    for out, buffer in zip(outputs, buffers, strict=True):
+        row, history = out.row, out.eval_history
+        summary = {
+            "start_eval_return": out.start_row.get("eval_return"),
+            "final_eval_return": history[-1] if history else None,
+            "best_eval_return": max(history) if history else None,
+            "dims": task.n_features,
+            "iterations": row.get("iteration", 0),
+            "env_steps": out.env_steps,
+            "converged": False,
+            "skipped": 0,
+            "wall_seconds": wall_seconds,
+            **{f"final_eval_{k}": row.get(f"eval_{k}") for k in success_names},
+            "updates": out.updates,
+            "seconds_per_update": out.update_seconds / out.updates if out.updates else None,
+            "buffer_transitions": len(buffer),
+            "final_train_return": row.get("train_return"),
+            **{
+                f"final_{k}": row.get(k)
+                for k in ("q_pred", "discounted_return", "q_initial", "discounted_return_initial")
+            },
+        }
+        if out.tensorboard is not None:
+            out.tensorboard.close()
+        write_summary(out.run_dir / "summary.json", summary, out.config)
+        summaries.append(summary)
+    return summaries
