@@ -18,6 +18,7 @@ from rwdr.bench.common import (
     fitted_rwpca,
     median,
     pixelworld_config,
+    side_by_side,
     spread,
     table,
     yes_no,
@@ -72,6 +73,33 @@ def iteration_seconds(sizes: Sizes, trials: int, folder: Path) -> list[float]:
     return seconds[1:-1] or seconds[:1]  # iteration 1 has the identity reducer
 
 
+def fit_batching(trials: int, samples: int, features: int, repeats: int) -> list[list[str]]:
+    """The fits' two big linear-algebra steps, batched over the trials against the loop the
+    lockstep refit runs: rwPCA's eigendecomposition ([K, m, m]) and its Gram matrix ([K, N, m]),
+    median seconds for all K trials."""
+    from rwdr.linalg import gram_matrix, symmetric_eigh
+
+    generator = torch.Generator().manual_seed(0)
+    rows = torch.randn(trials, samples, features, dtype=torch.float64, generator=generator)
+    covariances = rows.transpose(1, 2) @ rows / samples
+    candidates = {
+        "eigh": (
+            lambda: torch.linalg.eigh(covariances),
+            lambda: [symmetric_eigh(c) for c in covariances],
+        ),
+        "Gram matrix": (
+            lambda: rows.transpose(1, 2) @ rows,
+            lambda: [gram_matrix(r) for r in rows],
+        ),
+    }
+    out = []
+    for name, (batched, looped) in candidates.items():
+        times = side_by_side({"batched": batched, "loop": looped}, repeats)
+        b, loop = median(times["batched"]), median(times["loop"])
+        out.append([name, f"{b:.3f}", f"{loop:.3f}", f"{b / loop:.2f}"])
+    return out
+
+
 def recorded_sweep() -> dict | None:
     try:
         return json.loads(SWEEP_TIMING.read_text())
@@ -101,6 +129,7 @@ def item_lockstep(samples, sizes: Sizes, repeats: int) -> Section:
                 ]
             )
     one, most = min(per_trial), max(per_trial)
+    batching = fit_batching(most, sizes.episodes * sizes.horizon, 441, repeats)
     speedup = per_trial[one][0] / per_trial[most][0]
     sweep = recorded_sweep()
     sweep_row = (
@@ -137,6 +166,13 @@ def item_lockstep(samples, sizes: Sizes, repeats: int) -> Section:
             ],
             rows,
         ),
+        "",
+        f"The fits batched over K = {most} trials or looped (as `rwdr.lockstep` runs them): "
+        f"rwPCA's two big steps on {sizes.episodes * sizes.horizon} x 441 float64 rows per "
+        f"trial, seconds for all trials (median of {repeats}); a ratio near or above 1 is why "
+        "the refits loop:",
+        "",
+        *table(["step", "batched (s)", "loop (s)", "batched / loop"], batching),
         "",
         *table(
             ["item", "measured", "baseline", "ratio", "target", "met?"],
