@@ -77,3 +77,35 @@ def test_trial_projection_counts_the_final_evaluation():
     cost = TrialCost(setup=1.0, first=2.0, typical=1.0, evaluation=3.0)
     assert cost.projected(50, 5) == 1.0 + 2.0 + 49 * 1.0 + 10 * 3.0
     assert cost.projected(7, 5) == 1.0 + 2.0 + 6 * 1.0 + 2 * 3.0
+
+
+def test_a_partial_bench_run_updates_only_its_items():
+    """``--items 8`` on an existing report: item 8's row and section are added, item 2's are
+    replaced, the other items stay as they were."""
+    from rwdr.bench import merged
+    from rwdr.bench.common import Section
+
+    report = "\n".join(
+        [
+            "# Benchmarks",
+            "| item | result |",
+            "|---|---|",
+            "| 1. One | old one |",
+            "| 2. Two | old two |",
+            "",
+            "## 1. One",
+            "body one",
+            "## 2. Two",
+            "body two",
+        ]
+    )
+    out = merged(
+        report,
+        [Section("2. Two", ["new two"], "new row"), Section("8. Eight", ["eight"], "row 8")],
+        ["- measured now"],
+    )
+    lines = out.splitlines()
+    assert lines[3:6] == ["| 1. One | old one |", "| 2. Two | new row |", "| 8. Eight | row 8 |"]
+    assert "body one" in lines and "body two" not in lines and "new two" in lines
+    assert lines.index("## 2. Two") < lines.index("new two") < lines.index("## 8. Eight")
+    assert lines.count("- measured now") == 2

@@ -25,6 +25,7 @@ import contextlib
 import datetime
 import os
 import platform
+import re
 import sys
 import time
 from pathlib import Path
@@ -116,13 +117,45 @@ def render(args, sizes: Sizes, sections: list[Section]) -> str:
     return "\n".join(lines) + "\n"
 
 
+ALL_ITEMS = {1, 2, 3, 4, 5, 6, 7, 8}
+
+
+def merged(existing: str, sections: list[Section], measured: list[str]) -> str:
+    """``existing`` (a full report) with the sections of a partial run (``--items``) put in
+    place of their namesakes, each headed by how it was measured, and their summary rows."""
+    lines = existing.rstrip("\n").split("\n")
+    for section in sections:
+        number = section.title.split(".")[0]
+        row = f"| {section.title} | {section.summary} |"
+        rows = [i for i, line in enumerate(lines) if line.startswith(f"| {number}. ")]
+        if rows:
+            lines[rows[0]] = row
+        else:  # after the summary table's last item row
+            last = max(i for i, line in enumerate(lines) if re.match(r"\| \d+\. ", line))
+            lines.insert(last + 1, row)
+        heads = [i for i, line in enumerate(lines) if line.startswith(f"## {number}. ")]
+        body = [f"## {section.title}", "", *measured, "", *section.body, ""]
+        if heads:
+            start = heads[0]
+            end = next(
+                (i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines)
+            )
+            lines[start:end] = body
+        else:
+            lines += ["", *body]
+    return "\n".join(lines).rstrip("\n") + "\n"
+
+
 def main(argv=None) -> str:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="tiny sizes: a smoke run")
     parser.add_argument("--repeats", type=int, default=None, help="timed repeats per side")
     parser.add_argument("--output", type=Path, default=ROOT / "docs" / "benchmarks.md")
     parser.add_argument(
-        "--items", type=str, default="1,2,3,4,5,6,7,8", help="comma-separated items to run"
+        "--items",
+        type=str,
+        default="1,2,3,4,5,6,7,8",
+        help="comma-separated items to run; a subset updates those items of an existing report",
     )
     args = parser.parse_args(argv)
     sizes = QUICK if args.quick else FULL
@@ -158,7 +191,11 @@ def main(argv=None) -> str:
         progress(item_memory(sizes))
     if 8 in items:
         progress(item_lockstep(samples, sizes, args.repeats))
-    report = render(args, sizes, sections)
+    if items != ALL_ITEMS and args.output.exists() and not args.quick:
+        # a partial run updates its items in the full report and leaves the others as they are
+        report = merged(args.output.read_text(), sections, machine_lines(args, sizes))
+    else:
+        report = render(args, sizes, sections)
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(report)
     print(f"wrote {args.output}", flush=True)
