@@ -91,7 +91,11 @@ def kill_when_rows(overrides: list[str], folder: Path, rows: int) -> int:
 
 
 # -- resume and determinism ------------------------------------------------------------------
-@pytest.mark.parametrize("overrides", [LQR, PIXELWORLD], ids=["lqr-rwpca", "pixelworld-pre_pca"])
+@pytest.mark.parametrize(
+    "overrides",
+    [LQR, pytest.param(PIXELWORLD, marks=pytest.mark.slow)],  # pixelworld: 16 s, make test-slow
+    ids=["lqr-rwpca", "pixelworld-pre_pca"],
+)
 def test_killed_run_resumes_to_the_metrics_of_an_uninterrupted_run(tmp_path, overrides):
     """The uninterrupted run in this interpreter, the killed and resumed one in fresh ones."""
     code, stderr = rwdr_train_in_process(*overrides, f"hydra.run.dir={tmp_path / 'whole'}")

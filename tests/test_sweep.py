@@ -183,6 +183,7 @@ def test_sigterm_stops_the_sweep_with_one_line_and_passes_it_on_to_the_running_j
     assert (tmp_path / "seed=0" / "checkpoint.pt").exists()
 
 
+@pytest.mark.slow  # 20 s: two fresh interpreters a job (the cluster preset; `make test-slow`)
 def test_two_job_sweep_through_submitit_local_then_skipped_on_rerun(tmp_path):
     layout = ["seed=0,1", f"hydra.sweep.dir={tmp_path}", 'hydra.sweep.subdir="seed=${seed}"']
     first = multirun("hydra/launcher=local", *layout, "skip_finished=true")
