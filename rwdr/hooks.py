@@ -51,6 +51,9 @@ class IterationLog(TrainerHookBase):
         self.eval_history: list[float] = []
         self.last_row: dict = {}
         self.start_row: dict = {}  # row 0 (evaluate_start), when written
+        # the share of the wall time a row's ``seconds`` counts: 1 / K for a trial of K in
+        # lockstep, whose rows are K to an iteration (DDPG's trials count the same)
+        self.time_share = 1.0
         self._clock = time.perf_counter()
 
     def __call__(self, batch: TensorDictBase | None = None):
@@ -74,7 +77,7 @@ class IterationLog(TrainerHookBase):
         if evaluated:
             row.update(self._evaluation())
             self.eval_history.append(row["eval_return"])
-        row["seconds"] = time.perf_counter() - self._clock
+        row["seconds"] = (time.perf_counter() - self._clock) * self.time_share
         self._clock = time.perf_counter()
         self.recorder.write(row)
         self.last_row = row
@@ -95,7 +98,7 @@ class IterationLog(TrainerHookBase):
         """Row 0: the controller before any refit, evaluated, so every curve shows its start."""
         row = {"iteration": 0, "env_steps": 0, "episodes": 0, "dims": dims}
         row.update(self._evaluation())
-        row["seconds"] = time.perf_counter() - self._clock
+        row["seconds"] = (time.perf_counter() - self._clock) * self.time_share
         self._clock = time.perf_counter()
         self.recorder.write(row)
         self.start_row = row

@@ -486,6 +486,7 @@ def _run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str], hold
             episode=make_episode_drawer(trial.config, task, trial.policy, tensorboard),
         )
         trial.log._trainer = TrialStop(trial)
+        trial.log.time_share = 1 / count
         trial.checkpointer = Checkpointer(
             trial.folder,
             trial.config,
@@ -531,8 +532,9 @@ def _run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str], hold
     for trial in trials:
         metrics, tensorboard = trial.outputs
         if trial.failure is None:
+            share = wall / count  # the trial's share of the job's wall time, as DDPG's trials
             trial.summary = run_summary(
-                trial.log, trial.reducer.n_components, task.success_keys, wall
+                trial.log, trial.reducer.n_components, task.success_keys, share
             )
             write_summary(trial.folder / "summary.json", trial.summary, trial.config)
         if tensorboard is not None:

@@ -684,3 +684,23 @@ def test_iqm_bootstrap_and_improvement_agree_with_rliable():
     )
     ours = report.probability_of_improvement_ci(x, y, reps=4000)
     np.testing.assert_allclose(ours, theirs["pair"][:, 0], atol=0.03)
+
+
+def test_a_lockstep_job_folder_holds_its_trials_and_lends_them_its_failure(tmp_path):
+    """A ``trials=K`` job folder (``.hydra/`` beside ``seed=<k>/`` trials) is not a run
+    itself: its trials are, named by the folder above it, and an unfinished trial of a job the
+    launcher saw killed reports the job's error.txt."""
+    from rwdr.report.analysis import problems
+
+    job = tmp_path / "sweep" / "rwpca" / "seeds=0-1"
+    write_run(job / "seed=0", "rwpca", 0, FINALS["rwpca"][0])
+    write_run(job / "seed=1", "rwpca", 1, FINALS["rwpca"][1], finish=False)
+    (job / ".hydra").mkdir()
+    (job / "error.txt").write_text("killed by SIGKILL (signal 9): out of memory?\n")
+    runs = report.discover_runs(tmp_path / "sweep")
+    assert sorted((r.method, r.seed, r.finished) for r in runs) == [
+        ("rwpca", 0, True),
+        ("rwpca", 1, False),
+    ]
+    (found,) = problems(runs, ["rwpca"], None)
+    assert found[:2] == ("rwpca", 1) and "failed (killed by SIGKILL" in found[2]

@@ -59,8 +59,9 @@ def collection_seconds(samples, trials: int, sizes: Sizes, repeats: int) -> list
 
 
 def iteration_seconds(sizes: Sizes, trials: int, folder: Path) -> list[float]:
-    """Seconds of each iteration of a ``trials=K`` rwPCA run (evaluation aside: only the last
-    iteration evaluates, and it is left out), from the first trial's metrics.csv."""
+    """Seconds per trial of each iteration of a ``trials=K`` rwPCA run (evaluation aside: only
+    the last iteration evaluates, and it is left out), from the first trial's metrics.csv, whose
+    ``seconds`` are the trial's 1 / K share of the job's time."""
     k = sizes.lockstep_iterations
     cfg = pixelworld_config(
         sizes, f"trials={trials}", f"iterations={k}", f"eval.every={k}", "eval.at_start=false"
@@ -113,7 +114,7 @@ def item_lockstep(samples, sizes: Sizes, repeats: int) -> Section:
         for trials in sizes.lockstep_trials:
             collect = collection_seconds(samples, trials, sizes, repeats)
             iterate = iteration_seconds(sizes, trials, Path(tmp) / f"k{trials}")
-            per_trial[trials] = (median(collect) / trials, median(iterate) / trials)
+            per_trial[trials] = (median(collect) / trials, median(iterate))
             print(
                 f"  [8] K={trials}: collection {per_trial[trials][0]:.3f} s a trial, "
                 f"iteration {per_trial[trials][1]:.3f} s a trial",
@@ -124,7 +125,7 @@ def item_lockstep(samples, sizes: Sizes, repeats: int) -> Section:
                     trials,
                     f"{median(collect):.2f} ({spread(collect)})",
                     f"{per_trial[trials][0]:.3f}",
-                    f"{median(iterate):.2f} ({spread(iterate)})",
+                    f"{median(iterate) * trials:.2f} ({spread([t * trials for t in iterate])})",
                     f"{per_trial[trials][1]:.3f}",
                 ]
             )
