@@ -21,6 +21,7 @@ ITEMS = [
     "5. Batched pixelworld",
     "6. One trial per method",
     "7. Peak memory",
+    "8. Trials in lockstep",
 ]
 
 
