@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import random
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -15,7 +16,7 @@ from tqdm.auto import tqdm
 
 from rwdr.contextual import ContextualRefitStepper, EpisodeWindow
 from rwdr.objectives import DualSolverOptions
-from rwdr.policies import LinearGaussianHead, make_policy
+from rwdr.policies import LinearGaussianHead, LinearGaussianPolicy, make_policy
 from rwdr.recorder import TensorBoard
 from rwdr.reducers import Identity, Standardized, make_reducer
 from rwdr.refit import RefitStepper, first_episode_mask
@@ -200,6 +201,34 @@ def algorithm_options(cfg: DictConfig) -> dict:
         standardize=a.standardize,
         solver=DualSolverOptions(**a.solver),
     )
+
+
+@dataclass
+class Learner:
+    """What Algorithm 1 refits, as one run (or one trial in lockstep) holds it."""
+
+    reducer: torch.nn.Module
+    head: LinearGaussianHead
+    policy: LinearGaussianPolicy
+    stepper: RefitStepper
+
+
+def build_learner(cfg: DictConfig, task: Task, fresh: bool) -> Learner:
+    """The reducer (pretrained unless resuming: ``fresh=False``), the controller head, the
+    stochastic policy, the REPS/RWR module and its refit stepper, and the imitation start of a
+    task with demonstrations (fresh runs only). Draws from the global random streams exactly
+    as a run of ``cfg.seed`` does after :func:`seed_everything`."""
+    from rwdr.objectives import make_algorithm
+
+    device = torch.device(cfg.device)
+    reducer = build_reducer(cfg, task, pretrain=fresh).to(device)
+    head = make_head(cfg, reducer.n_components, task.n_actions).to(device)
+    policy = make_policy(reducer, head, return_log_prob=False)  # the refit needs no log-prob
+    algorithm = make_algorithm(cfg.algo.name, **algorithm_options(cfg))
+    stepper = make_stepper(cfg, task, algorithm, reducer, head)
+    if task.demonstrations is not None and fresh:
+        imitation_start(cfg, task, reducer, head)
+    return Learner(reducer, head, policy, stepper)
 
 
 def make_stepper(cfg: DictConfig, task: Task, algorithm, reducer, head) -> RefitStepper:

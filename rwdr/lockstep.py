@@ -15,6 +15,8 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
+import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,11 +26,37 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModuleBase
 from tensordict.nn.probabilistic import interaction_type
 from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
+from tqdm.auto import tqdm
 
-from rwdr.checkpoint import global_rng_state, set_global_rng_state
+from rwdr.builders import (
+    EVAL_SEED_OFFSET,
+    Learner,
+    build_learner,
+    make_collector,
+    make_components_drawer,
+    make_episode_drawer,
+    seed_everything,
+)
+from rwdr.checkpoint import (
+    PREVIOUS,
+    Checkpointer,
+    CheckpointError,
+    check_finished_run,
+    check_same_run,
+    global_rng_state,
+    latest_checkpoint,
+    load_checkpoint,
+    set_global_rng_state,
+)
+from rwdr.config import ConfigError
 from rwdr.errors import ERROR_FILE
+from rwdr.evaluate import evaluate
+from rwdr.hooks import IterationLog, run_summary
 from rwdr.policies import LinearGaussianPolicy
+from rwdr.recorder import open_run_outputs, write_summary
 from rwdr.refit import NonFiniteBatchError
+from rwdr.runfolder import accept_run
+from rwdr.runlock import RunFolderBusy, RunFolderLock
 
 TRIAL_FOLDER = "seed={seed}"
 
@@ -207,10 +235,7 @@ class Trial:
     seed: int
     config: DictConfig
     folder: Path
-    reducer: torch.nn.Module
-    head: torch.nn.Module
-    policy: LinearGaussianPolicy
-    stepper: object  # RefitStepper or ContextualRefitStepper
+    learner: Learner  # reducer, head, policy, refit stepper
     random: TrialRandom
     log: object = None  # IterationLog
     checkpointer: object = None
@@ -218,6 +243,22 @@ class Trial:
     failure: str | None = None  # why it stopped early (error.txt)
     stopped: bool = False  # converged or failed: no more refits, rows or checkpoints
     summary: dict = field(default_factory=dict)
+
+    @property
+    def reducer(self):
+        return self.learner.reducer
+
+    @property
+    def head(self):
+        return self.learner.head
+
+    @property
+    def policy(self) -> LinearGaussianPolicy:
+        return self.learner.policy
+
+    @property
+    def stepper(self):
+        return self.learner.stepper
 
 
 class TrialStop:
@@ -308,14 +349,6 @@ def resume_points(trials: list[tuple[int, DictConfig, Path]]) -> dict[int, dict 
     iteration n and the rest at n - 1, whose ``checkpoint.prev.pt`` is then of n - 1 too: the
     run continues after the latest iteration every trial has.
     """
-    from rwdr.checkpoint import (
-        PREVIOUS,
-        CheckpointError,
-        check_same_run,
-        latest_checkpoint,
-        load_checkpoint,
-    )
-
     latest = {}
     for seed, _, folder in trials:
         path = latest_checkpoint(folder)
@@ -348,9 +381,6 @@ def run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str]) -> di
     ``skip_finished``; a trial that fails is marked in its folder (error.txt) while the others
     go on, and :class:`TrialsFailed` names it at the end. Returns the job's overview: the
     trials' summaries by seed."""
-    from rwdr.config import ConfigError
-    from rwdr.runlock import RunFolderBusy, RunFolderLock
-
     with contextlib.ExitStack() as held:
 
         def hold(folder: Path) -> None:
@@ -363,31 +393,6 @@ def run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str]) -> di
 
 
 def _run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str], hold) -> dict:
-    import sys
-    import time
-
-    from tqdm.auto import tqdm
-
-    from rwdr.builders import (
-        EVAL_SEED_OFFSET,
-        algorithm_options,
-        build_reducer,
-        imitation_start,
-        make_collector,
-        make_components_drawer,
-        make_episode_drawer,
-        make_head,
-        make_stepper,
-        seed_everything,
-    )
-    from rwdr.checkpoint import Checkpointer, check_finished_run, latest_checkpoint
-    from rwdr.evaluate import evaluate
-    from rwdr.hooks import IterationLog, run_summary
-    from rwdr.objectives import make_algorithm
-    from rwdr.policies import make_policy
-    from rwdr.recorder import open_run_outputs, write_summary
-    from rwdr.runfolder import accept_run
-
     start = time.perf_counter()
     device = torch.device(cfg.device)
     pending = []
@@ -415,17 +420,10 @@ def _run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str], hold
     checkpoints = resume_points(pending) if cfg.resume else {s: None for s, _, _ in pending}
     trials = []
     for seed, config, folder in pending:  # each trial set up as the single run of its seed
-        checkpoint = checkpoints[seed]
         seed_everything(seed)
-        reducer = build_reducer(config, task, pretrain=checkpoint is None).to(device)
-        head = make_head(config, reducer.n_components, task.n_actions).to(device)
-        policy = make_policy(reducer, head, return_log_prob=False)
-        algorithm = make_algorithm(config.algo.name, **algorithm_options(config))
-        stepper = make_stepper(config, task, algorithm, reducer, head)
-        if task.demonstrations is not None and checkpoint is None:
-            imitation_start(config, task, reducer, head)
+        learner = build_learner(config, task, fresh=checkpoints[seed] is None)
         random = TrialRandom(device)
-        trials.append(Trial(seed, config, folder, reducer, head, policy, stepper, random))
+        trials.append(Trial(seed, config, folder, learner, random))
     seeds = [t.seed for t in trials]
     count = len(trials)
     train_env = task.make_env(count * task.episodes, seeds)

@@ -26,14 +26,10 @@ from torchrl.trainers import Trainer
 
 from rwdr.builders import (
     EVAL_SEED_OFFSET,
-    algorithm_options,
-    build_reducer,
-    imitation_start,
+    build_learner,
     make_collector,
     make_components_drawer,
     make_episode_drawer,
-    make_head,
-    make_stepper,
     seed_everything,
 )
 from rwdr.checkpoint import (
@@ -66,8 +62,6 @@ from rwdr.errors import (
 from rwdr.evaluate import evaluate
 from rwdr.hooks import IterationLog, register_hooks, run_summary
 from rwdr.lockstep import TrialsFailed, run_trials
-from rwdr.objectives import make_algorithm
-from rwdr.policies import make_policy
 from rwdr.recorder import MetricsFileError, open_run_outputs, write_summary
 from rwdr.refit import NonFiniteBatchError
 from rwdr.runfolder import check_job_folder, run_accepted, settle_hydra_files
@@ -112,25 +106,19 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         return run_ddpg(cfg, task, run_dir)
 
     checkpoint = resume_point(cfg, run_dir)
-    reducer = build_reducer(cfg, task, pretrain=checkpoint is None).to(device)
-    head = make_head(cfg, reducer.n_components, task.n_actions).to(device)
-    policy = make_policy(reducer, head, return_log_prob=False)  # the refit needs no log-prob
-    algorithm = make_algorithm(cfg.algo.name, **algorithm_options(cfg))
-
+    learner = build_learner(cfg, task, fresh=checkpoint is None)
+    reducer, head, policy, stepper = learner.reducer, learner.head, learner.policy, learner.stepper
     train_env = task.make_env(task.episodes, cfg.seed)
     eval_env = task.make_env(cfg.eval.episodes, cfg.seed + EVAL_SEED_OFFSET)
     frames = task.episodes * task.horizon
     collector = make_collector(train_env, policy, frames)
-    stepper = make_stepper(cfg, task, algorithm, reducer, head)
-    if task.demonstrations is not None and checkpoint is None:
-        imitation_start(cfg, task, reducer, head)
     done = checkpoint["iteration"] if checkpoint is not None else 0
     trainer = Trainer(
         collector=collector,
         total_frames=max(cfg.iterations - done, 0) * frames,
         frame_skip=1,
         optim_steps_per_batch=1,
-        loss_module=algorithm,
+        loss_module=stepper.algorithm,
         optimizer=None,
         optimization_stepper=stepper,
         progress_bar=False,

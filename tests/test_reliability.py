@@ -501,7 +501,7 @@ def test_an_internal_error_keeps_its_traceback_and_is_recorded(tmp_path, monkeyp
     def broken(*args, **kwargs):
         raise ZeroDivisionError("a bug in rwdr")
 
-    monkeypatch.setattr(rwdr.train, "make_algorithm", broken)
+    monkeypatch.setattr(rwdr.train, "build_learner", broken)
     with pytest.raises(ZeroDivisionError, match="a bug in rwdr"):
         rwdr_train_in_process(*LQR, f"hydra.run.dir={tmp_path}")
     assert (
