@@ -324,3 +324,18 @@ def test_lockstep_policy_draws_what_each_single_policy_draws(covariance):
         noise, expected = mine["action"] - mine["loc"], alone["action"] - alone["loc"]
         torch.testing.assert_close(noise, expected, rtol=1e-5, atol=1e-6)
         assert noise.abs().min() > 0
+
+
+@pytest.mark.slow  # ~1 min: three tetherball runs (make test-slow)
+def test_tetherball_trials_are_bit_identical_to_single_runs(tmp_path):
+    """The contextual refit, the imitation start and the full-covariance controller in lockstep:
+    each trial of trials=2 writes its seed's single-run metrics exactly."""
+    pytest.importorskip("mujoco")
+    overrides = ["task=tetherball", "reducer=rwpca", "iterations=3", "eval.every=3"]
+    overrides += ["eval.episodes=10", "log.progress=false", "log.tensorboard=false"]
+    _train(*overrides, "trials=2", f"hydra.run.dir={tmp_path / 'lockstep'}")
+    for seed in (0, 1):
+        _train(*overrides, f"seed={seed}", f"hydra.run.dir={tmp_path / str(seed)}")
+        assert _comparable_metrics(tmp_path / "lockstep" / f"seed={seed}") == _comparable_metrics(
+            tmp_path / str(seed)
+        )
