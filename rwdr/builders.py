@@ -4,6 +4,7 @@ with its pretraining, the imitation start and the algorithm's options)."""
 
 from __future__ import annotations
 
+import functools
 import random
 import sys
 from dataclasses import dataclass
@@ -12,9 +13,13 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.collectors import Collector
+from torchrl.trainers import OptimizationStepper, Trainer
 from tqdm.auto import tqdm
 
+from rwdr.checkpoint import Checkpointer
 from rwdr.contextual import ContextualRefitStepper, EpisodeWindow
+from rwdr.evaluate import evaluate
+from rwdr.hooks import IterationLog
 from rwdr.objectives import DualSolverOptions
 from rwdr.policies import LinearGaussianHead, LinearGaussianPolicy, make_policy
 from rwdr.recorder import TensorBoard
@@ -254,3 +259,70 @@ def make_stepper(cfg: DictConfig, task: Task, algorithm, reducer, head) -> Refit
         use_time_features=cfg.algo.time_features,
         trust_region=make_trust_region(cfg),
     )
+
+
+def make_trainer(
+    collector: Collector, stepper: OptimizationStepper, loss_module, iterations_left: int
+) -> Trainer:
+    """The TorchRL Trainer of ``iterations_left`` batches: one optimisation step a batch, the
+    refit (``stepper``), no optimiser, no logger of its own (the iteration log writes)."""
+    return Trainer(
+        collector=collector,
+        total_frames=max(iterations_left, 0) * collector.requested_frames_per_batch,
+        frame_skip=1,
+        optim_steps_per_batch=1,
+        loss_module=loss_module,
+        optimizer=None,
+        optimization_stepper=stepper,
+        progress_bar=False,
+        logger=None,
+    )
+
+
+def make_iteration_hooks(
+    cfg: DictConfig,
+    task: Task,
+    learner: Learner,
+    run_dir,
+    envs: dict,
+    outputs: tuple,
+    progress=None,
+    random_state=None,
+) -> tuple[IterationLog, Checkpointer]:
+    """A run's :class:`IterationLog` (evaluating the learner's policy on ``envs["eval"]``)
+    and its :class:`Checkpointer` of ``run_dir``; ``outputs`` = (metrics, tensorboard) of
+    :func:`rwdr.recorder.open_run_outputs`, ``random_state`` a trial's own streams."""
+    metrics, tensorboard = outputs
+    log = IterationLog(
+        learner.stepper,
+        evaluator=functools.partial(
+            evaluate,
+            envs["eval"],
+            learner.policy,
+            task.horizon,
+            task.success_keys,
+            task.exclude_key,
+        ),
+        recorder=metrics,
+        config=cfg,
+        progress=progress,
+        tensorboard=tensorboard,
+        components=make_components_drawer(
+            task, learner.reducer, tensorboard, cfg.log.components_shown
+        ),
+        episode=make_episode_drawer(cfg, task, learner.policy, tensorboard),
+    )
+    checkpointer = Checkpointer(
+        run_dir,
+        cfg,
+        modules={
+            "reducer": learner.reducer,
+            "head": learner.head,
+            "stepper": learner.stepper,
+            "log": log,
+        },
+        envs=envs,
+        log=log,
+        random=random_state,
+    )
+    return log, checkpointer

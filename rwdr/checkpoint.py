@@ -196,6 +196,17 @@ def load_checkpoint(path: Path) -> Checkpoint:
         raise CheckpointError(f"{error}; {recovery(path)}") from None
 
 
+def last_checkpoint_note(run_dir: Path) -> str:
+    """``last good checkpoint kept: <file> (iteration k)``, or that there is none yet."""
+    kept = latest_checkpoint(run_dir)
+    if kept is None:
+        return "no checkpoint yet"
+    try:
+        return f"last good checkpoint kept: {kept} (iteration {load_checkpoint(kept)['iteration']})"
+    except CheckpointError:
+        return f"{kept} is kept but not readable"
+
+
 # ------------------------------------------------------------------------------ config check
 def _comparable(flat: dict[str, Any], also: tuple[str, ...] = ()) -> dict[str, Any]:
     """The flattened config's keys that identify a run: all but ``RESUMABLE_CHANGES``, bar the

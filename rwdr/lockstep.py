@@ -13,7 +13,6 @@ each refit inside its trial's own random streams (:class:`TrialRandom`).
 from __future__ import annotations
 
 import contextlib
-import functools
 import math
 import sys
 import time
@@ -33,25 +32,24 @@ from rwdr.builders import (
     Learner,
     build_learner,
     make_collector,
-    make_components_drawer,
-    make_episode_drawer,
+    make_iteration_hooks,
+    make_trainer,
     seed_everything,
 )
 from rwdr.checkpoint import (
     PREVIOUS,
-    Checkpointer,
     CheckpointError,
     check_finished_run,
     check_same_run,
     global_rng_state,
+    last_checkpoint_note,
     latest_checkpoint,
     load_checkpoint,
     set_global_rng_state,
 )
 from rwdr.config import ConfigError
 from rwdr.errors import ERROR_FILE
-from rwdr.evaluate import evaluate
-from rwdr.hooks import IterationLog, run_summary
+from rwdr.hooks import run_summary
 from rwdr.policies import LinearGaussianPolicy
 from rwdr.recorder import open_run_outputs, write_summary
 from rwdr.refit import NonFiniteBatchError
@@ -431,29 +429,18 @@ def _run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str], hold
     # a step stay in the cache, K x 1000 would not (measured 3x slower a row at K = 10).
     eval_envs = [task.make_env(cfg.eval.episodes, s + EVAL_SEED_OFFSET) for s in seeds]
     policy = LockstepPolicy([t.policy for t in trials], [t.random.generator for t in trials])
-    frames = count * task.episodes * task.horizon
-    collector = make_collector(train_env, policy, frames)
+    collector = make_collector(train_env, policy, count * task.episodes * task.horizon)
     any_checkpoint = next((c for c in checkpoints.values() if c is not None), None)
     done = any_checkpoint["iteration"] if any_checkpoint is not None else 0
 
     def fail(trial: Trial, message: str) -> None:
-        kept = latest_checkpoint(trial.folder)
-        trial.failure = f"{message}; last good checkpoint kept: {kept or 'none yet'}"
+        trial.failure = f"{message}; {last_checkpoint_note(trial.folder)}"
         trial.stopped = True
         (trial.folder / ERROR_FILE).write_text(trial.failure + "\n")
         print(f"rwdr: trial seed={trial.seed} stopped: {trial.failure}", file=sys.stderr)
 
-    trainer = Trainer(
-        collector=collector,
-        total_frames=max(cfg.iterations - done, 0) * frames,
-        frame_skip=1,
-        optim_steps_per_batch=1,
-        loss_module=trials[0].stepper.algorithm,
-        optimizer=None,
-        optimization_stepper=LockstepStepper(trials, fail, policy),
-        progress_bar=False,
-        logger=None,
-    )
+    stepper = LockstepStepper(trials, fail, policy)
+    trainer = make_trainer(collector, stepper, trials[0].stepper.algorithm, cfg.iterations - done)
     for index, trial in enumerate(trials):
         checkpoint = checkpoints[trial.seed]
         metrics, tensorboard, bar = open_run_outputs(
@@ -465,40 +452,18 @@ def _run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str], hold
             overrides=overrides,
         )
         bar.close()
-        trial.log = IterationLog(
-            trial.stepper,
-            evaluator=functools.partial(
-                evaluate,
-                eval_envs[index],
-                trial.policy,
-                task.horizon,
-                task.success_keys,
-                task.exclude_key,
-            ),
-            recorder=metrics,
-            config=trial.config,
-            tensorboard=tensorboard,
-            components=make_components_drawer(
-                task, trial.reducer, tensorboard, cfg.log.components_shown
-            ),
-            episode=make_episode_drawer(trial.config, task, trial.policy, tensorboard),
+        trial.outputs = (metrics, tensorboard)
+        trial.log, trial.checkpointer = make_iteration_hooks(
+            trial.config,
+            task,
+            trial.learner,
+            trial.folder,
+            {"train": EnvBlock(train_env, index), "eval": eval_envs[index]},
+            trial.outputs,
+            random_state=trial.random,
         )
         trial.log._trainer = TrialStop(trial)
         trial.log.time_share = 1 / count
-        trial.checkpointer = Checkpointer(
-            trial.folder,
-            trial.config,
-            modules={
-                "reducer": trial.reducer,
-                "head": trial.head,
-                "stepper": trial.stepper,
-                "log": trial.log,
-            },
-            envs={"train": EnvBlock(train_env, index), "eval": eval_envs[index]},
-            log=trial.log,
-            random=trial.random,
-        )
-        trial.outputs = (metrics, tensorboard)
     accept_run(run_dir)  # the job writes its trials' outputs: its Hydra record is installed
     progress = tqdm(
         total=cfg.iterations,

@@ -22,21 +22,20 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
 from threadpoolctl import threadpool_limits
-from torchrl.trainers import Trainer
 
 from rwdr.builders import (
     EVAL_SEED_OFFSET,
     build_learner,
     make_collector,
-    make_components_drawer,
-    make_episode_drawer,
+    make_iteration_hooks,
+    make_trainer,
     seed_everything,
 )
 from rwdr.checkpoint import (
-    Checkpointer,
     CheckpointError,
     check_finished_run,
     check_same_run,
+    last_checkpoint_note,
     latest_checkpoint,
     load_checkpoint,
 )
@@ -59,8 +58,7 @@ from rwdr.errors import (
     one_line,
     report_config_errors,
 )
-from rwdr.evaluate import evaluate
-from rwdr.hooks import IterationLog, register_hooks, run_summary
+from rwdr.hooks import register_hooks, run_summary
 from rwdr.lockstep import TrialsFailed, run_trials
 from rwdr.recorder import MetricsFileError, open_run_outputs, write_summary
 from rwdr.refit import NonFiniteBatchError
@@ -107,24 +105,12 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
 
     checkpoint = resume_point(cfg, run_dir)
     learner = build_learner(cfg, task, fresh=checkpoint is None)
-    reducer, head, policy, stepper = learner.reducer, learner.head, learner.policy, learner.stepper
+    reducer, policy, stepper = learner.reducer, learner.policy, learner.stepper
     train_env = task.make_env(task.episodes, cfg.seed)
     eval_env = task.make_env(cfg.eval.episodes, cfg.seed + EVAL_SEED_OFFSET)
-    frames = task.episodes * task.horizon
-    collector = make_collector(train_env, policy, frames)
+    collector = make_collector(train_env, policy, task.episodes * task.horizon)
     done = checkpoint["iteration"] if checkpoint is not None else 0
-    trainer = Trainer(
-        collector=collector,
-        total_frames=max(cfg.iterations - done, 0) * frames,
-        frame_skip=1,
-        optim_steps_per_batch=1,
-        loss_module=stepper.algorithm,
-        optimizer=None,
-        optimization_stepper=stepper,
-        progress_bar=False,
-        logger=None,
-    )
-
+    trainer = make_trainer(collector, stepper, stepper.algorithm, cfg.iterations - done)
     resumed_at = checkpoint["modules"]["log"] if checkpoint else None
     metrics, tensorboard, progress = open_run_outputs(
         run_dir,
@@ -134,24 +120,14 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         resumed_at=resumed_at,
         overrides=overrides,
     )
-    log = IterationLog(
-        stepper,
-        evaluator=lambda: evaluate(
-            eval_env, policy, task.horizon, task.success_keys, task.exclude_key
-        ),
-        recorder=metrics,
-        config=cfg,
-        progress=progress,
-        tensorboard=tensorboard,
-        components=make_components_drawer(task, reducer, tensorboard, cfg.log.components_shown),
-        episode=make_episode_drawer(cfg, task, policy, tensorboard),
-    )
-    checkpointer = Checkpointer(
-        run_dir,
+    log, checkpointer = make_iteration_hooks(
         cfg,
-        modules={"reducer": reducer, "head": head, "stepper": stepper, "log": log},
-        envs={"train": train_env, "eval": eval_env},
-        log=log,
+        task,
+        learner,
+        run_dir,
+        {"train": train_env, "eval": eval_env},
+        (metrics, tensorboard),
+        progress,
     )
     register_hooks(trainer, log, checkpointer)
     try:
@@ -191,17 +167,6 @@ def fail(run_dir: Path, message: str, code: int, error: BaseException | None = N
     if error is not None and os.environ.get("HYDRA_FULL_ERROR") == "1":
         raise error
     stop(message, code)
-
-
-def last_checkpoint_note(run_dir: Path) -> str:
-    """``last good checkpoint kept: <file> (iteration k)``, or that there is none yet."""
-    kept = latest_checkpoint(run_dir)
-    if kept is None:
-        return "no checkpoint yet"
-    try:
-        return f"last good checkpoint kept: {kept} (iteration {load_checkpoint(kept)['iteration']})"
-    except CheckpointError:
-        return f"{kept} is kept but not readable"
 
 
 # an absolute path: the same folder whether this module runs as __main__ or is imported
