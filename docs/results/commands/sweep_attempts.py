@@ -1,0 +1,99 @@
+"""The wall-time ledger of a resumable sweep that may span sessions (issue 16's Fig. 4 run).
+
+    python sweep_attempts.py start  LEDGER SWEEP          # before the sweep starts
+    python sweep_attempts.py finish LEDGER SWEEP STATUS   # after it ends; writes timing.json
+
+LEDGER (a JSON list) gets one entry an attempt: its start, its end and the commit it ran. An
+attempt that was killed with its session has no end; the next ``start`` closes it at the last
+time any file under SWEEP was written before the new start, and marks the end reconstructed.
+``finish`` writes ``timing.json`` beside the ledger: the sum of all attempts' wall seconds, how
+many of the 120 trials finished, and whether the measurement is partial or resumed.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+TRIALS = 120  # 6 methods x 20 seeds
+
+
+def _now() -> float:
+    return time.time()
+
+
+def _load(ledger: Path) -> list[dict]:
+    return json.loads(ledger.read_text()) if ledger.exists() else []
+
+
+def _save(ledger: Path, attempts: list[dict]) -> None:
+    ledger.parent.mkdir(parents=True, exist_ok=True)
+    tmp = ledger.with_suffix(".tmp")
+    tmp.write_text(json.dumps(attempts, indent=2) + "\n")
+    tmp.replace(ledger)
+
+
+def _last_write(sweep: Path, before: float) -> float | None:
+    times = [p.stat().st_mtime for p in sweep.rglob("*") if p.is_file()]
+    times = [t for t in times if t < before]
+    return max(times) if times else None
+
+
+def _commit() -> str:
+    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    return out.stdout.strip()
+
+
+def start(ledger: Path, sweep: Path) -> None:
+    attempts, now = _load(ledger), _now()
+    for attempt in attempts:
+        if attempt.get("end") is None:
+            end = _last_write(sweep, now)
+            attempt["end"] = max(end, attempt["start"]) if end else attempt["start"]
+            attempt["end_reconstructed"] = True
+    attempts.append({"start": now, "end": None, "commit": _commit()})
+    _save(ledger, attempts)
+
+
+def finish(ledger: Path, sweep: Path, status: int) -> None:
+    attempts = _load(ledger)
+    if not attempts or attempts[-1].get("end") is not None:
+        sys.exit(f"{ledger}: no attempt under way (run `start` first)")
+    attempts[-1]["end"] = _now()
+    attempts[-1]["exit_status"] = status
+    _save(ledger, attempts)
+    seconds = [a["end"] - a["start"] for a in attempts]
+    finished = len(list(sweep.glob("*/seeds=*/seed=*/summary.json")))
+    timing = {
+        "command": "bash docs/results/commands/run_fig4_lockstep.sh (make reproduce-pixelworld)",
+        "commits": sorted({a["commit"] for a in attempts}),
+        "date": datetime.date.today().isoformat(),
+        "methods": 6,
+        "seeds": 20,
+        "iterations": 50,
+        "seconds": round(sum(seconds), 1),
+        "attempts": [round(s, 1) for s in seconds],
+        "reconstructed_ends": sum(bool(a.get("end_reconstructed")) for a in attempts),
+        "resumed": len(attempts) > 1,
+        "finished_trials": finished,
+        "partial": finished < TRIALS,
+        "exit_status": status,
+    }
+    (ledger.parent / "timing.json").write_text(json.dumps(timing, indent=2) + "\n")
+    print(
+        f"{finished} of {TRIALS} trials finished; {sum(seconds):.0f} s in {len(seconds)} attempt(s)"
+    )
+
+
+if __name__ == "__main__":
+    command, ledger, sweep = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
+    if command == "start":
+        start(ledger, sweep)
+    elif command == "finish":
+        finish(ledger, sweep, int(sys.argv[4]))
+    else:
+        sys.exit(f"unknown command {command!r}: start or finish")
