@@ -110,3 +110,44 @@ def test_a_partial_bench_run_updates_only_its_items():
     assert "body one" in lines and "body two" not in lines and "new two" in lines
     assert lines.index("## 2. Two") < lines.index("new two") < lines.index("## 8. Eight")
     assert lines.count("- measured now") == 2
+
+
+def test_phase_clock_times_each_part_of_a_lockstep_iteration_and_unpatches(tmp_path):
+    from rwdr.bench.common import QUICK
+    from rwdr.bench.lockstep import _TIMED, PhaseClock, iteration_seconds
+    from rwdr.lockstep import LockstepLog
+
+    originals = {name: getattr(owner, attr) for name, (owner, attr) in _TIMED.items()}
+    log_call = LockstepLog.__call__
+    clock = PhaseClock()
+    iteration_seconds(QUICK, 2, tmp_path, clock)  # 3 iterations, the last evaluates
+    iterations = clock.iterations()
+    assert len(iterations) == QUICK.lockstep_iterations
+    for i, parts in enumerate(iterations):
+        assert parts["REPS dual (features scaled, L-BFGS)"] > 0
+        assert parts["reducer + controller refit, trust region"] > 0
+        assert parts["checkpoint"] > 0
+        assert (parts["evaluation"] > 0) == (i == len(iterations) - 1)
+        assert 0 < parts["collection, the rest"] < parts["iteration"]
+    assert {n: getattr(o, a) for n, (o, a) in _TIMED.items()} == originals
+    assert LockstepLog.__call__ is log_call
+
+
+def test_phase_rows_take_the_middle_iterations_median_and_amortise_the_evaluation():
+    from rwdr.bench.lockstep import phase_rows
+
+    def it(dual, rest, evaluation):
+        whole = dual + rest + evaluation
+        return {"dual": dual, "collection": rest, "evaluation": evaluation, "iteration": whole}
+
+    iterations = [it(9.0, 9.0, 0.0), it(2.0, 4.0, 0.0), it(4.0, 6.0, 0.0), it(6.0, 8.0, 0.0)]
+    iterations.append(it(3.0, 5.0, 40.0))
+    rows = {row[0]: row[1:] for row in phase_rows(iterations, 2, 5, 1000)}
+    # middle iterations 2-4: median dual 4 and rest 6 over 2 trials, iteration 10 / 2 = 5;
+    # the last's evaluation 40 / 2 = 20 a trial, 4 amortised: the protocol's iteration 9
+    assert rows["dual"] == ["2.000", "22%"]
+    assert rows["collection"] == ["3.000", "33%"]
+    assert rows["iteration without evaluation"] == ["5.000", "56%"]
+    assert rows["evaluation (1000 episodes), when due"] == ["20.000", "-"]
+    assert rows["evaluation, amortised (1 in 5)"] == ["4.000", "44%"]
+    assert rows["iteration at the protocol (evaluation every 5)"] == ["9.000", "100%"]

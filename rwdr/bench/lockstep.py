@@ -3,14 +3,18 @@ side, and the measured wall time of the whole Fig. 4 sweep."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import functools
 import json
+import statistics
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
+import rwdr.evaluate
 from rwdr.bench.common import (
     ROOT,
     Section,
@@ -24,9 +28,13 @@ from rwdr.bench.common import (
     yes_no,
 )
 from rwdr.builders import make_collector
+from rwdr.checkpoint import Checkpointer
 from rwdr.envs.pixelworld import PixelWorldEnv
-from rwdr.lockstep import LockstepPolicy
+from rwdr.hooks import IterationLog
+from rwdr.lockstep import LockstepLog, LockstepPolicy
+from rwdr.objectives import REPS
 from rwdr.policies import LinearGaussianHead, make_policy
+from rwdr.refit import RefitStepper
 from rwdr.train import run
 
 # The full-protocol sweep's timing, written by docs/results/commands/run_fig4_lockstep.sh.
@@ -58,7 +66,82 @@ def collection_seconds(samples, trials: int, sizes: Sizes, repeats: int) -> list
     return times
 
 
-def iteration_seconds(sizes: Sizes, trials: int, folder: Path) -> list[float]:
+# The parts of one lockstep iteration that the breakdown times: (owner, function name).
+# IterationLog.__call__ includes the evaluation and RefitStepper._refit the dual and the
+# controller refit: the breakdown reports what each holds beyond the others.
+_TIMED = {
+    "dual": (REPS, "forward"),
+    "refit": (RefitStepper, "_refit_controller"),
+    "stepper": (RefitStepper, "_refit"),
+    "evaluation": (rwdr.evaluate, "evaluate_trials"),
+    "log": (IterationLog, "__call__"),
+    "checkpoint": (Checkpointer, "__call__"),
+}
+
+
+class PhaseClock:
+    """Seconds spent in the functions of ``_TIMED`` while it is entered (each patched with a
+    timer), with the cumulative totals and the clock after each lockstep iteration."""
+
+    def __init__(self):
+        self.totals = dict.fromkeys(_TIMED, 0.0)
+        self.snapshots: list[tuple[float, dict[str, float]]] = []
+
+    def _timed(self, name, fn):
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            tick = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.totals[name] += time.perf_counter() - tick
+
+        return wrapper
+
+    @contextlib.contextmanager
+    def running(self):
+        with contextlib.ExitStack() as stack:
+            for name, (owner, attr) in _TIMED.items():
+                original = getattr(owner, attr)
+                stack.callback(setattr, owner, attr, original)
+                setattr(owner, attr, self._timed(name, original))
+            log = LockstepLog.__call__
+            stack.callback(setattr, LockstepLog, "__call__", log)
+
+            def snapshot(hook, *args, **kwargs):
+                out = log(hook, *args, **kwargs)
+                self.snapshots.append((time.perf_counter(), dict(self.totals)))
+                return out
+
+            LockstepLog.__call__ = snapshot
+            self.snapshots.append((time.perf_counter(), dict(self.totals)))
+            yield self
+
+    def iterations(self) -> list[dict[str, float]]:
+        """Each iteration's seconds by part (the whole block of trials)."""
+        out = []
+        for (t0, a), (t1, b) in zip(self.snapshots, self.snapshots[1:], strict=False):
+            d = {name: b[name] - a[name] for name in _TIMED}
+            out.append(
+                {
+                    "REPS dual (features scaled, L-BFGS)": d["dual"],
+                    "reducer + controller refit, trust region": d["refit"],
+                    "refit, the rest (episode returns, features)": d["stepper"]
+                    - d["dual"]
+                    - d["refit"],
+                    "evaluation": d["evaluation"],
+                    "metrics row, tensorboard": d["log"] - d["evaluation"],
+                    "checkpoint": d["checkpoint"],
+                    "collection, the rest": (t1 - t0) - d["stepper"] - d["log"] - d["checkpoint"],
+                    "iteration": t1 - t0,
+                }
+            )
+        return out
+
+
+def iteration_seconds(
+    sizes: Sizes, trials: int, folder: Path, clock: PhaseClock | None = None
+) -> list[float]:
     """Seconds per trial of each iteration of a ``trials=K`` rwPCA run (evaluation aside: only
     the last iteration evaluates, and it is left out), from the first trial's metrics.csv, whose
     ``seconds`` are the trial's 1 / K share of the job's time."""
@@ -67,7 +150,8 @@ def iteration_seconds(sizes: Sizes, trials: int, folder: Path) -> list[float]:
         sizes, f"trials={trials}", f"iterations={k}", f"eval.every={k}", "eval.at_start=false"
     )
     folder.mkdir(parents=True, exist_ok=True)
-    run(cfg, folder)
+    with clock.running() if clock is not None else contextlib.nullcontext():
+        run(cfg, folder)
     first = folder / "seed=0" if trials > 1 else folder
     with open(first / "metrics.csv") as file:
         seconds = [float(row["seconds"]) for row in csv.DictReader(file)]
@@ -101,6 +185,33 @@ def fit_batching(trials: int, samples: int, features: int, repeats: int) -> list
     return out
 
 
+def phase_rows(
+    iterations: list[dict[str, float]], trials: int, eval_every: int, episodes: int
+) -> list:
+    """The breakdown table: each part's median per-trial seconds over the middle iterations,
+    the evaluation (of the last) per evaluation and amortised, and the protocol's iteration."""
+    if len(iterations) < 2:
+        return [["(too few iterations timed)", "-", "-"]]
+    middle = iterations[1:-1] or iterations[:1]
+    parts = {k: statistics.median(it[k] for it in middle) / trials for k in middle[0]}
+    evaluation = iterations[-1]["evaluation"] / trials
+    whole = parts.pop("iteration")
+    parts.pop("evaluation")
+    protocol = whole + evaluation / eval_every
+    rows = [[name, f"{sec:.3f}", f"{sec / protocol:.0%}"] for name, sec in parts.items()]
+    rows += [
+        ["iteration without evaluation", f"{whole:.3f}", f"{whole / protocol:.0%}"],
+        [f"evaluation ({episodes} episodes), when due", f"{evaluation:.3f}", "-"],
+        [
+            f"evaluation, amortised (1 in {eval_every})",
+            f"{evaluation / eval_every:.3f}",
+            f"{evaluation / eval_every / protocol:.0%}",
+        ],
+        [f"iteration at the protocol (evaluation every {eval_every})", f"{protocol:.3f}", "100%"],
+    ]
+    return rows
+
+
 def recorded_sweep() -> dict | None:
     try:
         return json.loads(SWEEP_TIMING.read_text())
@@ -110,10 +221,13 @@ def recorded_sweep() -> dict | None:
 
 def item_lockstep(samples, sizes: Sizes, repeats: int) -> Section:
     rows, per_trial = [], {}
+    clock = PhaseClock()
+    most = max(sizes.lockstep_trials)
     with tempfile.TemporaryDirectory() as tmp:
         for trials in sizes.lockstep_trials:
             collect = collection_seconds(samples, trials, sizes, repeats)
-            iterate = iteration_seconds(sizes, trials, Path(tmp) / f"k{trials}")
+            timed = clock if trials == most and trials > 1 else None
+            iterate = iteration_seconds(sizes, trials, Path(tmp) / f"k{trials}", timed)
             per_trial[trials] = (median(collect) / trials, median(iterate))
             print(
                 f"  [8] K={trials}: collection {per_trial[trials][0]:.3f} s a trial, "
@@ -129,7 +243,8 @@ def item_lockstep(samples, sizes: Sizes, repeats: int) -> Section:
                     f"{per_trial[trials][1]:.3f}",
                 ]
             )
-    one, most = min(per_trial), max(per_trial)
+    one = min(per_trial)
+    breakdown = phase_rows(clock.iterations(), most, sizes.sweep_eval_every, sizes.eval_episodes)
     batching = fit_batching(most, sizes.episodes * sizes.horizon, 441, repeats)
     speedup = per_trial[one][0] / per_trial[most][0]
     sweep = recorded_sweep()
@@ -175,6 +290,13 @@ def item_lockstep(samples, sizes: Sizes, repeats: int) -> Section:
         "",
         *table(["step", "batched (s)", "loop (s)", "batched / loop"], batching),
         "",
+        f"Where one iteration's time goes at K = {most} (the same run; seconds per trial, the "
+        "median over iterations 2 .. n-1, whose medians need not add up to the iteration's; "
+        "the evaluation is the last iteration's, and amortised at the protocol's one "
+        f"evaluation every {sizes.sweep_eval_every} iterations):",
+        "",
+        *table(["part", "per trial (s)", "share of the iteration"], breakdown),
+        "",
         *table(
             ["item", "measured", "baseline", "ratio", "target", "met?"],
             [
@@ -202,7 +324,16 @@ def item_lockstep(samples, sizes: Sizes, repeats: int) -> Section:
         body += [
             "",
             f"The sweep: `{sweep['command']}` on this machine, {sweep['date']}, code "
-            f"{sweep['commit']}; its wall time from start to the report.",
+            f"{', '.join(sweep.get('commits') or [sweep.get('commit', '?')])}; its wall time "
+            "from start to the report"
+            + (
+                f", added up over {len(sweep['attempts'])} attempts (resumed; "
+                f"{sweep.get('reconstructed_ends', 0)} ended with their session and end at "
+                "the sweep's last write)"
+                if sweep.get("resumed")
+                else ""
+            )
+            + ".",
         ]
     return Section(
         "8. Trials in lockstep",
