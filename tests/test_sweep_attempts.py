@@ -30,13 +30,15 @@ def test_a_killed_attempt_ends_at_the_last_write_and_the_attempts_add_up(tmp_pat
     _touch(sweep / "none" / "seeds=0-19" / "seed=0" / "metrics.csv", 1900.0)
     _touch(sweep / "none" / "seeds=0-19" / "seed=1" / "summary.json", 1800.0)
     sweep_attempts.start(ledger, sweep)  # t = 5000: the first attempt ends at 1900
+    sweep_attempts.paused(ledger, 100.0)  # stopped while something else was measured
     sweep_attempts.finish(ledger, sweep, 0)  # t = 5600
 
     attempts = json.loads(ledger.read_text())
     assert [(a["start"], a["end"]) for a in attempts] == [(1000.0, 1900.0), (5000.0, 5600.0)]
     assert attempts[0]["end_reconstructed"] and "end_reconstructed" not in attempts[1]
     timing = json.loads((tmp_path / "out" / "timing.json").read_text())
-    assert timing["attempts"] == [900.0, 600.0] and timing["seconds"] == 1500.0
+    assert timing["attempts"] == [900.0, 500.0] and timing["seconds"] == 1400.0
+    assert timing["paused_seconds"] == 100.0
     assert timing["resumed"] and timing["partial"] and timing["finished_trials"] == 1
 
 

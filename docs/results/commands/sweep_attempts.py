@@ -2,12 +2,15 @@
 
     python sweep_attempts.py start  LEDGER SWEEP          # before the sweep starts
     python sweep_attempts.py finish LEDGER SWEEP STATUS   # after it ends; writes timing.json
+    python sweep_attempts.py paused LEDGER SECONDS        # the sweep was stopped (SIGSTOP) a while
 
 LEDGER (a JSON list) gets one entry an attempt: its start, its end and the commit it ran. An
 attempt that was killed with its session has no end; the next ``start`` closes it at the last
 time any file under SWEEP was written before the new start, and marks the end reconstructed.
 ``finish`` writes ``timing.json`` beside the ledger: the sum of all attempts' wall seconds, how
-many of the 120 trials finished, and whether the measurement is partial or resumed.
+many of the 120 trials finished, and whether the measurement is partial or resumed. Seconds
+the sweep was paused (its jobs stopped with SIGSTOP while something else was measured on the
+same cores) are left out of its attempt.
 """
 
 from __future__ import annotations
@@ -59,6 +62,14 @@ def start(ledger: Path, sweep: Path) -> None:
     _save(ledger, attempts)
 
 
+def paused(ledger: Path, seconds: float) -> None:
+    attempts = _load(ledger)
+    if not attempts or attempts[-1].get("end") is not None:
+        sys.exit(f"{ledger}: no attempt under way")
+    attempts[-1]["paused_seconds"] = attempts[-1].get("paused_seconds", 0.0) + seconds
+    _save(ledger, attempts)
+
+
 def finish(ledger: Path, sweep: Path, status: int) -> None:
     attempts = _load(ledger)
     if not attempts or attempts[-1].get("end") is not None:
@@ -66,7 +77,7 @@ def finish(ledger: Path, sweep: Path, status: int) -> None:
     attempts[-1]["end"] = _now()
     attempts[-1]["exit_status"] = status
     _save(ledger, attempts)
-    seconds = [a["end"] - a["start"] for a in attempts]
+    seconds = [a["end"] - a["start"] - a.get("paused_seconds", 0.0) for a in attempts]
     finished = len(list(sweep.glob("*/seeds=*/seed=*/summary.json")))
     timing = {
         "command": "bash docs/results/commands/run_fig4_lockstep.sh (make reproduce-pixelworld)",
@@ -78,6 +89,7 @@ def finish(ledger: Path, sweep: Path, status: int) -> None:
         "seconds": round(sum(seconds), 1),
         "attempts": [round(s, 1) for s in seconds],
         "reconstructed_ends": sum(bool(a.get("end_reconstructed")) for a in attempts),
+        "paused_seconds": round(sum(a.get("paused_seconds", 0.0) for a in attempts), 1),
         "resumed": len(attempts) > 1,
         "finished_trials": finished,
         "partial": finished < TRIALS,
@@ -90,10 +102,13 @@ def finish(ledger: Path, sweep: Path, status: int) -> None:
 
 
 if __name__ == "__main__":
-    command, ledger, sweep = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
+    command, ledger = sys.argv[1], Path(sys.argv[2])
+    sweep = Path(sys.argv[3])
     if command == "start":
         start(ledger, sweep)
     elif command == "finish":
         finish(ledger, sweep, int(sys.argv[4]))
+    elif command == "paused":
+        paused(ledger, float(sys.argv[3]))
     else:
         sys.exit(f"unknown command {command!r}: start or finish")
