@@ -151,3 +151,45 @@ def test_phase_rows_take_the_middle_iterations_median_and_amortise_the_evaluatio
     assert rows["evaluation (1000 episodes), when due"] == ["20.000", "-"]
     assert rows["evaluation, amortised (1 in 5)"] == ["4.000", "44%"]
     assert rows["iteration at the protocol (evaluation every 5)"] == ["9.000", "100%"]
+
+
+def test_the_sweep_row_is_refreshed_from_timing_alone():
+    from rwdr.bench.lockstep import refresh_sweep
+
+    report = "\n".join(
+        [
+            "## 7. Peak memory",
+            "| a | b |",
+            "",
+            "## 8. Trials in lockstep",
+            "| item | measured | baseline | ratio | target | met? |",
+            "|---|---|---|---|---|---|",
+            "| collection per trial, K = 20 | 0.106 s | 0.560 s | 5.3x | >= 5x | **met** |",
+            "| whole Fig. 4 sweep | not measured yet | - | - | <= 45 min | - |",
+            "",
+        ]
+    )
+    timing = {
+        "command": "bash run.sh",
+        "commits": ["1fe24a4", "fcf0f62"],
+        "date": "2026-12-16",
+        "methods": 6,
+        "seeds": 20,
+        "iterations": 50,
+        "seconds": 14400.0,
+        "attempts": [1694.0, 2353.0, 10353.0],
+        "reconstructed_ends": 2,
+        "paused_seconds": 314.0,
+        "resumed": True,
+        "finished_trials": 120,
+        "partial": False,
+    }
+    out = refresh_sweep(report, timing)
+    assert out.startswith("## 7. Peak memory\n| a | b |\n\n## 8.")  # the other items untouched
+    assert "| collection per trial, K = 20 | 0.106 s |" in out
+    row = next(line for line in out.splitlines() if line.startswith("| whole Fig. 4 sweep"))
+    assert "240.0 min (measured, 2026-12-16)" in row and row.endswith("| <= 45 min | **not met** |")
+    assert "added up over 3 attempts" in out and "5 min paused" in out
+    assert refresh_sweep(out, timing) == out  # the note is replaced, not added again
+    partial = refresh_sweep(out, {**timing, "partial": True, "finished_trials": 100})
+    assert "partial: 100 of 120 trials" in partial

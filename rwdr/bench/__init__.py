@@ -48,7 +48,7 @@ from rwdr.bench.common import (
 from rwdr.bench.dual import item_dual
 from rwdr.bench.env import item_env
 from rwdr.bench.iteration import item_iteration
-from rwdr.bench.lockstep import item_lockstep
+from rwdr.bench.lockstep import item_lockstep, recorded_sweep, refresh_sweep
 from rwdr.bench.memory import item_memory
 from rwdr.bench.rwpca import item_rwpca
 from rwdr.bench.sweep import item_sweep
@@ -157,7 +157,17 @@ def main(argv=None) -> str:
         default="1,2,3,4,5,6,7,8",
         help="comma-separated items to run; a subset updates those items of an existing report",
     )
+    parser.add_argument(
+        "--sweep-only",
+        action="store_true",
+        help="rewrite only item 8's Fig. 4 sweep row from docs/results/fig4_lockstep/timing.json",
+    )
     args = parser.parse_args(argv)
+    if args.sweep_only:
+        report = refresh_sweep(args.output.read_text(), recorded_sweep())
+        args.output.write_text(report)
+        print(f"wrote {args.output} (item 8's sweep row)")
+        return report
     sizes = QUICK if args.quick else FULL
     args.repeats = args.repeats or (1 if args.quick else 5)
     items = {int(i) for i in args.items.split(",")}

@@ -219,6 +219,73 @@ def recorded_sweep() -> dict | None:
         return None
 
 
+def sweep_row(sweep: dict | None) -> list[str]:
+    """Item 8's target row for the whole Fig. 4 sweep, from its recorded timing.json."""
+    if not sweep:
+        return ["whole Fig. 4 sweep", "not measured yet", "-", "-", "<= 45 min", "-"]
+    return [
+        f"whole Fig. 4 sweep ({sweep['methods']} methods x {sweep['seeds']} seeds x "
+        f"{sweep['iterations']} it., 2 cores)",
+        f"{sweep['seconds'] / 60:.1f} min (measured, {sweep['date']}"
+        + (f", partial: {sweep['finished_trials']} of 120 trials" if sweep.get("partial") else "")
+        + ")",
+        "-",
+        "-",
+        "<= 45 min",
+        yes_no(sweep["seconds"] <= 45 * 60 and not sweep.get("partial")),
+    ]
+
+
+def sweep_note(sweep: dict) -> str:
+    """The paragraph under item 8's table: how the sweep's wall time was measured."""
+    commits = ", ".join(sweep.get("commits") or [sweep.get("commit", "?")])
+    resumed = (
+        f", added up over {len(sweep['attempts'])} attempts (resumed; "
+        f"{sweep.get('reconstructed_ends', 0)} ended with their session and end at the "
+        "sweep's last write"
+        + (
+            f"; {sweep['paused_seconds'] / 60:.0f} min paused for other measurements left out"
+            if sweep.get("paused_seconds")
+            else ""
+        )
+        + ")"
+        if sweep.get("resumed")
+        else ""
+    )
+    return (
+        f"The sweep: `{sweep['command']}` on this machine, {sweep['date']}, code {commits}; its "
+        f"wall time from start to the report{resumed}."
+    )
+
+
+_SWEEP_ROW = "| whole Fig. 4 sweep"
+_SWEEP_NOTE = "The sweep: `"
+
+
+def refresh_sweep(report: str, sweep: dict | None) -> str:
+    """``report`` (docs/benchmarks.md) with item 8's sweep row and note rewritten from
+    ``sweep``, the rest untouched: the sweep finishes long after item 8 was measured."""
+    lines = report.splitlines()
+    try:
+        start = lines.index("## 8. Trials in lockstep")
+    except ValueError:
+        raise SystemExit("docs/benchmarks.md has no item 8: run `make bench` first") from None
+    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
+    section = lines[start:end]
+    row = next((i for i, line in enumerate(section) if line.startswith(_SWEEP_ROW)), None)
+    if row is None:
+        raise SystemExit("item 8 of docs/benchmarks.md has no sweep row: run `make bench`")
+    section[row] = table(["x"] * 6, [sweep_row(sweep)])[-1]
+    section = [line for line in section if not line.startswith(_SWEEP_NOTE)]
+    while section and not section[-1].strip():
+        section.pop()
+    if sweep:
+        section += ["", sweep_note(sweep)]
+    section.append("")
+    lines[start:end] = section
+    return "\n".join(lines).rstrip("\n") + "\n"
+
+
 def item_lockstep(samples, sizes: Sizes, repeats: int) -> Section:
     rows, per_trial = [], {}
     clock = PhaseClock()
@@ -248,21 +315,6 @@ def item_lockstep(samples, sizes: Sizes, repeats: int) -> Section:
     batching = fit_batching(most, sizes.episodes * sizes.horizon, 441, repeats)
     speedup = per_trial[one][0] / per_trial[most][0]
     sweep = recorded_sweep()
-    sweep_row = (
-        [
-            f"whole Fig. 4 sweep ({sweep['methods']} methods x {sweep['seeds']} seeds x "
-            f"{sweep['iterations']} it., 2 cores)",
-            f"{sweep['seconds'] / 60:.1f} min (measured, {sweep['date']}"
-            + (", partial" if sweep.get("partial") else "")
-            + ")",
-            "-",
-            "-",
-            "<= 45 min",
-            yes_no(sweep["seconds"] <= 45 * 60 and not sweep.get("partial")),
-        ]
-        if sweep
-        else ["whole Fig. 4 sweep", "not measured yet", "-", "-", "<= 45 min", "-"]
-    )
     body = [
         f"K trials of rwPCA + REPS in one process (`trials=K`), each {sizes.episodes} episodes x "
         f"{sizes.horizon} steps a batch. Collection: one batch of all K trials' rows by the "
@@ -316,25 +368,12 @@ def item_lockstep(samples, sizes: Sizes, repeats: int) -> Section:
                     "<= 0.35 s",
                     yes_no(per_trial[most][1] <= 0.35),
                 ],
-                sweep_row,
+                sweep_row(sweep),
             ],
         ),
     ]
     if sweep:
-        body += [
-            "",
-            f"The sweep: `{sweep['command']}` on this machine, {sweep['date']}, code "
-            f"{', '.join(sweep.get('commits') or [sweep.get('commit', '?')])}; its wall time "
-            "from start to the report"
-            + (
-                f", added up over {len(sweep['attempts'])} attempts (resumed; "
-                f"{sweep.get('reconstructed_ends', 0)} ended with their session and end at "
-                "the sweep's last write)"
-                if sweep.get("resumed")
-                else ""
-            )
-            + ".",
-        ]
+        body += ["", sweep_note(sweep)]
     return Section(
         "8. Trials in lockstep",
         body,
