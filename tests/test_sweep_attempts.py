@@ -45,3 +45,17 @@ def test_a_killed_attempt_ends_at_the_last_write_and_the_attempts_add_up(tmp_pat
 def test_finish_without_a_start_is_refused(tmp_path):
     with pytest.raises(SystemExit, match="no attempt under way"):
         sweep_attempts.finish(tmp_path / "attempts.json", tmp_path, 0)
+
+
+def test_close_ends_a_copied_ledger_at_the_sweeps_last_write(tmp_path, monkeypatch):
+    ledger, sweep = tmp_path / "attempts.json", tmp_path / "sweep"
+    clock = iter([1000.0, 9000.0])
+    monkeypatch.setattr(sweep_attempts, "_now", lambda: next(clock))
+    sweep_attempts.start(ledger, sweep)
+    _touch(sweep / "ddpg" / "seeds=0-4" / "seed=0" / "metrics.csv", 4000.0)
+    sweep_attempts.close(ledger, sweep)  # at t = 9000, the sweep last wrote at 4000
+    assert json.loads(ledger.read_text())[0]["end"] == 4000.0
+    timing = json.loads((tmp_path / "timing.json").read_text())
+    assert timing["seconds"] == 3000.0 and timing["partial"] and not timing["resumed"]
+    with pytest.raises(SystemExit, match="no attempt under way"):
+        sweep_attempts.close(ledger, sweep)

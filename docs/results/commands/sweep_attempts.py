@@ -3,12 +3,15 @@
     python sweep_attempts.py start  LEDGER SWEEP          # before the sweep starts
     python sweep_attempts.py finish LEDGER SWEEP STATUS   # after it ends; writes timing.json
     python sweep_attempts.py paused LEDGER SECONDS        # the sweep was stopped (SIGSTOP) a while
+    python sweep_attempts.py close  LEDGER SWEEP          # timing.json of a copy, at its last write
 
 LEDGER (a JSON list) gets one entry an attempt: its start, its end and the commit it ran. An
 attempt that was killed with its session has no end; the next ``start`` closes it at the last
 time any file under SWEEP was written before the new start, and marks the end reconstructed.
 ``finish`` writes ``timing.json`` beside the ledger: the sum of all attempts' wall seconds, how
-many of the 120 trials finished, and whether the measurement is partial or resumed. Seconds
+many of the 120 trials finished, and whether the measurement is partial or resumed. ``close``
+ends the open attempt at the sweep's last write and writes timing.json: for a copy of the
+ledger and the sweep taken while (or after) the sweep ran elsewhere. Seconds
 the sweep was paused (its jobs stopped with SIGSTOP while something else was measured on the
 same cores) are left out of its attempt.
 """
@@ -77,6 +80,21 @@ def finish(ledger: Path, sweep: Path, status: int) -> None:
     attempts[-1]["end"] = _now()
     attempts[-1]["exit_status"] = status
     _save(ledger, attempts)
+    _write_timing(ledger, sweep, attempts, status)
+
+
+def close(ledger: Path, sweep: Path) -> None:
+    attempts = _load(ledger)
+    if not attempts or attempts[-1].get("end") is not None:
+        sys.exit(f"{ledger}: no attempt under way")
+    end = _last_write(sweep, _now())
+    attempts[-1]["end"] = max(end, attempts[-1]["start"]) if end else attempts[-1]["start"]
+    attempts[-1]["end_reconstructed"] = True
+    _save(ledger, attempts)
+    _write_timing(ledger, sweep, attempts, None)
+
+
+def _write_timing(ledger: Path, sweep: Path, attempts: list[dict], status: int | None) -> None:
     seconds = [a["end"] - a["start"] - a.get("paused_seconds", 0.0) for a in attempts]
     finished = len(list(sweep.glob("*/seeds=*/seed=*/summary.json")))
     timing = {
@@ -108,6 +126,8 @@ if __name__ == "__main__":
         start(ledger, sweep)
     elif command == "finish":
         finish(ledger, sweep, int(sys.argv[4]))
+    elif command == "close":
+        close(ledger, sweep)
     elif command == "paused":
         paused(ledger, float(sys.argv[3]))
     else:
