@@ -297,6 +297,8 @@ class BaselineConf:
     updates_per_step: float = 1.0  # update-to-data ratio (Lillicrap et al.: 1)
     warmup_steps: int = 0  # steps collected before the first update
     compact_observations: str = "auto"  # auto, true or false: int8 observations in the replay
+    fused_adam: bool = True  # torch's fused CPU/GPU Adam kernel (the same update, fewer passes)
+    flush_denormal: bool = True  # subnormal floats as 0 during a DDPG run (x86 CPUs)
 
 
 @dataclass
@@ -487,6 +489,8 @@ RANGES: dict[type, dict[str, Number | Items | OneOf | Unranged]] = {
         "updates_per_step": Number(low=0, low_open=True, why="0: no update ever runs"),
         "warmup_steps": COUNT,
         "compact_observations": OneOf(("auto", "true", "false"), any_case=True),
+        "fused_adam": BOOL,
+        "flush_denormal": BOOL,
     },
 }
 

@@ -212,11 +212,14 @@ def make_agent(
     target_updater = SoftUpdate(loss, tau=baseline.tau)  # before the first loss call
     # The loss's parameters are the modules' own Parameter objects (plus the ActionBox buffers,
     # which must not go to the optimisers): the collector's actor is the one that learns.
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=baseline.actor_lr)
+    # fused: one kernel for the whole update (None: torch's default per-tensor loop on the CPU)
+    fused = True if baseline.get("fused_adam", False) else None
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=baseline.actor_lr, fused=fused)
     critic_optimizer = torch.optim.Adam(
         critic.parameters(),
         lr=baseline.critic_lr,
         weight_decay=baseline.critic_weight_decay,  # L2 on the critic only (Lillicrap et al.)
+        fused=fused,
     )
     return DDPGAgent(
         actor=actor,
@@ -679,6 +682,20 @@ class TrialOutputs:
 
 
 def run_ddpg_trials(cfg: DictConfig, task: Task, trials: list[tuple[int, Path]]) -> list[dict]:
+    """:func:`lockstep_ddpg_trials`, with subnormal floats flushed to 0 while it runs when
+    ``baseline.flush_denormal`` (Adam's decaying moments otherwise slow every update several
+    times over on x86 CPUs; the flag is process-wide, so it is switched back off after)."""
+    flush = bool(cfg.baseline.get("flush_denormal", False))
+    if flush:
+        torch.set_flush_denormal(True)
+    try:
+        return lockstep_ddpg_trials(cfg, task, trials)
+    finally:
+        if flush:
+            torch.set_flush_denormal(False)
+
+
+def lockstep_ddpg_trials(cfg: DictConfig, task: Task, trials: list[tuple[int, Path]]) -> list[dict]:
     """K DDPG runs in lockstep, one per (seed, run folder) of ``trials``; their summaries.
 
     One env of K * ``task.episodes`` rows (block k seeded as trial k's env alone), one
