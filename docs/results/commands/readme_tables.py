@@ -20,7 +20,8 @@ in README.md; NAME picks the generator below, ARGS are its arguments:
   the 95% CI, each RATE's final value (mean ± std) and the final dims.
 - ``stability ROWS_TSV``: one row per line of ROWS_TSV (``label<TAB>run folder``): the final
   delivery rate, the worst evaluation after iteration 25 (mean ± std over runs), the IQM of the
-  final return with its 95% CI, the largest controller KL of any refit and the final dims.
+  final return with its 95% CI, the largest controller KL of any refit ("-" where no run refits
+  a controller by weights: DDPG) and the final dims.
 - ``include PATH``: the file verbatim (a table that rwdr.report wrote).
 - ``first_table PATH``: the first markdown table of the file (``make bench``'s summary).
 """
@@ -239,11 +240,12 @@ def stability(rows_tsv: str) -> str:
         dims = [n.dims for n in numbers]
         returns = np.asarray(returns)
         low, high = stratified_bootstrap_ci(returns, iqm, **BOOTSTRAP)
-        kl = max(kls)
+        kl = float(np.nanmax(kls)) if np.isfinite(kls).any() else math.nan
+        kl_cell = "-" if math.isnan(kl) else f"{kl:,.0f}" if kl >= 100 else f"{kl:.2g}"
         lines.append(
             f"| {label} | {len(runs)} | {_mean_std(finals)} | {_mean_std(worsts)} "
             f"| {iqm(returns):.0f} [{low:.0f}, {high:.0f}] "
-            f"| {f'{kl:,.0f}' if kl >= 100 else f'{kl:.2g}'} | {_spread(np.asarray(dims), 0)} |"
+            f"| {kl_cell} | {_spread(np.asarray(dims), 0)} |"
         )
     return "\n".join(lines) + "\n"
 
