@@ -1,0 +1,8 @@
+- seed=5
+- trials=5
+- +method=ddpg
+- iterations=50
+- eval.every=5
+- skip_finished=True
+- resume=True
+- log.progress=False

@@ -1,0 +1,8 @@
+- seed=0
+- trials=20
+- +method=none
+- iterations=50
+- eval.every=5
+- skip_finished=True
+- resume=True
+- log.progress=False
