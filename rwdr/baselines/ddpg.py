@@ -213,7 +213,7 @@ def make_agent(
     # The loss's parameters are the modules' own Parameter objects (plus the ActionBox buffers,
     # which must not go to the optimisers): the collector's actor is the one that learns.
     # fused: one kernel for the whole update (None: torch's default per-tensor loop on the CPU)
-    fused = True if baseline.get("fused_adam", False) else None
+    fused = True if baseline.fused_adam else None
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=baseline.actor_lr, fused=fused)
     critic_optimizer = torch.optim.Adam(
         critic.parameters(),
@@ -685,7 +685,7 @@ def run_ddpg_trials(cfg: DictConfig, task: Task, trials: list[tuple[int, Path]])
     """:func:`lockstep_ddpg_trials`, with subnormal floats flushed to 0 while it runs when
     ``baseline.flush_denormal`` (Adam's decaying moments otherwise slow every update several
     times over on x86 CPUs; the flag is process-wide, so it is switched back off after)."""
-    flush = bool(cfg.baseline.get("flush_denormal", False))
+    flush = bool(cfg.baseline.flush_denormal)
     if flush:
         torch.set_flush_denormal(True)
     try:

@@ -43,6 +43,7 @@ from rwdr.bench.common import (
     Sizes,
     initial_batch,
     pixelworld_config,
+    section_span,
     table,
 )
 from rwdr.bench.dual import item_dual
@@ -133,14 +134,10 @@ def merged(existing: str, sections: list[Section], measured: list[str]) -> str:
         else:  # after the summary table's last item row
             last = max(i for i, line in enumerate(lines) if re.match(r"\| \d+\. ", line))
             lines.insert(last + 1, row)
-        heads = [i for i, line in enumerate(lines) if line.startswith(f"## {number}. ")]
         body = [f"## {section.title}", "", *measured, "", *section.body, ""]
-        if heads:
-            start = heads[0]
-            end = next(
-                (i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines)
-            )
-            lines[start:end] = body
+        span = section_span(lines, number)
+        if span is not None:
+            lines[span[0] : span[1]] = body
         else:
             lines += ["", *body]
     return "\n".join(lines).rstrip("\n") + "\n"

@@ -147,10 +147,23 @@ class Section:
     extra: dict = field(default_factory=dict)
 
 
+def table_row(cells: list) -> str:
+    return "| " + " | ".join(str(cell) for cell in cells) + " |"
+
+
 def table(header: list[str], rows: list[list]) -> list[str]:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(str(cell) for cell in row) + " |" for row in rows]
-    return lines
+    lines = [table_row(header), "|" + "|".join("---" for _ in header) + "|"]
+    return lines + [table_row(row) for row in rows]
+
+
+def section_span(lines: list[str], number: str) -> tuple[int, int] | None:
+    """Where section ``## <number>. ...`` of a report lies in its ``lines``: (its heading,
+    the next section's heading or the end), or None when the report has no such section."""
+    start = next((i for i, line in enumerate(lines) if line.startswith(f"## {number}. ")), None)
+    if start is None:
+        return None
+    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
+    return start, end
 
 
 # ------------------------------------------------------------------------ shared pixelworld

@@ -22,9 +22,11 @@ from rwdr.bench.common import (
     fitted_rwpca,
     median,
     pixelworld_config,
+    section_span,
     side_by_side,
     spread,
     table,
+    table_row,
     yes_no,
 )
 from rwdr.builders import make_collector
@@ -266,16 +268,15 @@ def refresh_sweep(report: str, sweep: dict | None) -> str:
     """``report`` (docs/benchmarks.md) with item 8's sweep row and note rewritten from
     ``sweep``, the rest untouched: the sweep finishes long after item 8 was measured."""
     lines = report.splitlines()
-    try:
-        start = lines.index("## 8. Trials in lockstep")
-    except ValueError:
-        raise SystemExit("docs/benchmarks.md has no item 8: run `make bench` first") from None
-    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
+    span = section_span(lines, "8")
+    if span is None:
+        raise SystemExit("docs/benchmarks.md has no item 8: run `make bench` first")
+    start, end = span
     section = lines[start:end]
     row = next((i for i, line in enumerate(section) if line.startswith(_SWEEP_ROW)), None)
     if row is None:
         raise SystemExit("item 8 of docs/benchmarks.md has no sweep row: run `make bench`")
-    section[row] = table(["x"] * 6, [sweep_row(sweep)])[-1]
+    section[row] = table_row(sweep_row(sweep))
     section = [line for line in section if not line.startswith(_SWEEP_NOTE)]
     while section and not section[-1].strip():
         section.pop()

@@ -54,29 +54,38 @@ def _commit() -> str:
     return out.stdout.strip()
 
 
+def _end_at_last_write(attempt: dict, sweep: Path, before: float) -> None:
+    """Close an attempt that has no end at the sweep's last write before ``before``."""
+    end = _last_write(sweep, before)
+    attempt["end"] = max(end, attempt["start"]) if end else attempt["start"]
+    attempt["end_reconstructed"] = True
+
+
+def _under_way(ledger: Path) -> list[dict]:
+    """The ledger's attempts, the last of them still open (or exit naming the ledger)."""
+    attempts = _load(ledger)
+    if not attempts or attempts[-1].get("end") is not None:
+        sys.exit(f"{ledger}: no attempt under way (run `start` first)")
+    return attempts
+
+
 def start(ledger: Path, sweep: Path) -> None:
     attempts, now = _load(ledger), _now()
     for attempt in attempts:
         if attempt.get("end") is None:
-            end = _last_write(sweep, now)
-            attempt["end"] = max(end, attempt["start"]) if end else attempt["start"]
-            attempt["end_reconstructed"] = True
+            _end_at_last_write(attempt, sweep, now)
     attempts.append({"start": now, "end": None, "commit": _commit()})
     _save(ledger, attempts)
 
 
 def paused(ledger: Path, seconds: float) -> None:
-    attempts = _load(ledger)
-    if not attempts or attempts[-1].get("end") is not None:
-        sys.exit(f"{ledger}: no attempt under way")
+    attempts = _under_way(ledger)
     attempts[-1]["paused_seconds"] = attempts[-1].get("paused_seconds", 0.0) + seconds
     _save(ledger, attempts)
 
 
 def finish(ledger: Path, sweep: Path, status: int) -> None:
-    attempts = _load(ledger)
-    if not attempts or attempts[-1].get("end") is not None:
-        sys.exit(f"{ledger}: no attempt under way (run `start` first)")
+    attempts = _under_way(ledger)
     attempts[-1]["end"] = _now()
     attempts[-1]["exit_status"] = status
     _save(ledger, attempts)
@@ -84,12 +93,8 @@ def finish(ledger: Path, sweep: Path, status: int) -> None:
 
 
 def close(ledger: Path, sweep: Path) -> None:
-    attempts = _load(ledger)
-    if not attempts or attempts[-1].get("end") is not None:
-        sys.exit(f"{ledger}: no attempt under way")
-    end = _last_write(sweep, _now())
-    attempts[-1]["end"] = max(end, attempts[-1]["start"]) if end else attempts[-1]["start"]
-    attempts[-1]["end_reconstructed"] = True
+    attempts = _under_way(ledger)
+    _end_at_last_write(attempts[-1], sweep, _now())
     _save(ledger, attempts)
     _write_timing(ledger, sweep, attempts, None)
 
