@@ -89,24 +89,24 @@ reproduce-tetherball: $(STAMP)
 
 # Beyond the paper: linear-Gaussian REPS (none, pca, rwpca) on 8 of Gymnasium's continuous-control
 # envs, clean and with 60 distractor features, 5 seeds in lockstep, jobs one per core; resumable
-# (rerun to continue), then the tables and figure (docs/results/commands/gym_benchmark.yaml).
+# (rerun to continue), then the tables and figure (experiments/gym_benchmark.yaml).
 # GYM_ENVS=Pendulum-v1,Hopper-v5 runs a subset.
 GYM_ENVS ?=
 reproduce-gym: $(STAMP)
-	$(PY) docs/results/commands/gym_benchmark.py run $(if $(GYM_ENVS),--envs $(GYM_ENVS)); \
-	status=$$?; $(PY) docs/results/commands/gym_benchmark.py report $(if $(GYM_ENVS),--envs $(GYM_ENVS)) \
+	$(PY) experiments/gym_benchmark.py run $(if $(GYM_ENVS),--envs $(GYM_ENVS)); \
+	status=$$?; $(PY) experiments/gym_benchmark.py report $(if $(GYM_ENVS),--envs $(GYM_ENVS)) \
 		&& exit $$status
 
 report: $(STAMP)
 	$(PY) -m rwdr.report $(SWEEP_DIR) --expected-seeds $(SEEDS)
 
-# The README's generated tables (docs/results/commands/readme_tables.py) from committed results;
+# The README's generated tables (experiments/readme_tables.py) from committed results;
 # make-train-results first reruns `make train` (seed 0) and the same run for seeds
 # 0..MAKE_TRAIN_SEEDS-1 in lockstep (one process, each trial bit-identical to its single run)
 # into docs/results/make_train/ (metrics.csv, seeds/seed=<k>/metrics.csv, machine.txt); the
 # README's table and the slow test's bands (tests/test_readme.py) read those files.
 readme-tables: $(STAMP)
-	$(PY) docs/results/commands/readme_tables.py
+	$(PY) experiments/readme_tables.py
 
 MAKE_TRAIN_SEEDS ?= 5
 MAKE_TRAIN_OUT := docs/results/make_train
@@ -126,7 +126,7 @@ make-train-results: $(STAMP)
 		blas = [i for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]; \
 		print("numpy:", numpy.__version__, *[" ".join(str(i[k]) for k in ("internal_api", "version", \
 		"architecture")) for i in blas])' > $(MAKE_TRAIN_OUT)/machine.txt
-	$(PY) docs/results/commands/readme_tables.py
+	$(PY) experiments/readme_tables.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache

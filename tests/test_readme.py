@@ -10,7 +10,7 @@ import pytest
 from tests.support.cli import ROOT, rwdr_train_in_process
 
 _spec = importlib.util.spec_from_file_location(
-    "readme_tables", ROOT / "docs" / "results" / "commands" / "readme_tables.py"
+    "readme_tables", ROOT / "experiments" / "readme_tables.py"
 )
 readme_tables = sys.modules[_spec.name] = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(readme_tables)

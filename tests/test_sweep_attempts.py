@@ -1,4 +1,4 @@
-"""The Fig. 4 sweep's wall-time ledger (docs/results/commands/sweep_attempts.py): a killed
+"""The Fig. 4 sweep's wall-time ledger (experiments/sweep_attempts.py): a killed
 attempt is closed at the sweep's last write before the next start, and timing.json adds up
 every attempt."""
 
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-_PATH = Path(__file__).parents[1] / "docs" / "results" / "commands" / "sweep_attempts.py"
+_PATH = Path(__file__).parents[1] / "experiments" / "sweep_attempts.py"
 _spec = importlib.util.spec_from_file_location("sweep_attempts", _PATH)
 sweep_attempts = sys.modules[_spec.name] = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(sweep_attempts)

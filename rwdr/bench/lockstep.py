@@ -39,7 +39,7 @@ from rwdr.policies import LinearGaussianHead, make_policy
 from rwdr.refit import RefitStepper
 from rwdr.train import run
 
-# The full-protocol sweep's timing, written by docs/results/commands/run_fig4_lockstep.sh.
+# The full-protocol sweep's timing, written by experiments/run_fig4_lockstep.sh.
 SWEEP_TIMING = ROOT / "docs" / "results" / "fig4_lockstep" / "timing.json"
 
 

@@ -73,7 +73,7 @@ class RecordedTrials:
 
 
 # Sweeps whose finished runs item 6 reports, newest code first: the full-protocol sweep of
-# docs/results/commands/run_fig4_full.sh (this code), then the reduced one of the code before.
+# experiments/run_fig4_partial.sh (this code), then the reduced one of the code before.
 RECORDED_SWEEPS = {
     "outputs/reproduce/pixelworld_full": "this code (issue 6 speed-ups)",
     "outputs/reproduce/pixelworld": "the code before the issue 6 speed-ups",

@@ -565,7 +565,7 @@ class CMISelector(_Reducer):
     runs on the CPU, on one thread (see :func:`single_intra_op_thread`), from the entries off
     each pixel's background (:class:`SparseCodes`): a pixelworld batch (N=20000, m=441,
     k=251) takes ~0.2 s per fit here, ~20x less than counting every sample of every pair,
-    with the same selection (docs/results/commands/bench_cmi.py).
+    with the same selection (experiments/bench_cmi.py).
 
     >>> import torch
     >>> from rwdr.reducers import CMISelector

@@ -1,0 +1,169 @@
+"""Issue 22 item 4: one table of the dimension-rule runs under outputs/dims_rules/.
+
+Reads ``<root>/<rule>/<task>[+<suffix>]/seed=<s>/metrics.csv`` (and ``summary.json``) as written by
+``experiments/run_dims_rules.sh`` and prints, per task and rule, over the seeds:
+
+- final eval return (noise-free; mean and worst seed); for regulators also the LQR optimum on
+  the same evaluation start states and the worst final/optimum ratio (the goal: <= 1.4);
+- worst batch after iteration 10: max over iterations i > 10 of train_return[i] / best
+  train_return before i (returns are negative: the goal is <= 3), worst seed; regulators and
+  pixelworld only;
+- dims: final (mean over seeds) and the range over all refits and seeds;
+- max controller KL over all refits and seeds, and the number of infeasible trust-region
+  refits (all seeds together);
+- pixelworld: final noise-free delivery rate (mean, min); tetherball: start and final
+  noise-free success rate.
+
+    .venv/bin/python experiments/dims_rules_table.py [ROOT] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import functools
+import json
+import math
+from pathlib import Path
+
+EVAL_SEED_OFFSET = 1_000_003  # rwdr.builders.EVAL_SEED_OFFSET
+RULE_ORDER = ["threshold", "controller", "monotone", "hysteresis", "gradual", "share", "union"]
+
+
+def number(value: str) -> float:
+    return float(value) if value not in ("", None) else math.nan
+
+
+def lqr_optimum(config: dict, seed: int, evaluation: int) -> float:
+    """The finite-horizon LQR controller on the start states of the run's ``evaluation``-th
+    evaluation (1: the start's), as tests/test_train.py's oracle (the same for every rule)."""
+    from rwdr.envs.lqr import LQRParams
+
+    params = LQRParams.from_mapping(config["task"])
+    return _lqr_optimum(params, config["eval"]["episodes"], seed, evaluation)
+
+
+@functools.cache
+def _lqr_optimum(params, episodes: int, seed: int, evaluation: int) -> float:
+    from rwdr.envs.lqr import optimal_return
+
+    return optimal_return(params, episodes, seed + EVAL_SEED_OFFSET, evaluation)
+
+
+def trial_stats(folder: Path) -> dict:
+    rows = list(csv.DictReader((folder / "metrics.csv").open()))
+    summary = json.loads((folder / "summary.json").read_text())
+    config = summary["config"]
+    refits = [r for r in rows if r["iteration"] != "0"]
+    train = [number(r["train_return"]) for r in refits]
+    evaluated = [r for r in rows if r["eval_return"] != ""]
+    worst = math.nan
+    if all(t < 0 for t in train):
+        ratios = [train[i] / max(train[:i]) for i in range(10, len(train))]
+        worst = max(ratios) if ratios else math.nan
+    dims = [int(float(r["dims"])) for r in refits]
+    kls = [number(r["kl"]) for r in refits if r["kl"] != ""]
+    stats = {
+        "final_eval": number(evaluated[-1]["eval_return"]),
+        "start_eval": number(evaluated[0]["eval_return"]),
+        "worst_ratio": worst,
+        "final_dims": dims[-1],
+        "min_dims": min(dims),
+        "max_dims": max(dims),
+        "max_kl": max((k for k in kls if not math.isnan(k)), default=math.nan),
+        "infeasible": sum(
+            int(number(r["tr_infeasible"]) or 0) for r in refits if r["tr_infeasible"] != ""
+        ),
+        "iterations": len(refits),
+    }
+    task = config["task"]["name"]
+    if task == "lqr":
+        optimum = lqr_optimum(config, config["seed"], len(evaluated))
+        stats["optimum"] = optimum
+        stats["optimum_ratio"] = stats["final_eval"] / optimum
+    for key in ("eval_delivery_rate", "eval_success_rate", "eval_return_rate"):
+        if key in evaluated[-1] and evaluated[-1][key] != "":
+            stats["final_rate"] = number(evaluated[-1][key])
+            stats["start_rate"] = number(evaluated[0][key])
+            stats["rate_name"] = key
+            break
+    return stats
+
+
+def fmt(value: float, digits: int = 2) -> str:
+    return (
+        "-"
+        if value is None or (isinstance(value, float) and math.isnan(value))
+        else (f"{value:.{digits}f}")
+    )
+
+
+def table(root: Path) -> str:
+    runs: dict[str, dict[str, list[dict]]] = {}
+    for folder in sorted(root.glob("*/*/seed=*")):
+        if not (folder / "summary.json").exists():
+            continue
+        # <task>+<suffix>/: more seeds of the same task (run_dims_rules.sh SUFFIX=...)
+        rule, task = folder.parent.parent.name, folder.parent.name.split("+")[0]
+        runs.setdefault(task, {}).setdefault(rule, []).append(trial_stats(folder))
+
+    def rule_key(rule: str):
+        base = rule.split("@")[0]
+        return (RULE_ORDER.index(base) if base in RULE_ORDER else len(RULE_ORDER), rule)
+
+    lines = []
+    for task in sorted(runs):
+        lines += [f"### {task}", ""]
+        header = (
+            "| rule | seeds | iters | final eval return (mean; worst) | LQR optimum | worst "
+            "final/optimum | worst batch after it. 10 / best so far | final dims (mean) | dims "
+            "range | max KL | infeasible refits | final rate (mean; min) | start rate |"
+        )
+        lines += [header, "|" + "---|" * 13]
+        for rule in sorted(runs[task], key=rule_key):
+            trials = runs[task][rule]
+            finals = [t["final_eval"] for t in trials]
+            optimum = [t.get("optimum", math.nan) for t in trials]
+            ratios = [t.get("optimum_ratio", math.nan) for t in trials]
+            rates = [t.get("final_rate", math.nan) for t in trials]
+            starts = [t.get("start_rate", math.nan) for t in trials]
+            mean = sum(finals) / len(finals)
+            lines.append(
+                "| "
+                + " | ".join(
+                    [
+                        rule,
+                        str(len(trials)),
+                        str(trials[0]["iterations"]),
+                        f"{fmt(mean)}; {fmt(min(finals))}",
+                        fmt(sum(optimum) / len(optimum)),
+                        fmt(max(ratios)),
+                        fmt(max(t["worst_ratio"] for t in trials)),
+                        fmt(sum(t["final_dims"] for t in trials) / len(trials), 1),
+                        f"{min(t['min_dims'] for t in trials)}-"
+                        f"{max(t['max_dims'] for t in trials)}",
+                        fmt(max(t["max_kl"] for t in trials)),
+                        str(sum(t["infeasible"] for t in trials)),
+                        f"{fmt(sum(rates) / len(rates), 3)}; {fmt(min(rates), 3)}",
+                        fmt(sum(starts) / len(starts), 3),
+                    ]
+                )
+                + " |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("root", nargs="?", default="outputs/dims_rules")
+    parser.add_argument("--out", help="also write the table to this file")
+    args = parser.parse_args()
+    text = table(Path(args.root))
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Issue 22 item 4: the dimension rules of rwPCA on one task, each into
+# outputs/dims_rules/<rule>/<task>/seed=<s>/ (trials in lockstep). Table:
+#   .venv/bin/python experiments/dims_rules_table.py
+# Usage: bash experiments/run_dims_rules.sh TASK ITERATIONS TRIALS RULE [RULE...]
+# RULE: threshold | controller | monotone | share | union | hysteresis | gradual, optionally
+# with a parameter: share@0.9 (reducer.controller_share), hysteresis@5 (reducer.dims_patience).
+# Extra Hydra overrides in $EXTRA (e.g. EXTRA="eval.every=5"); more seeds of a task into
+# <task>+<SUFFIX>/ (the table merges them): SUFFIX=5 EXTRA="seed=5" ... TRIALS=15.
+set -eu
+TASK=$1 ITERS=$2 TRIALS=$3
+shift 3
+PY=${PY:-.venv/bin/python}
+for SPEC in "$@"; do
+  RULE=${SPEC%@*}
+  ARGS=(reducer.dims_rule="$RULE")
+  if [[ $SPEC == *@* ]]; then
+    VALUE=${SPEC#*@}
+    case $RULE in
+      share|union) ARGS+=(reducer.controller_share="$VALUE") ;;
+      hysteresis) ARGS+=(reducer.dims_patience="$VALUE") ;;
+      *) echo "no parameter for $RULE" >&2; exit 2 ;;
+    esac
+  fi
+  DIR=outputs/dims_rules/$SPEC/$TASK${SUFFIX:+"+$SUFFIX"}
+  echo "== $SPEC $TASK -> $DIR"
+  "$PY" -m rwdr.train task="$TASK" reducer=rwpca "${ARGS[@]}" iterations="$ITERS" \
+    trials="$TRIALS" threads=1 log.progress=false log.tensorboard=false ${EXTRA:-} \
+    hydra.run.dir="$DIR"
+done
