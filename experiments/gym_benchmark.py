@@ -261,7 +261,7 @@ def write_tables(rows: list[dict], timing: dict) -> None:
         "last write).",
     ]
     (OUT / "table.md").write_text("\n".join(header + lines) + "\n")
-    (OUT / "readme.md").write_text("\n".join(lines) + "\n")
+    (OUT / "summary.md").write_text("\n".join(lines) + "\n")
     (OUT / "table.tsv").write_text("\n".join(tsv) + "\n")
 
 
