@@ -35,7 +35,7 @@ lint: $(STAMP)
 	$(PY) -m ruff check rwdr envs tests hydra_plugins
 	$(PY) -m ruff format --check rwdr envs tests hydra_plugins
 
-# Issue 6: items 1-7 side by side in one process (a few minutes); writes docs/benchmarks.md.
+# The hot paths side by side in one process (a few minutes); writes docs/benchmarks.md.
 # BENCH_ARGS="--quick" is the smoke run, "--items 1,3" a subset, "--repeats 7" more repeats,
 # "--sweep-only" item 8's Fig. 4 sweep row alone (from docs/results/fig4_lockstep/timing.json).
 bench: $(STAMP)

@@ -6,7 +6,7 @@ The batch is the last reducer fit of a short pixelworld training with ``+method=
 (``--iterations``, default 1: the first batch, the largest, of the initial controller; its
 features, weights and returns, and the k the run kept), captured once into ``--fixture``
 (default /tmp/cmi_fixture.pt) and reused. The baseline's rwdr/reducers/cmi.py
-(default: the commit before issue 16's faster selection) is loaded from git as a module of
+(default: the commit before the faster selection) is loaded from git as a module of
 its own, next to this checkout's. Both fit the same batch in turn, ``--repeats`` times each,
 on one torch thread; the script prints the median wall and CPU seconds per fit of each and
 whether they selected the same features in the same order.

@@ -1,4 +1,4 @@
-"""Issue 22 item 4: one table of the dimension-rule runs under outputs/dims_rules/.
+"""One table of the dimension-rule runs under outputs/dims_rules/.
 
 Reads ``<root>/<rule>/<task>[+<suffix>]/seed=<s>/metrics.csv`` (and ``summary.json``) as written by
 ``experiments/run_dims_rules.sh`` and prints, per task and rule, over the seeds:

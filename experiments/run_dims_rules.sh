@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 22 item 4: the dimension rules of rwPCA on one task, each into
+# The dimension rules of rwPCA on one task, each into
 # outputs/dims_rules/<rule>/<task>/seed=<s>/ (trials in lockstep). Table:
 #   .venv/bin/python experiments/dims_rules_table.py
 # Usage: bash experiments/run_dims_rules.sh TASK ITERATIONS TRIALS RULE [RULE...]

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 16: Fig. 4 at the full protocol (6 methods x 20 seeds x 50 iterations, 1000-episode
+# Fig. 4 at the full protocol (6 methods x 20 seeds x 50 iterations, 1000-episode
 # evaluation every 5) through `make reproduce-pixelworld` (lockstep blocks of 20 seeds, DDPG in
 # blocks of 5, one job per core), timed from start to report. Writes the run folders to
 # docs/results/fig4_lockstep/runs and docs/results/fig4_lockstep/{timing.json,table.md,...}.

@@ -1,4 +1,4 @@
-"""The wall-time ledger of a resumable sweep that may span sessions (issue 16's Fig. 4 run).
+"""The wall-time ledger of a resumable sweep that may span sessions (the Fig. 4 run in lockstep).
 
     python sweep_attempts.py start  LEDGER SWEEP          # before the sweep starts
     python sweep_attempts.py finish LEDGER SWEEP STATUS   # after it ends; writes timing.json

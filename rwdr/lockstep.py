@@ -426,7 +426,7 @@ def _run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str], hold
     count = len(trials)
     train_env = task.make_env(count * task.episodes, seeds)
     # Evaluation trial by trial, each on its own env as in its single run: 1000 pixelworld rows
-    # a step stay in the cache, K x 1000 would not (measured 3x slower a row at K = 10).
+    # a step stay in the cache, K x 1000 would not (docs/method.md, "Trials in lockstep").
     eval_envs = [task.make_env(cfg.eval.episodes, s + EVAL_SEED_OFFSET) for s in seeds]
     policy = LockstepPolicy([t.policy for t in trials], [t.random.generator for t in trials])
     collector = make_collector(train_env, policy, count * task.episodes * task.horizon)

@@ -1,7 +1,7 @@
 """CMI selection (``reducer=cmi``): the sparse CMIM selects exactly what the previous
 implementation selected, on pixelworld batches drawn from the env and on planted ties.
 
-The oracle is that implementation (before issue 16), kept below verbatim as ``_reference_*``:
+The oracle is that implementation (CHANGELOG, "CMI selection"), kept below verbatim as ``_reference_*``:
 dense joint counts per pair with one ``torch.bincount`` per chunk of pairs, the lazy greedy
 step in torch. The new code must give the same selected indices in the same order, and it
 gives bit-identical information values, so ties are broken the same way.
@@ -17,7 +17,7 @@ from envs.pixelworld import PixelWorldDynamics, PixelWorldParams
 from rwdr.reducers import CMISelector, cmi
 
 # ----------------------------------------------------------------------------------------------
-# The reference: rwdr/reducers/cmi.py before issue 16 (selection code only)
+# The reference: the previous rwdr/reducers/cmi.py (selection code only)
 # ----------------------------------------------------------------------------------------------
 
 

@@ -1,5 +1,4 @@
-"""The dimension rules that read the controller (issue 22, item 4; docs/method.md "Dimension
-rules"): ``share`` (the leading components carry a share of the controller's whitened mean
+"""The dimension rules that read the controller (docs/method.md, "Dimension rules"): ``share`` (the leading components carry a share of the controller's whitened mean
 variance), ``union`` (the threshold's components plus the directions the controller still
 reads), and the counters ``hysteresis`` and ``gradual``. Oracles: numpy least squares; the
 failure case: a regulator with irrelevant features, where the threshold rule collapses."""

@@ -616,7 +616,8 @@ def test_cmi_uncentred_forward_is_plain_selection():
 @pytest.mark.slow  # a wall-clock assertion: make test-slow
 def test_cmi_full_size_is_reasonably_fast():
     """N=25000 samples, m=441 pixel-like features, k=256 (the paper's pixelworld setting):
-    ~0.3 s here since issue 16 (it was ~4 s), 3 s allowing for a busy machine."""
+    the bound is 3 s, ten times what it takes on an idle 2-core machine (docs/method.md,
+    "Defaults"), allowing for a busy one."""
     g = torch.Generator().manual_seed(0)
     position = torch.randint(0, 441, (25000,), generator=g)
     pixels = torch.zeros(25000, 441)

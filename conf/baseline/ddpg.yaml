@@ -25,10 +25,9 @@ updates_per_step: 0.03
 # otherwise; true / false force it. Every write is checked to round-trip exactly, so a value
 # int8 cannot hold stops the run, never rounded (docs/method.md, "Defaults").
 compact_observations: auto
-# Speed, measured on this 2-core CPU (docs/method.md, "Defaults"): Adam's per-tensor loop was half
-# of a DDPG update, and it slowed 7x once its moments of rarely active pixel weights decayed into
-# subnormal floats (iterations grew from 8 to 17 s a trial over the first 12). The fused kernel
-# runs the same update in one pass (2.6 -> 0.6 ms for 300k parameters); flushing subnormals to
-# 0 (below 1.2e-38, far under any value the update can resolve) removes the slowdown.
+# Speed (docs/method.md, "Defaults"): Adam's moments of rarely active pixel weights decay into
+# subnormal floats, on which the CPU is slow; the fused kernel runs the same update in one pass,
+# and flushing subnormals to 0 (below 1.2e-38, far under any value the update can resolve)
+# removes the slowdown.
 fused_adam: true
 flush_denormal: true

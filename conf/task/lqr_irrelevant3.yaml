@@ -1,4 +1,4 @@
-# A second regulator with irrelevant features (issue 22, item 4): 3 state dims seen through 20
+# A second regulator with irrelevant features: 3 state dims seen through 20
 # random mixtures, and a 3-D random walk through 12 more, another mixing matrix. As control
 # succeeds, the state's variance shrinks below the walk's, and a reducer that keeps only the
 # largest-variance directions drops what the controller needs (docs/method.md, "Dimension rules").

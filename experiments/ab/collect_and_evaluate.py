@@ -1,5 +1,5 @@
 """A/B timing of one 25 x 1000 pixelworld collection and one 1000-episode evaluation, for
-the code on PYTHONPATH (issue 6: compare a worktree of an older commit with this one):
+the code on PYTHONPATH (compare a worktree of an older commit with this one):
 
     git worktree add /tmp/base 613fa45
     for i in 1 2; do

@@ -1,6 +1,6 @@
 """``python -m rwdr.bench``: how fast rwdr runs the paper's experiments, measured side by side.
 
-``make bench`` runs every item of issue 6 in one process, prints a progress line per item and
+``make bench`` runs every item in one process, prints a progress line per item and
 writes the tables to ``docs/benchmarks.md``:
 
 1. collection of one pixelworld batch by the TorchRL Collector against a raw batched torch loop;
@@ -108,8 +108,8 @@ def render(args, sizes: Sizes, sections: list[Section]) -> str:
     lines = [
         "# Benchmarks",
         "",
-        "How fast rwdr runs the experiments of Parisi et al. (IROS 2017) on this machine "
-        "(issue 6). Made by `make bench` (`python -m rwdr.bench`); `python -m rwdr.bench "
+        "How fast rwdr runs the experiments of Parisi et al. (IROS 2017) on this machine. "
+        "Made by `make bench` (`python -m rwdr.bench`); `python -m rwdr.bench "
         "--quick` is the smoke run the tests use.",
         "",
         *machine_lines(args, sizes),

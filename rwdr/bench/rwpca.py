@@ -51,7 +51,7 @@ def item_rwpca(samples, weights: torch.Tensor, repeats: int) -> Section:
         def fit():
             w = (weights / weights.mean()).numpy()
             # D Phi (the paper's Cov(D Phi)) in numpy, the baseline's own library: forming it
-            # with torch's float32 -> float64 cast is 3-5x slower (rwdr.linalg.as_float64)
+            # with torch's float32 -> float64 cast is slower here (rwdr.linalg.as_float64)
             rows = np.multiply(phi.numpy(), w[:, None])
             fitted[solver] = SklearnPCA(n_components=0.99, svd_solver=solver).fit(rows)
 

@@ -81,9 +81,9 @@ def marginal_information(codes: Tensor, target: Tensor, bins: int, target_bins: 
 def single_intra_op_thread():
     """Run torch ops on one thread, then restore the thread count.
 
-    CMIM issues thousands of small, cache-resident ops; with 2 OpenMP threads they were only
-    ~1.5x faster when the machine was idle and ~2.5x slower with one core busy elsewhere
-    (every parallel region waits for a descheduled thread), so one thread is the robust choice.
+    CMIM issues thousands of small, cache-resident ops: more OpenMP threads gain little on them
+    and stall whenever a core is busy elsewhere (every parallel region waits for a descheduled
+    thread), so one thread is the robust choice (docs/method.md, "Defaults").
     """
     previous = torch.get_num_threads()
     torch.set_num_threads(1)
