@@ -1,10 +1,10 @@
 """CMI selection (``reducer=cmi``): the sparse CMIM selects exactly what the previous
 implementation selected, on pixelworld batches drawn from the env and on planted ties.
 
-The oracle is that implementation (CHANGELOG, "CMI selection"), kept below verbatim as ``_reference_*``:
-dense joint counts per pair with one ``torch.bincount`` per chunk of pairs, the lazy greedy
-step in torch. The new code must give the same selected indices in the same order, and it
-gives bit-identical information values, so ties are broken the same way.
+The oracle is that implementation (CHANGELOG, "CMI selection"), kept below verbatim as
+``_reference_*``: dense joint counts per pair with one ``torch.bincount`` per chunk of pairs,
+the lazy greedy step in torch. The new code must give the same selected indices in the same
+order, and it gives bit-identical information values, so ties are broken the same way.
 """
 
 import math

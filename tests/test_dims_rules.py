@@ -1,7 +1,8 @@
-"""The dimension rules that read the controller (docs/method.md, "Dimension rules"): ``share`` (the leading components carry a share of the controller's whitened mean
-variance), ``union`` (the threshold's components plus the directions the controller still
-reads), and the counters ``hysteresis`` and ``gradual``. Oracles: numpy least squares; the
-failure case: a regulator with irrelevant features, where the threshold rule collapses."""
+"""The dimension rules that read the controller (docs/method.md, "Dimension rules"): ``share`` (the
+leading components carry a share of the controller's whitened mean variance), ``union`` (the
+threshold's components plus the directions the controller still reads), and the counters
+``hysteresis`` and ``gradual``. Oracles: numpy least squares; the failure case: a regulator with
+irrelevant features, where the threshold rule collapses."""
 
 from __future__ import annotations
 

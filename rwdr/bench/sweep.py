@@ -75,8 +75,8 @@ class RecordedTrials:
 # Sweeps whose finished runs item 6 reports, newest code first: the full-protocol sweep of
 # experiments/run_fig4_partial.sh (this code), then the reduced one of the code before.
 RECORDED_SWEEPS = {
-    "outputs/reproduce/pixelworld_full": "this code (composed controller map, re-whitened dual restarts)",
-    "outputs/reproduce/pixelworld": "the code before the composed map and the re-whitened restarts",
+    "outputs/reproduce/pixelworld_full": "this code (composed map, re-whitened restarts)",
+    "outputs/reproduce/pixelworld": "the code before the composed map",
 }
 
 
