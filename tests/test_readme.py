@@ -1,8 +1,9 @@
-"""The README's numbers: every generated table matches the committed results it comes from,
+"""The generated tables of README.md and docs/: each matches the committed results it comes from,
 and `make train`'s committed metrics are what a fresh run gives."""
 
 import csv
 import importlib.util
+import re
 import sys
 
 import pytest
@@ -23,6 +24,24 @@ def test_generated_tables_match_the_committed_results():
     text = readme_tables.README.read_text()
     assert "<!-- generated: make_train" in text
     assert readme_tables.main(["--check"]) == 0, "stale: run `make readme-tables`"
+
+
+def test_the_pages_under_docs_are_checked_too():
+    pages = {p.relative_to(ROOT).as_posix() for p in readme_tables.pages()}
+    assert {"README.md", "docs/results/make_train/README.md", "docs/speed.md"} <= pages
+
+
+def test_every_relative_link_of_the_pages_exists():
+    pages = [ROOT / "README.md", *(ROOT / "docs").rglob("*.md")]
+    missing = []
+    for page in pages:
+        if "runs" in page.relative_to(ROOT).parts:
+            continue
+        for target in re.findall(r"\]\(([^)\s#]+)(?:#[^)]*)?\)", page.read_text()):
+            web = target.startswith(("http://", "https://"))
+            if not web and not (page.parent / target).exists():
+                missing.append(f"{page.relative_to(ROOT)}: {target}")
+    assert not missing
 
 
 def test_check_names_a_stale_block(tmp_path, capsys):

@@ -209,8 +209,8 @@ def test_two_job_sweep_through_submitit_local_then_skipped_on_rerun(tmp_path):
     ids=["reducer-swept", "method-preset"],
 )
 def test_report_groups_a_plain_multirun_by_its_swept_override(tmp_path, swept):
-    """The README's multirun with the default sub-folders: one row per swept value, every run
-    finished, no folder or config problem."""
+    """The multirun example (docs/results/multirun_example/) with the default sub-folders: one
+    row per swept value, every run finished, no folder or config problem."""
     from rwdr.report import build_report
 
     code, stderr = rwdr_train_in_process(
