@@ -139,30 +139,59 @@ class GymBatchEnv(EnvBase):
         b = self.batch_size[0]
         terminated = torch.from_numpy(self._terminated.copy()).reshape(b, 1)
         truncated = torch.from_numpy(self._truncated.copy()).reshape(b, 1)
-        out = TensorDict(
-            observation=torch.from_numpy(self._observation.copy()),
-            step_count=torch.from_numpy(self._steps.copy()).reshape(b, 1),
-            done=terminated | truncated,
-            terminated=terminated,
-            truncated=truncated,
-            batch_size=self.batch_size,
-        )
+        entries = {
+            "observation": torch.from_numpy(self._observation.copy()),
+            "step_count": torch.from_numpy(self._steps.copy()).reshape(b, 1),
+            "done": terminated | truncated,
+            "terminated": terminated,
+            "truncated": truncated,
+        }
         if reward is not None:
-            out.set("reward", torch.from_numpy(reward).reshape(b, 1))
-        return out.to(self.device) if self.device != torch.device("cpu") else out
+            entries["reward"] = torch.from_numpy(reward).reshape(b, 1)
+        if self.device != torch.device("cpu"):
+            entries = {key: value.to(self.device) for key, value in entries.items()}
+        # Unchecked: every entry above has its spec's shape and dtype. On the env's device,
+        # which the Collector's carrier then has: a carrier without one is cast entry by entry
+        # to the storing device at every step.
+        return TensorDict._new_unsafe(entries, batch_size=self.batch_size, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDict:
         if tensordict is not None and "_reset" in tensordict.keys():
             rows = tensordict.get("_reset").reshape(-1).cpu().numpy().nonzero()[0]
         else:
             rows = range(self.batch_size[0])
+        self._reset_rows(rows)
+        return self._output()
+
+    def _step_and_maybe_reset(
+        self, tensordict: TensorDictBase
+    ) -> tuple[TensorDictBase, TensorDictBase]:
+        """``EnvBase``'s step, step_mdp and reset of ended rows, without its generic checks:
+        ``_step`` already returns every key with its spec's shape and dtype. A tensordict that
+        asks for more (a partial ``_step`` mask, preset ``next`` entries) takes EnvBase's way."""
+        if "_step" in tensordict.keys() or "next" in tensordict.keys():
+            return super()._step_and_maybe_reset(tensordict)
+        tensordict.set("next", self._step(tensordict))
+        return tensordict, self.maybe_reset(self._step_mdp(tensordict))
+
+    def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """``EnvBase.maybe_reset``'s result without its generic machinery (about 1 ms per
+        partial reset, paid at most steps of an env whose episodes are short): the ended rows
+        are reset here and the next root's entries are replaced by new tensors, so the batch's
+        stored ``next`` entries, which share storage with them, stay as they were."""
+        done = tensordict.get("done", None)
+        if done is None or not done.any():
+            return tensordict
+        self._reset_rows(done.reshape(-1).cpu().numpy().nonzero()[0])
+        return tensordict.update(self._output())
+
+    def _reset_rows(self, rows) -> None:
         for i in rows:
             observation, _ = self._envs[i].reset(seed=self._pending_seeds[i])
             self._pending_seeds[i] = None
             self._observation[i] = observation
             self._steps[i] = 0
             self._terminated[i] = self._truncated[i] = False
-        return self._output()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
         action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)

@@ -62,6 +62,30 @@ def test_ended_rows_are_absorbing_until_reset():
     assert again["observation"][0, 1] == 0 and again["observation"][1, 1] == lengths[1]
 
 
+def test_collected_batches_equal_torchrl_s_generic_step_and_reset():
+    """GymBatchEnv steps and resets ended rows without EnvBase's generic checks (speed,
+    docs/benchmarks.md): the Collector's batches, of rows ending at different steps, must be
+    the ones EnvBase's own step_and_maybe_reset and maybe_reset give, entry for entry."""
+    from torchrl.envs import EnvBase
+
+    batches = []
+    for generic in (False, True):
+        env = countdown_env(4, seed=3)
+        if generic:
+            env._step_and_maybe_reset = lambda td, env=env: EnvBase._step_and_maybe_reset(env, td)
+            env.maybe_reset = lambda td, env=env: EnvBase.maybe_reset(env, td)
+        torch.manual_seed(0)
+        collector = make_collector(env, zero_policy(), 4 * 20)
+        batches.append([batch.clone() for batch, _ in zip(collector, range(2), strict=False)])
+        collector.shutdown()
+    for ours, generic in zip(*batches, strict=True):
+        assert int(ours["next", "done"].sum()) > 8  # many partial resets
+        assert set(ours.keys(True, True)) == set(generic.keys(True, True))
+        for key in generic.keys(True, True):
+            assert torch.equal(ours[key], generic[key]), key
+        assert ours.device == generic.device == torch.device("cpu")
+
+
 def test_actions_reach_the_env_clipped_and_the_batch_keeps_the_sample():
     env = countdown_env(2)
     td = env.reset().set("action", torch.tensor([[3.0, -0.2], [-7.0, 0.4]]))

@@ -49,6 +49,7 @@ class Sizes:
     lockstep_iterations: int = 5
     gym_episodes: int = 10  # item 9: InvertedPendulum-v5 rows
     gym_horizon: int = 1000
+    gym_more_rows: tuple[int, ...] = (25, 50)  # item 9: the ratio as rows are added
 
 
 FULL = Sizes(
@@ -78,6 +79,7 @@ QUICK = Sizes(
     lockstep_iterations=3,
     gym_episodes=2,
     gym_horizon=30,
+    gym_more_rows=(),
 )
 
 

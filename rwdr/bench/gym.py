@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -67,16 +68,36 @@ def _gymnasium_steps(actions: np.ndarray, horizon: int, seed: int) -> float:
     return seconds
 
 
-def item_gym(sizes: Sizes, repeats: int) -> Section:
-    cfg = gym_config(sizes)
+def _side_by_side(cfg, horizon: int, repeats: int):
+    """(ours, collect, refit, theirs) seconds of ``repeats`` seeds, and the samples refitted."""
     ours, collect, refit, theirs, samples = [], [], [], [], 0
     for repeat in range(repeats):
         c, r, actions, samples = _first_iteration(cfg, repeat)
         collect.append(c)
         refit.append(r)
         ours.append(c + r)
-        theirs.append(_gymnasium_steps(actions, sizes.gym_horizon, repeat))
+        theirs.append(_gymnasium_steps(actions, horizon, repeat))
+    return ours, collect, refit, theirs, samples
+
+
+def item_gym(sizes: Sizes, repeats: int) -> Section:
+    ours, collect, refit, theirs, samples = _side_by_side(
+        gym_config(sizes), sizes.gym_horizon, repeats
+    )
     ratio = median(ours) / median(theirs)
+    more_rows = []
+    for rows in sizes.gym_more_rows:
+        cfg = gym_config(dataclasses.replace(sizes, gym_episodes=rows))
+        o, _, _, t, _ = _side_by_side(cfg, sizes.gym_horizon, repeats)
+        more_rows.append(
+            [
+                f"  the same with {rows} episodes (rows), s",
+                f"{median(o):.3g} ({spread(o)})",
+                f"{median(t):.3g} ({spread(t)})",
+                f"{median(o) / median(t):.2f}x",
+            ]
+            + [""] * 2
+        )
     rows = [
         [
             f"one iteration (collect + refit), s; {samples} samples refitted",
@@ -89,15 +110,19 @@ def item_gym(sizes: Sizes, repeats: int) -> Section:
         ["  of which collection (TorchRL Collector, GymBatchEnv), s", f"{median(collect):.3g}"]
         + [""] * 4,
         ["  of which the refit (dual, reducer, controller), s", f"{median(refit):.3g}"] + [""] * 4,
+        *more_rows,
     ]
     body = [
         f"{GYM_ENV}, {sizes.gym_episodes} episodes x {sizes.gym_horizon} steps, the start "
         "controller's first iteration, no evaluation, built as `python -m rwdr.train task=gym` "
         "builds it. Baseline: Gymnasium's `SyncVectorEnv` (autoreset `SAME_STEP`) stepping the "
         "same actions, clipped. The start controller's episodes last a few steps, so rows "
-        "end and are reset at most collector steps: TorchRL's partial reset "
-        "(`EnvBase.reset`, `_reset_proc_data`) and its per-step `EnvBase.step` bookkeeping "
-        f"are what the ratio measures. Medians of {repeats} seeds.",
+        "end and are reset at most collector steps; `GymBatchEnv` steps and resets them "
+        "without `EnvBase`'s generic checks (the batches are TorchRL's own, entry for entry: "
+        "`tests/test_gym.py`). What the ratio still measures is a cost per Collector step, "
+        "not per row: the policy's TensorDict call, `step_mdp` and the Collector's storing, "
+        "about as long as Gymnasium's stepping of 10 MuJoCo rows, so the ratio falls as rows "
+        f'are added (docs/method.md, "Gymnasium tasks"). Medians of {repeats} seeds.',
         "",
         *table(["item", "measured", "baseline", "ratio", "target", "met?"], rows),
     ]
