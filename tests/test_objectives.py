@@ -33,6 +33,7 @@ from rwdr.objectives import (
     rwr_weights,
     sample_kl,
 )
+from rwdr.objectives.dual_solver import _preconditioner
 
 KL_RTOL = 1e-3
 
@@ -695,7 +696,7 @@ def test_preconditioner_whitens_the_dual_hessian(weighted):
         else torch.zeros(q).double()
     )
     weights = obj.reps_weights(problem.delta(v), eta) if weighted else None
-    P, P_inv = obj._preconditioner(A, eta, ridge, ridge, weights)
+    P, P_inv = _preconditioner(A, eta, ridge, ridge, weights)
     hessian = torch.autograd.functional.hessian(
         lambda x: obj.reps_dual(eta, x, problem, epsilon, ridge, ridge), v
     )
