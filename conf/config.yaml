@@ -75,5 +75,5 @@ hydra:
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d_%H-%M-%S}
     # <the overrides>/seed=<k>, e.g. reducer=pca/seed=0; with trials=K <the overrides>/seeds=<k>-<k+K-1>
-    # (rwdr.config.job_subdir)
+    # (rwdr.launcher.job_subdir)
     subdir: ${rwdr_job_subdir:${hydra.job.override_dirname},${seed},${trials}}

@@ -9,7 +9,6 @@ against it and then the relations between keys, with one line naming the key.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import inspect
 import math
 import os
@@ -541,41 +540,9 @@ def range_of(schema: type, key: str) -> Number | Items | OneOf | Unranged:
     raise KeyError(f"{schema.__name__}.{key} has no entry in rwdr.config.RANGES")
 
 
-SUBDIR_MAX_CHARS = 100  # longer override lists are cut and told apart by a hash
-
-
-def job_subdir(overrides: str, seed: Any, trials: Any = 1) -> str:
-    """A sweep job's sub-folder: ``<overrides>/seed=<k>``, or ``seed=<k>`` without overrides;
-    a job of ``trials=K`` trials in lockstep: ``<overrides>/seeds=<k>-<k+K-1>`` (its trials
-    write ``seed=<s>/`` inside).
-
-    ``/`` in a value becomes ``_``, so no value places a job outside the sweep folder; a long
-    override list is cut and ended with a hash of the whole.
-
-    Examples:
-        >>> job_subdir("reducer=pca,algo.epsilon=0.5", 0)
-        'reducer=pca,algo.epsilon=0.5/seed=0'
-        >>> job_subdir("", 3)
-        'seed=3'
-        >>> job_subdir("task.id=../../x", 1)
-        'task.id=.._.._x/seed=1'
-        >>> job_subdir("reducer=pca", 0, 20)
-        'reducer=pca/seeds=0-19'
-    """
-    folder = str(overrides).replace("/", "_").replace("\\", "_")
-    if folder in (".", ".."):
-        folder = folder.replace(".", "_")
-    if len(folder) > SUBDIR_MAX_CHARS:
-        digest = hashlib.sha1(folder.encode()).hexdigest()[:8]
-        folder = f"{folder[: SUBDIR_MAX_CHARS - 9]}-{digest}"
-    if int(trials) > 1:
-        last = f"seeds={seed}-{int(seed) + int(trials) - 1}"
-    else:
-        last = f"seed={seed}"
-    return f"{folder}/{last}" if folder else last
-
-
 def register_configs() -> None:
+    from rwdr.launcher import job_subdir  # not at the top: rwdr.launcher imports this module
+
     if not OmegaConf.has_resolver("rwdr_job_subdir"):
         OmegaConf.register_new_resolver("rwdr_job_subdir", job_subdir)
     store = ConfigStore.instance()

@@ -16,6 +16,7 @@ whose sub-folder pattern puts two jobs in one folder, or a job outside ``hydra.s
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import logging
 import multiprocessing
 import os
@@ -366,3 +367,38 @@ def _summary(
         line = f"stopped by {name}, {not_started} jobs not started; {line}"
         code = 128 + stopped_by[0]
     return RunFailed(line, code)
+
+
+# -- sweep-folder naming (the rwdr_job_subdir resolver of conf/config.yaml) ----------------
+SUBDIR_MAX_CHARS = 100  # longer override lists are cut and told apart by a hash
+
+
+def job_subdir(overrides: str, seed: Any, trials: Any = 1) -> str:
+    """A sweep job's sub-folder: ``<overrides>/seed=<k>``, or ``seed=<k>`` without overrides;
+    a job of ``trials=K`` trials in lockstep: ``<overrides>/seeds=<k>-<k+K-1>`` (its trials
+    write ``seed=<s>/`` inside).
+
+    ``/`` in a value becomes ``_``, so no value places a job outside the sweep folder; a long
+    override list is cut and ended with a hash of the whole.
+
+    Examples:
+        >>> job_subdir("reducer=pca,algo.epsilon=0.5", 0)
+        'reducer=pca,algo.epsilon=0.5/seed=0'
+        >>> job_subdir("", 3)
+        'seed=3'
+        >>> job_subdir("task.id=../../x", 1)
+        'task.id=.._.._x/seed=1'
+        >>> job_subdir("reducer=pca", 0, 20)
+        'reducer=pca/seeds=0-19'
+    """
+    folder = str(overrides).replace("/", "_").replace("\\", "_")
+    if folder in (".", ".."):
+        folder = folder.replace(".", "_")
+    if len(folder) > SUBDIR_MAX_CHARS:
+        digest = hashlib.sha1(folder.encode()).hexdigest()[:8]
+        folder = f"{folder[: SUBDIR_MAX_CHARS - 9]}-{digest}"
+    if int(trials) > 1:
+        last = f"seeds={seed}-{int(seed) + int(trials) - 1}"
+    else:
+        last = f"seed={seed}"
+    return f"{folder}/{last}" if folder else last
