@@ -25,26 +25,40 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from rwdr.envs.specs import dataclass_kwargs, done_spec, seed_blocks
+from rwdr.ranges import COUNT, NON_NEGATIVE, POSITIVE, POSITIVE_INTEGER, SEED, ranged
 
 
 @dataclass(frozen=True)
 class LQRParams:
-    state_dim: int = 2
-    action_dim: int = 2
-    redundant_features: int = 20
-    feature_noise: float = 0.01
-    action_cost: float = 0.1
-    init_range: float = 1.0
-    max_action: float = 1.0
-    dt: float = 0.1
-    horizon: int = 50
-    mixing_seed: int = 0
+    state_dim: int = ranged(POSITIVE_INTEGER, 2)
+    action_dim: int = ranged(POSITIVE_INTEGER, 2)
+    redundant_features: int = ranged(COUNT, 20)
+    feature_noise: float = ranged(NON_NEGATIVE, 0.01)
+    action_cost: float = ranged(NON_NEGATIVE, 0.1)
+    init_range: float = ranged(POSITIVE, 1.0)
+    max_action: float = ranged(POSITIVE, 1.0)
+    dt: float = ranged(POSITIVE, 0.1)
+    horizon: int = ranged(POSITIVE_INTEGER, 50)
+    mixing_seed: int = ranged(SEED, 0)
     # an unrelated process seen in the features too: a random walk z in R^irrelevant_dim
     # (z0 ~ U[-init_range, init_range], z' = z + walk_std * N(0, I)) through irrelevant_features
     # random mixtures; it never enters the dynamics or the reward
-    irrelevant_dim: int = 0
-    irrelevant_features: int = 0
-    walk_std: float = 0.1
+    irrelevant_dim: int = ranged(COUNT, 0)
+    irrelevant_features: int = ranged(COUNT, 0)
+    walk_std: float = ranged(NON_NEGATIVE, 0.1)
+
+    def check_relations(self, prefix: str = "") -> None:
+        """ValueError naming the key (after ``prefix``) where two constants contradict."""
+        if self.action_dim != self.state_dim:
+            raise ValueError(
+                f"{prefix}action_dim must be {prefix}state_dim={self.state_dim} (x' = x + dt u),"
+                f" got {self.action_dim!r}"
+            )
+        if not (self.irrelevant_dim > 0 or self.irrelevant_features == 0):
+            raise ValueError(
+                f"{prefix}irrelevant_features must be 0 with {prefix}irrelevant_dim=0 (no walk "
+                f"for them to show), got {self.irrelevant_features!r}"
+            )
 
     @classmethod
     def from_mapping(cls, values) -> LQRParams:

@@ -68,6 +68,18 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from rwdr.envs.specs import dataclass_kwargs, done_spec, flag_spec, seed_blocks
+from rwdr.ranges import (
+    FINITE,
+    NON_NEGATIVE,
+    POSITIVE,
+    POSITIVE_INTEGER,
+    UNIT,
+    Items,
+    Number,
+    ranged,
+)
+
+POINT = Items(UNIT, length=2, why="an (x, y) point of the unit square")
 
 # Guard for cell indices (in cells): the image rule's floor/ceil are meant in exact arithmetic, and
 # positions are float32.
@@ -78,26 +90,38 @@ _INDEX_EPS = 1e-5
 class PixelWorldParams:
     """Every number of the task (docs/method.md "Pixelworld"); defaults: the paper's and mips'."""
 
-    coin: tuple[float, float] = (0.2, 0.1)
-    goal: tuple[float, float] = (0.9, 0.8)
-    reach_radius: float = 0.1
-    wall_y: float = 0.5
-    hole_width: float = 0.2
-    hole_speed: float = 0.025
-    max_speed: float = 0.05
-    start_margin: float = 0.1
-    horizon: int = 1000
-    cell_size: float = 0.05
-    grid_size: int = 21
-    pickup_reward: float = 1.0
-    delivery_reward: float = 1.0
-    penalty: float = 1.0
-    background_value: float = 0.0
-    wall_value: float = -10.0
-    agent_value: float = -5.0
-    goal_value: float = 10.0
-    coin_value: float = 20.0
-    pixel_noise: float = 0.0
+    coin: tuple[float, float] = ranged(POINT, (0.2, 0.1))
+    goal: tuple[float, float] = ranged(POINT, (0.9, 0.8))
+    reach_radius: float = ranged(POSITIVE, 0.1)
+    wall_y: float = ranged(Number(low=0, high=1, low_open=True, high_open=True), 0.5)
+    hole_width: float = ranged(Number(low=0, high=1, low_open=True), 0.2)
+    hole_speed: float = ranged(FINITE, 0.025)
+    max_speed: float = ranged(POSITIVE, 0.05)
+    start_margin: float = ranged(
+        Number(low=0, high=0.5, high_open=True, why="the start band's half-width"), 0.1
+    )
+    horizon: int = ranged(POSITIVE_INTEGER, 1000)
+    cell_size: float = ranged(POSITIVE, 0.05)
+    grid_size: int = ranged(POSITIVE_INTEGER, 21)
+    pickup_reward: float = ranged(FINITE, 1.0)
+    delivery_reward: float = ranged(FINITE, 1.0)
+    penalty: float = ranged(FINITE, 1.0)
+    background_value: float = ranged(FINITE, 0.0)
+    wall_value: float = ranged(FINITE, -10.0)
+    agent_value: float = ranged(FINITE, -5.0)
+    goal_value: float = ranged(FINITE, 10.0)
+    coin_value: float = ranged(FINITE, 20.0)
+    pixel_noise: float = ranged(NON_NEGATIVE, 0.0)
+
+    def check_relations(self, prefix: str = "") -> None:
+        """ValueError naming the key (after ``prefix``) where two constants contradict."""
+        room = min(self.wall_y, 1 - self.wall_y)
+        if not self.start_margin <= room:
+            raise ValueError(
+                f"{prefix}start_margin must be at most {room:.3g}, the wall's distance to the "
+                f"nearer edge (the band of no start |y - {prefix}wall_y| < {prefix}start_margin "
+                f"must lie in the square), got {self.start_margin!r}"
+            )
 
     @classmethod
     def from_mapping(cls, values) -> PixelWorldParams:

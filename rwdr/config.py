@@ -2,8 +2,9 @@
 
 The values live in ``conf/`` (YAML); these dataclasses only declare each key and its type, so a
 key that is misspelt or a value of the wrong type fails when Hydra composes the config. What
-each key's value may be is declared once, in :data:`RANGES`; :func:`validate` checks every key
-against it and then the relations between keys, with one line naming the key.
+each key's value may be is declared once, on its field (:func:`rwdr.ranges.ranged`; a task's
+constants on the env's params); :func:`validate` checks every key against it and then the
+relations between keys, with one line naming the key.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 from rwdr.envs.distractors import CHOICES as DISTRACTOR_KINDS
 from rwdr.envs.lqr import LQRParams
@@ -26,12 +27,28 @@ from rwdr.envs.pixelworld import PixelWorldParams
 from rwdr.objectives import ADVANTAGES, DualSolverOptions
 from rwdr.objectives import ALGORITHMS as ALGORITHM_CLASSES
 from rwdr.policies import COVARIANCE_TYPES
+from rwdr.ranges import (
+    BOOL,
+    COUNT,
+    FRACTION,
+    NON_NEGATIVE,
+    POSITIVE,
+    POSITIVE_INTEGER,
+    SEED,
+    Items,
+    Number,
+    OneOf,
+    Unranged,
+    range_of,
+    ranged,
+)
 from rwdr.reducers import CONTROLLER_DIMS_RULES, DIMS_RULES, WEIGHTINGS
 from rwdr.reducers import REDUCERS as REDUCER_CLASSES
 from rwdr.refit import EPISODE_SELECTIONS
 
 # The choices each group or key allows: the modules that implement them own the lists.
-TASKS = ("pixelworld", "gym", "lqr", "tetherball")  # rwdr.tasks.make_task
+# the task registry: {name: TaskKind}, filled once the task schemas are declared (below)
+TASKS: dict[str, TaskKind] = {}
 REDUCERS = tuple(REDUCER_CLASSES)
 ALGORITHMS = tuple(ALGORITHM_CLASSES)
 BASELINES = ("none", "ddpg")
@@ -48,112 +65,14 @@ class ConfigError(ValueError):
     """A config value outside what is allowed; the message names the key."""
 
 
-# -- what each key allows ---------------------------------------------------------------------
-# One declaration per key of every schema (the RANGES table below): validate() checks a value
-# against it, and tests/test_config_catalogue.py derives out-of-range values from it.
-def _number_text(x: float) -> str:
-    return str(int(x)) if float(x).is_integer() else repr(x)
-
-
-@dataclass(frozen=True)
-class Number:
-    """A finite number (an integer where ``integer``) in [low, high], an end open where said;
-    None too where ``none`` says what None means. ``why``: the reason, told in the message.
-
-    Examples:
-        >>> bins = Number(low=2, integer=True, why="one bin carries no information")
-        >>> bins.allows(8), bins.allows(1), bins.describe()
-        (True, False, 'an integer >= 2 (one bin carries no information)')
-        >>> Number(low=0, high=1, low_open=True).describe()
-        'a number in (0, 1]'
-        >>> Number(low=0, low_open=True, none="off").allows(float("nan"))
-        False
-    """
-
-    low: float = -math.inf
-    high: float = math.inf
-    low_open: bool = False
-    high_open: bool = False
-    integer: bool = False
-    none: str | None = None
-    why: str = ""
-
-    def allows(self, value: Any) -> bool:
-        if value is None:
-            return self.none is not None
-        if isinstance(value, bool) or not isinstance(value, int if self.integer else int | float):
-            return False
-        if not math.isfinite(value):
-            return False
-        above = value > self.low if self.low_open else value >= self.low
-        below = value < self.high if self.high_open else value <= self.high
-        return above and below
-
-    def describe(self) -> str:
-        kind, article = ("integer", "an") if self.integer else ("number", "a")
-        low, high = _number_text(self.low), _number_text(self.high)
-        lowest = (self.low, self.low_open)
-        if self.high < math.inf:
-            left, right = "(" if self.low_open else "[", ")" if self.high_open else "]"
-            text = f"{article} {kind} in {left}{low}, {high}{right}"
-        elif self.low == -math.inf:
-            text = f"a finite {kind}"
-        elif lowest == (0, True) or (self.integer and lowest == (1, False)):
-            text = "a positive integer" if self.integer else "a positive finite number"
-        else:
-            sign = ">" if self.low_open else ">="
-            text = f"{article} {'' if self.integer else 'finite '}{kind} {sign} {low}"
-        if self.none is not None:
-            text += f", or null ({self.none})"
-        return f"{text} ({self.why})" if self.why else text
-
-
-@dataclass(frozen=True)
-class Items:
-    """A list of ``length`` entries (any length but 0 when None), each allowed by ``item``."""
-
-    item: Number
-    length: int | None = None
-    why: str = ""
-
-    def allows(self, value: Any) -> bool:
-        if not isinstance(value, ListConfig | list | tuple):
-            return False
-        size_ok = len(value) == self.length if self.length is not None else len(value) > 0
-        return size_ok and all(self.item.allows(v) for v in value)
-
-    def describe(self) -> str:
-        size = f"a list of {self.length} entries" if self.length is not None else "a non-empty list"
-        text = f"{size}, each {self.item.describe()}"
-        return f"{text} ({self.why})" if self.why else text
-
-
-@dataclass(frozen=True)
-class OneOf:
-    """One of ``options`` (compared in lower case where ``any_case``: a bool override of a str
-    key arrives as "True")."""
-
-    options: tuple[str, ...]
-    any_case: bool = False
-
-    def allows(self, value: Any) -> bool:
-        return (str(value).lower() if self.any_case else value) in self.options
-
-    def describe(self) -> str:
-        return f"one of {', '.join(self.options)}"
-
-
-@dataclass(frozen=True)
-class Unranged:
-    """A key any value of its type is valid for (Hydra checks the type), and why."""
-
-    reason: str
-
-    def allows(self, value: Any) -> bool:
-        return True
-
-    def describe(self) -> str:
-        return f"any value ({self.reason})"
+# -- what each key allows: declared on its field (rwdr.ranges.ranged) ----------------------
+# A key any value is valid for says why (Unranged), so that a new key without a declaration
+# fails tests/test_config_catalogue.py.
+# at least 2: the defaults (tetherball's task.nthread=2) must run on a one-CPU machine too
+CPUS = max(os.cpu_count() or 1, 2)
+THREADS = Number(low=1, high=CPUS, integer=True, why="the CPUs here; more would only contend")
+PERIOD = Number(low=2, why="steps; a sinusoid sampled once a step needs 2 or more")
+NO_UPDATE = "NaN or inf would skip every update"
 
 
 @dataclass
@@ -161,31 +80,47 @@ class DistractorConf:
     """``task.distractors``: the fields of ``rwdr.envs.distractors.DistractorParams``, valued
     in conf/task/distractors/default.yaml."""
 
-    dims: int = MISSING  # K irrelevant features appended to the observation; 0: off
-    kind: str = MISSING  # random_walk | white_noise | oscillation | mix
-    scale: float = MISSING
-    rotate: bool = MISSING  # one fixed orthogonal rotation of [observation, distractors]
-    rotation_seed: int = MISSING  # the rotation and mix's assignment, for every run seed
-    min_period: float = MISSING  # oscillation periods (steps)
-    max_period: float = MISSING
+    dims: int = ranged(COUNT, MISSING)  # K irrelevant features appended to the observation; 0: off
+    # random_walk | white_noise | oscillation | mix
+    kind: str = ranged(OneOf(DISTRACTOR_KINDS), MISSING)
+    scale: float = ranged(POSITIVE, MISSING)
+    # one fixed orthogonal rotation of [observation, distractors]
+    rotate: bool = ranged(BOOL, MISSING)
+    # the rotation and mix's assignment, for every run seed
+    rotation_seed: int = ranged(SEED, MISSING)
+    min_period: float = ranged(PERIOD, MISSING)  # oscillation periods (steps)
+    max_period: float = ranged(PERIOD, MISSING)
 
 
 @dataclass
 class TaskConf:
-    name: str = MISSING
-    episodes: int = MISSING  # episodes per iteration
-    horizon: int | None = MISSING  # steps per episode (learning and evaluation); gym: None ok
+    name: str = ranged(OneOf(TASKS), MISSING)
+    episodes: int = ranged(POSITIVE_INTEGER, MISSING)  # episodes per iteration
+    # steps per episode (learning and evaluation); gym: None ok
+    horizon: int | None = ranged(POSITIVE_INTEGER, MISSING)
     # irrelevant features appended to the observation (step-based tasks; rwdr.envs.distractors)
     distractors: DistractorConf = field(default_factory=DistractorConf)
-    refit_episodes: str = MISSING  # complete | first: which of a batch's episodes are refitted
+    # complete | first: which of a batch's episodes are refitted
+    refit_episodes: str = ranged(OneOf(EPISODE_SELECTIONS), MISSING)
 
 
 @dataclass
 class GymTaskConf(TaskConf):
-    id: str = MISSING  # a Gymnasium id, "module:Id" allowed
-    kwargs: dict[str, Any] = field(default_factory=dict)  # passed to gymnasium.make
-    standardize: bool = MISSING  # observations standardised (start controller's statistics)
-    standardize_samples: int = MISSING  # start observations they come from (0: one batch's)
+    horizon: int | None = ranged(  # gym: None, the env's own
+        Number(low=1, integer=True, none="the env's max_episode_steps"), MISSING
+    )
+    # a Gymnasium id, "module:Id" allowed
+    id: str = ranged(Unranged("a Gymnasium id, checked when Gymnasium makes it"), MISSING)
+    # passed to gymnasium.make
+    kwargs: dict[str, Any] = ranged(
+        Unranged("passed to gymnasium.make, which checks them"), default_factory=dict
+    )
+    # observations standardised (start controller's statistics)
+    standardize: bool = ranged(BOOL, MISSING)
+    # start observations they come from (0: one batch's)
+    standardize_samples: int = ranged(
+        Number(low=0, integer=True, why="0: one batch's steps"), MISSING
+    )
 
 
 def _importable(schema: type) -> type:
@@ -197,8 +132,9 @@ def _importable(schema: type) -> type:
 
 def task_schema(name: str, params: type) -> type:
     """A :class:`TaskConf` with one required field per constant of the env's ``params``
-    dataclass (its type; tuples as lists), so that a task's constants are declared where the
-    env defines them and valued in its YAML (a test checks the YAML against the defaults)."""
+    dataclass (its type, tuples as lists, and its range), so that a task's constants are
+    declared where the env defines them and valued in its YAML (a test checks the YAML against
+    the defaults)."""
     hints = typing.get_type_hints(params)
     own = {f.name for f in dataclasses.fields(TaskConf)}
     schema_fields = []
@@ -208,7 +144,10 @@ def task_schema(name: str, params: type) -> type:
         kind = hints[constant.name]
         if typing.get_origin(kind) is tuple:
             kind = list[typing.get_args(kind)[0]]
-        schema_fields.append((constant.name, kind, field(default=MISSING)))
+        # the range declared on the env's constant is the key's
+        schema_fields.append(
+            (constant.name, kind, field(default=MISSING, metadata=constant.metadata))
+        )
     return _importable(dataclasses.make_dataclass(name, schema_fields, bases=(TaskConf,)))
 
 
@@ -218,40 +157,83 @@ LQRTaskConf = task_schema("LQRTaskConf", LQRParams)
 
 @dataclass
 class TetherballTaskConf(TaskConf):
-    keep_episodes: int = MISSING  # contextual REPS fits on the last this many episodes
-    demonstrations: int = MISSING  # imitation start: scripted demos in random contexts
-    exploration: float = MISSING  # initial policy std, as a fraction of the demos' weight std
-    nthread: int = MISSING  # mujoco.rollout threads
-    standardize: bool = True  # contexts standardised before the reducers
-    standardize_samples: int = 2000  # start contexts their mean and std come from
-    min_window: int = MISSING  # the first refit waits until the window holds this many turns
-    params: dict[str, Any] = field(default_factory=dict)  # TetherballParams overrides
+    # contextual REPS fits on the last this many episodes
+    keep_episodes: int = ranged(POSITIVE_INTEGER, MISSING)
+    # imitation start: scripted demos in random contexts
+    demonstrations: int = ranged(POSITIVE_INTEGER, MISSING)
+    # initial policy std, as a fraction of the demos' weight std
+    exploration: float = ranged(POSITIVE, MISSING)
+    nthread: int = ranged(THREADS, MISSING)  # mujoco.rollout threads
+    standardize: bool = ranged(BOOL, True)  # contexts standardised before the reducers
+    # start contexts their mean and std come from
+    standardize_samples: int = ranged(POSITIVE_INTEGER, 2000)
+    # the first refit waits until the window holds this many turns
+    min_window: int = ranged(POSITIVE_INTEGER, MISSING)
+    # TetherballParams overrides
+    params: dict[str, Any] = ranged(
+        Unranged("TetherballParams fields, checked by TetherballParams.from_kwargs"),
+        default_factory=dict,
+    )
+
+
+@dataclass
+class TaskKind:
+    """One task of the registry :data:`TASKS`: its schema (stored as ``task/base_<name>``), the
+    env params whose relations :func:`check_relations` asks the env to check, and its maker,
+    which :mod:`rwdr.tasks` registers (``make(cfg.task, device) -> Task``)."""
+
+    schema: type
+    params: type | None = None
+    make: Any = None
+
+
+TASKS.update(
+    pixelworld=TaskKind(PixelWorldTaskConf, PixelWorldParams),
+    gym=TaskKind(GymTaskConf),
+    lqr=TaskKind(LQRTaskConf, LQRParams),
+    tetherball=TaskKind(TetherballTaskConf),
+)
 
 
 @dataclass
 class ReducerConf:
-    name: str = MISSING
-    explained_variance: float = MISSING
-    dims_rule: str = MISSING  # one of DIMS_RULES (docs/method.md, "Dimension rules")
-    controller_kl_fraction: float = 0.1  # controller rule: kept subspace within this x kl_bound
-    controller_share: float = 0.95  # share, union: of the controller's whitened mean variance kept
-    dims_patience: int = 3  # hysteresis: refits in a row asking for fewer dims before n falls
-    weighting: str = "rows"  # rwpca: rows (the paper's Cov(D Phi)) | cov
-    max_components: int | None = None
-    landmarks: int = 1000  # kpca
-    bandwidth: float | None = None  # kpca; None = median heuristic
-    pretrain_samples: int = 0  # pre_pca: samples of the initial controller
-    k: int | None = None  # cmi: features kept; None = the dimension PCA finds on the first batch
-    bins: int = 8  # cmi: discretisation of features and return
+    name: str = ranged(OneOf(REDUCERS), MISSING)
+    explained_variance: float = ranged(FRACTION, MISSING)
+    # one of DIMS_RULES (docs/method.md, "Dimension rules")
+    dims_rule: str = ranged(OneOf(DIMS_RULES), MISSING)
+    # controller rule: kept subspace within this x kl_bound
+    controller_kl_fraction: float = ranged(POSITIVE, 0.1)
+    # share, union: of the controller's whitened mean variance kept
+    controller_share: float = ranged(FRACTION, 0.95)
+    # hysteresis: refits in a row asking for fewer dims before n falls
+    dims_patience: int = ranged(POSITIVE_INTEGER, 3)
+    weighting: str = ranged(OneOf(WEIGHTINGS), "rows")  # rwpca: rows (the paper's Cov(D Phi)) | cov
+    max_components: int | None = ranged(Number(low=1, integer=True, none="no cap"), None)
+    landmarks: int = ranged(POSITIVE_INTEGER, 1000)  # kpca
+    # kpca; None = median heuristic
+    bandwidth: float | None = ranged(
+        Number(low=0, low_open=True, none="the median heuristic"), None
+    )
+    # pre_pca: samples of the initial controller
+    pretrain_samples: int = ranged(Number(low=0, integer=True, why="0: one batch's steps"), 0)
+    # cmi: features kept; None = the dimension PCA finds on the first batch
+    k: int | None = ranged(
+        Number(low=1, integer=True, none="the dimension PCA finds on the first batch"), None
+    )
+    # cmi: discretisation of features and return
+    bins: int = ranged(Number(low=2, integer=True, why="one bin carries no information"), 8)
 
 
 def options_schema(name: str, options: type) -> type:
-    """A mutable schema with the fields, types and defaults of a frozen options dataclass, so
-    that Hydra can override each field while the dataclass stays their one home."""
+    """A mutable schema with the fields, types, ranges and defaults of a frozen options
+    dataclass, so that Hydra can override each field while the dataclass stays their one home."""
     hints = typing.get_type_hints(options)
     schema = dataclasses.make_dataclass(
         name,
-        [(f.name, hints[f.name], field(default=f.default)) for f in dataclasses.fields(options)],
+        [
+            (f.name, hints[f.name], field(default=f.default, metadata=f.metadata))
+            for f in dataclasses.fields(options)
+        ],
     )
     return _importable(schema)
 
@@ -261,43 +243,61 @@ DualSolverConf = options_schema("DualSolverConf", DualSolverOptions)
 
 @dataclass
 class AlgoConf:
-    name: str = MISSING
-    epsilon: float = MISSING  # KL bound (REPS)
-    advantage: str = "return_to_go"  # return_to_go | bellman (REPS step-based)
-    ridge: float = 1e-3  # on v, standardised features (docs/method.md, "Hazards")
-    standardize: bool = True  # psi standardised, returns scaled in the dual (method.md "Hazards")
-    time_features: bool = True  # t/T, (t/T)^2, (t/T)^3 in psi (docs/method.md, "Hazards")
-    beta: float = 10.0  # RWR temperature
+    name: str = ranged(OneOf(ALGORITHMS), MISSING)
+    epsilon: float = ranged(POSITIVE, MISSING)  # KL bound (REPS; reps: below log N, validate())
+    # return_to_go | bellman (REPS step-based)
+    advantage: str = ranged(OneOf(ADVANTAGES), "return_to_go")
+    # on v, standardised features (docs/method.md, "Hazards")
+    ridge: float = ranged(Number(low=0, why=NO_UPDATE), 1e-3)
+    # psi standardised, returns scaled in the dual (method.md "Hazards")
+    standardize: bool = ranged(BOOL, True)
+    # t/T, (t/T)^2, (t/T)^3 in psi (docs/method.md, "Hazards")
+    time_features: bool = ranged(BOOL, True)
+    beta: float = ranged(POSITIVE, 10.0)  # RWR temperature
     solver: DualSolverConf = field(default_factory=DualSolverConf)  # how the dual is minimised
 
 
 @dataclass
 class PolicyConf:
-    covariance: str = "diag"  # diag | full
-    init_std: float = 1.0  # paper: identity covariance
-    ridge: float = 1e-8  # weighted least squares, relative
-    min_std: float = 1e-6
-    trust_region: bool = True  # project the refit onto KL(new || old) <= kl_bound
-    kl_bound: float = MISSING  # conf/config.yaml: ${algo.epsilon}
-    max_entropy_drop: float | None = None  # nats per iteration (MORE's entropy bound); None: off
-    projection_ridge: float = 1e-10  # old controller -> new features least squares, relative
+    covariance: str = ranged(OneOf(COVARIANCE_TYPES), "diag")  # diag | full
+    init_std: float = ranged(POSITIVE, 1.0)  # paper: identity covariance
+    ridge: float = ranged(Number(low=0, why=NO_UPDATE), 1e-8)  # weighted least squares, relative
+    # 0: a refit that interpolates its samples (as many as coefficients: tetherball's 20
+    # demonstrations for 21) leaves a zero residual std, so Sigma is singular
+    min_std: float = ranged(
+        Number(
+            low=0,
+            low_open=True,
+            why="the std floor: 0 lets Sigma turn singular, NaN skips every update",
+        ),
+        1e-6,
+    )
+    trust_region: bool = ranged(BOOL, True)  # project the refit onto KL(new || old) <= kl_bound
+    kl_bound: float = ranged(POSITIVE, MISSING)  # conf/config.yaml: ${algo.epsilon}
+    # nats per iteration (MORE's entropy bound); None: off
+    max_entropy_drop: float | None = ranged(Number(low=0, low_open=True, none="off"), None)
+    # old controller -> new features least squares, relative
+    projection_ridge: float = ranged(NON_NEGATIVE, 1e-10)
 
 
 @dataclass
 class EvalConf:
-    episodes: int = 1000  # noise-free evaluation episodes (paper)
-    every: int = 5  # iterations between evaluations; the last iteration is always evaluated
-    at_start: bool = True  # also evaluate the start controller (row 0 of metrics.csv)
+    episodes: int = ranged(POSITIVE_INTEGER, 1000)  # noise-free evaluation episodes (paper)
+    # iterations between evaluations; the last iteration is always evaluated
+    every: int = ranged(POSITIVE_INTEGER, 5)
+    at_start: bool = ranged(BOOL, True)  # also evaluate the start controller (row 0 of metrics.csv)
 
 
 @dataclass
 class LogConf:
-    tensorboard: bool = True
-    components_every: int = 5  # component images also every this many iterations (0: at evals)
-    components_shown: int = 8
-    video_every: int = 2  # evaluations between filmstrips of an evaluation episode (0: off)
-    video_frames: int = 16
-    progress: bool = True
+    tensorboard: bool = ranged(BOOL, True)
+    # component images also every this many iterations (0: at evals)
+    components_every: int = ranged(Number(low=0, integer=True, why="0: at the evaluations only"), 5)
+    components_shown: int = ranged(POSITIVE_INTEGER, 8)
+    # evaluations between filmstrips of an evaluation episode (0: off)
+    video_every: int = ranged(Number(low=0, integer=True, why="0: off"), 2)
+    video_frames: int = ranged(POSITIVE_INTEGER, 16)
+    progress: bool = ranged(BOOL, True)
 
 
 @dataclass
@@ -305,22 +305,31 @@ class BaselineConf:
     """``none`` (the REPS learner) or ``ddpg`` (TorchRL DDPG on the raw features;
     docs/method.md, "Baselines")."""
 
-    name: str = "none"
-    actor_lr: float = 1e-4
-    critic_lr: float = 1e-3
-    critic_weight_decay: float = 1e-2
-    gamma: float = 0.99
-    tau: float = 0.001
-    batch_size: int = 64
-    buffer_size: int = 1_000_000
-    hidden: list[int] = field(default_factory=lambda: [400, 300])
-    ou_theta: float = 0.15
-    ou_sigma: float = 0.2
-    updates_per_step: float = 1.0  # update-to-data ratio (Lillicrap et al.: 1)
-    warmup_steps: int = 0  # steps collected before the first update
-    compact_observations: str = "auto"  # auto, true or false: int8 observations in the replay
-    fused_adam: bool = True  # torch's fused CPU/GPU Adam kernel (the same update, fewer passes)
-    flush_denormal: bool = True  # subnormal floats as 0 during a DDPG run (x86 CPUs)
+    name: str = ranged(OneOf(BASELINES), "none")
+    actor_lr: float = ranged(POSITIVE, 1e-4)
+    critic_lr: float = ranged(POSITIVE, 1e-3)
+    critic_weight_decay: float = ranged(NON_NEGATIVE, 1e-2)
+    gamma: float = ranged(Number(low=0, high=1, why="a discount"), 0.99)
+    tau: float = ranged(
+        Number(low=0, high=1, low_open=True, why="0: the target networks never move"), 0.001
+    )
+    batch_size: int = ranged(POSITIVE_INTEGER, 64)
+    buffer_size: int = ranged(POSITIVE_INTEGER, 1_000_000)
+    hidden: list[int] = ranged(
+        Items(POSITIVE_INTEGER, why="the hidden layers' widths"), default_factory=lambda: [400, 300]
+    )
+    ou_theta: float = ranged(NON_NEGATIVE, 0.15)
+    ou_sigma: float = ranged(NON_NEGATIVE, 0.2)
+    # update-to-data ratio (Lillicrap et al.: 1)
+    updates_per_step: float = ranged(
+        Number(low=0, low_open=True, why="0: no update ever runs"), 1.0
+    )
+    warmup_steps: int = ranged(COUNT, 0)  # steps collected before the first update
+    # auto, true or false: int8 observations in the replay
+    compact_observations: str = ranged(OneOf(("auto", "true", "false"), any_case=True), "auto")
+    # torch's fused CPU/GPU Adam kernel (the same update, fewer passes)
+    fused_adam: bool = ranged(BOOL, True)
+    flush_denormal: bool = ranged(BOOL, True)  # subnormal floats as 0 during a DDPG run (x86 CPUs)
 
 
 @dataclass
@@ -332,212 +341,24 @@ class Config:
     policy: PolicyConf = field(default_factory=PolicyConf)
     eval: EvalConf = field(default_factory=EvalConf)
     log: LogConf = field(default_factory=LogConf)
-    seed: int = 0
-    trials: int = 1  # seeds seed .. seed+trials-1 in lockstep in one process (rwdr.lockstep)
-    device: str = "cpu"
-    threads: int = 1  # torch CPU threads (see conf/config.yaml)
-    iterations: int = 50  # at most; see stop_on_convergence
-    kl_stop: float = 0.1  # docs/method.md, Algorithm 1 step 7
-    stop_on_convergence: bool = False
-    method: str = "custom"  # a Fig. 4 method name when set through the method group
-    skip_finished: bool = False  # a run folder with summary.json is not run again (sweeps)
-    resume: bool = False  # continue the run folder's last checkpoint.pt (if any)
-
-
-POSITIVE_INTEGER = Number(low=1, integer=True)
-COUNT = Number(low=0, integer=True)
-POSITIVE = Number(low=0, low_open=True)
-NON_NEGATIVE = Number(low=0)
-FINITE = Number()
-FRACTION = Number(low=0, high=1, low_open=True)
-UNIT = Number(low=0, high=1)  # a coordinate of the unit square
-SEED = Number(low=0, high=2**32, high_open=True, integer=True, why="NumPy's seed range")
-# at least 2: the defaults (tetherball's task.nthread=2) must run on a one-CPU machine too
-CPUS = max(os.cpu_count() or 1, 2)
-THREADS = Number(low=1, high=CPUS, integer=True, why="the CPUs here; more would only contend")
-BOOL = Unranged("true or false: Hydra checks the type")
-PERIOD = Number(low=2, why="steps; a sinusoid sampled once a step needs 2 or more")
-NO_UPDATE = "NaN or inf would skip every update"
-
-# What each key of each schema allows: validate() checks it, and the catalogue test derives an
-# invalid value of every key from it. A key any value is valid for says why (Unranged), so that
-# a new key without an entry fails that test. A subclass's entry wins over its base's.
-RANGES: dict[type, dict[str, Number | Items | OneOf | Unranged]] = {
-    Config: {
-        "seed": SEED,
-        "device": Unranged("cpu or cuda[:N], checked with the CUDA devices present"),
-        "threads": THREADS,
-        "trials": POSITIVE_INTEGER,
-        "iterations": POSITIVE_INTEGER,
-        "kl_stop": POSITIVE,
-        "stop_on_convergence": BOOL,
-        "method": Unranged(
+    seed: int = ranged(SEED, 0)
+    # seeds seed .. seed+trials-1 in lockstep in one process (rwdr.lockstep)
+    trials: int = ranged(POSITIVE_INTEGER, 1)
+    device: str = ranged(Unranged("cpu or cuda[:N], checked with the CUDA devices present"), "cpu")
+    threads: int = ranged(THREADS, 1)  # torch CPU threads (see conf/config.yaml)
+    iterations: int = ranged(POSITIVE_INTEGER, 50)  # at most; see stop_on_convergence
+    kl_stop: float = ranged(POSITIVE, 0.1)  # docs/method.md, Algorithm 1 step 7
+    stop_on_convergence: bool = ranged(BOOL, False)
+    method: str = ranged(
+        Unranged(
             "set by +method=<preset> (Hydra refuses another); checked against "
             "reducer= and baseline= by check_overrides_apply"
         ),
-        "skip_finished": BOOL,
-        "resume": BOOL,
-    },
-    TaskConf: {
-        "name": OneOf(TASKS),
-        "episodes": POSITIVE_INTEGER,
-        "horizon": POSITIVE_INTEGER,
-        "refit_episodes": OneOf(EPISODE_SELECTIONS),
-    },
-    DistractorConf: {
-        "dims": COUNT,
-        "kind": OneOf(DISTRACTOR_KINDS),
-        "scale": POSITIVE,
-        "rotate": BOOL,
-        "rotation_seed": SEED,
-        "min_period": PERIOD,
-        "max_period": PERIOD,
-    },
-    GymTaskConf: {
-        "horizon": Number(low=1, integer=True, none="the env's max_episode_steps"),
-        "id": Unranged("a Gymnasium id, checked when Gymnasium makes it"),
-        "kwargs": Unranged("passed to gymnasium.make, which checks them"),
-        "standardize": BOOL,
-        "standardize_samples": Number(low=0, integer=True, why="0: one batch's steps"),
-    },
-    PixelWorldTaskConf: {
-        "coin": Items(UNIT, length=2, why="an (x, y) point of the unit square"),
-        "goal": Items(UNIT, length=2, why="an (x, y) point of the unit square"),
-        "reach_radius": POSITIVE,
-        "wall_y": Number(low=0, high=1, low_open=True, high_open=True),
-        "hole_width": Number(low=0, high=1, low_open=True),
-        "hole_speed": FINITE,
-        "max_speed": POSITIVE,
-        "start_margin": Number(low=0, high=0.5, high_open=True, why="the start band's half-width"),
-        "cell_size": POSITIVE,
-        "grid_size": POSITIVE_INTEGER,
-        "pickup_reward": FINITE,
-        "delivery_reward": FINITE,
-        "penalty": FINITE,
-        "background_value": FINITE,
-        "wall_value": FINITE,
-        "agent_value": FINITE,
-        "goal_value": FINITE,
-        "coin_value": FINITE,
-        "pixel_noise": NON_NEGATIVE,
-    },
-    LQRTaskConf: {
-        "state_dim": POSITIVE_INTEGER,
-        "action_dim": POSITIVE_INTEGER,
-        "redundant_features": COUNT,
-        "feature_noise": NON_NEGATIVE,
-        "action_cost": NON_NEGATIVE,
-        "init_range": POSITIVE,
-        "max_action": POSITIVE,
-        "dt": POSITIVE,
-        "mixing_seed": SEED,
-        "irrelevant_dim": COUNT,
-        "irrelevant_features": COUNT,
-        "walk_std": NON_NEGATIVE,
-    },
-    TetherballTaskConf: {
-        "keep_episodes": POSITIVE_INTEGER,
-        "demonstrations": POSITIVE_INTEGER,
-        "exploration": POSITIVE,
-        "nthread": THREADS,
-        "standardize": BOOL,
-        "standardize_samples": POSITIVE_INTEGER,
-        "min_window": POSITIVE_INTEGER,
-        "params": Unranged("TetherballParams fields, checked by TetherballParams.from_kwargs"),
-    },
-    ReducerConf: {
-        "name": OneOf(REDUCERS),
-        "explained_variance": FRACTION,
-        "dims_rule": OneOf(DIMS_RULES),
-        "controller_kl_fraction": POSITIVE,
-        "controller_share": FRACTION,
-        "dims_patience": POSITIVE_INTEGER,
-        "weighting": OneOf(WEIGHTINGS),
-        "max_components": Number(low=1, integer=True, none="no cap"),
-        "landmarks": POSITIVE_INTEGER,
-        "bandwidth": Number(low=0, low_open=True, none="the median heuristic"),
-        "pretrain_samples": Number(low=0, integer=True, why="0: one batch's steps"),
-        "k": Number(low=1, integer=True, none="the dimension PCA finds on the first batch"),
-        "bins": Number(low=2, integer=True, why="one bin carries no information"),
-    },
-    AlgoConf: {
-        "name": OneOf(ALGORITHMS),
-        "epsilon": POSITIVE,  # reps: also below log N, see validate()
-        "advantage": OneOf(ADVANTAGES),
-        "ridge": Number(low=0, why=NO_UPDATE),
-        "standardize": BOOL,
-        "time_features": BOOL,
-        "beta": POSITIVE,
-    },
-    DualSolverConf: {  # as DualSolverOptions checks them (eta_min < eta_max: validate())
-        "max_iter": POSITIVE_INTEGER,
-        "max_restarts": COUNT,
-        "tolerance_grad": NON_NEGATIVE,
-        "tolerance_change": NON_NEGATIVE,
-        "history_size": POSITIVE_INTEGER,
-        "eta_min": POSITIVE,
-        "eta_max": POSITIVE,
-        "precondition": BOOL,
-        "recondition": BOOL,
-        "convergence_tol": NON_NEGATIVE,
-        "max_kl_violation": NON_NEGATIVE,
-    },
-    PolicyConf: {
-        "covariance": OneOf(COVARIANCE_TYPES),
-        "init_std": POSITIVE,
-        "ridge": Number(low=0, why=NO_UPDATE),
-        # 0: a refit that interpolates its samples (as many as coefficients: tetherball's 20
-        # demonstrations for 21) leaves a zero residual std, so Sigma is singular
-        "min_std": Number(
-            low=0,
-            low_open=True,
-            why="the std floor: 0 lets Sigma turn singular, NaN skips every update",
-        ),
-        "trust_region": BOOL,
-        "kl_bound": POSITIVE,
-        "max_entropy_drop": Number(low=0, low_open=True, none="off"),
-        "projection_ridge": NON_NEGATIVE,
-    },
-    EvalConf: {
-        "episodes": POSITIVE_INTEGER,
-        "every": POSITIVE_INTEGER,
-        "at_start": BOOL,
-    },
-    LogConf: {
-        "tensorboard": BOOL,
-        "components_every": Number(low=0, integer=True, why="0: at the evaluations only"),
-        "components_shown": POSITIVE_INTEGER,
-        "video_every": Number(low=0, integer=True, why="0: off"),
-        "video_frames": POSITIVE_INTEGER,
-        "progress": BOOL,
-    },
-    BaselineConf: {
-        "name": OneOf(BASELINES),
-        "actor_lr": POSITIVE,
-        "critic_lr": POSITIVE,
-        "critic_weight_decay": NON_NEGATIVE,
-        "gamma": Number(low=0, high=1, why="a discount"),
-        "tau": Number(low=0, high=1, low_open=True, why="0: the target networks never move"),
-        "batch_size": POSITIVE_INTEGER,
-        "buffer_size": POSITIVE_INTEGER,
-        "hidden": Items(POSITIVE_INTEGER, why="the hidden layers' widths"),
-        "ou_theta": NON_NEGATIVE,
-        "ou_sigma": NON_NEGATIVE,
-        "updates_per_step": Number(low=0, low_open=True, why="0: no update ever runs"),
-        "warmup_steps": COUNT,
-        "compact_observations": OneOf(("auto", "true", "false"), any_case=True),
-        "fused_adam": BOOL,
-        "flush_denormal": BOOL,
-    },
-}
-
-
-def range_of(schema: type, key: str) -> Number | Items | OneOf | Unranged:
-    """What ``key`` of ``schema`` allows (its own entry, else its nearest base's)."""
-    for cls in schema.__mro__:
-        if key in RANGES.get(cls, {}):
-            return RANGES[cls][key]
-    raise KeyError(f"{schema.__name__}.{key} has no entry in rwdr.config.RANGES")
+        "custom",
+    )  # a Fig. 4 method name when set through the method group
+    # a run folder with summary.json is not run again (sweeps)
+    skip_finished: bool = ranged(BOOL, False)
+    resume: bool = ranged(BOOL, False)  # continue the run folder's last checkpoint.pt (if any)
 
 
 def register_configs() -> None:
@@ -547,10 +368,8 @@ def register_configs() -> None:
         OmegaConf.register_new_resolver("rwdr_job_subdir", job_subdir)
     store = ConfigStore.instance()
     store.store(name="base_config", node=Config)
-    store.store(group="task", name="base_pixelworld", node=PixelWorldTaskConf)
-    store.store(group="task", name="base_gym", node=GymTaskConf)
-    store.store(group="task", name="base_lqr", node=LQRTaskConf)
-    store.store(group="task", name="base_tetherball", node=TetherballTaskConf)
+    for name, kind in TASKS.items():
+        store.store(group="task", name=f"base_{name}", node=kind.schema)
     store.store(group="reducer", name="base_reducer", node=ReducerConf)
     store.store(group="algo", name="base_algo", node=AlgoConf)
     store.store(group="baseline", name="base_baseline", node=BaselineConf)
@@ -758,28 +577,12 @@ def check_relations(cfg: DictConfig) -> None:
             "none with task=tetherball (DDPG explores per step; a turn is one episodic action)",
             baseline.name,
         )
-    if task.name == "lqr":
-        _require(
-            task.action_dim == task.state_dim,
-            "task.action_dim",
-            f"task.state_dim={task.state_dim} (x' = x + dt u)",
-            task.action_dim,
-        )
-        _require(
-            task.irrelevant_dim > 0 or task.irrelevant_features == 0,
-            "task.irrelevant_features",
-            "0 with task.irrelevant_dim=0 (no walk for them to show)",
-            task.irrelevant_features,
-        )
-    if task.name == "pixelworld":
-        room = min(task.wall_y, 1 - task.wall_y)
-        _require(
-            task.start_margin <= room,
-            "task.start_margin",
-            f"at most {room:.3g}, the wall's distance to the nearer edge (the band of no start "
-            "|y - task.wall_y| < task.start_margin must lie in the square)",
-            task.start_margin,
-        )
+    env_params = TASKS[task.name].params
+    if env_params is not None:  # the env's own relations between its constants
+        try:
+            env_params.from_mapping(OmegaConf.to_container(task)).check_relations("task.")
+        except ValueError as error:
+            raise ConfigError(str(error)) from None
     if baseline.name == "ddpg":
         for key in ("batch_size", "warmup_steps"):  # updates wait until the buffer holds both
             _require(

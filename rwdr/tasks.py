@@ -14,7 +14,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import EnvBase
 
 import rwdr.envs  # noqa: F401  (registers rwdr/PixelWorld-v0)
-from rwdr.config import ConfigError
+from rwdr.config import TASKS, ConfigError
 from rwdr.envs.distractors import DistractedEnv, DistractedPolicy, DistractorParams
 from rwdr.envs.gym_batch import GymBatchEnv
 from rwdr.envs.lqr import LQRParams, RedundantLQREnv
@@ -55,15 +55,21 @@ class Task:
 
 
 def make_task(cfg: DictConfig, device: torch.device) -> Task:
-    maker = {
-        "pixelworld": _pixelworld,
-        "lqr": _lqr,
-        "gym": _gymnasium,
-        "tetherball": _tetherball,
-    }[cfg.name]
+    """The task ``cfg.name`` of the registry ``rwdr.config.TASKS``, with its distractors."""
+    maker = TASKS[cfg.name].make
     task = maker(cfg, device)
     task.refit_episodes = cfg.get("refit_episodes", task.refit_episodes)
     return with_distractors(task, cfg)
+
+
+def _makes(name: str):
+    """Register the decorated function as the maker of task ``name`` in ``rwdr.config.TASKS``."""
+
+    def register(maker: Callable) -> Callable:
+        TASKS[name].make = maker
+        return maker
+
+    return register
 
 
 def with_distractors(task: Task, cfg: DictConfig) -> Task:
@@ -82,6 +88,7 @@ def with_distractors(task: Task, cfg: DictConfig) -> Task:
     return task
 
 
+@_makes("pixelworld")
 def _pixelworld(cfg: DictConfig, device) -> Task:
     params = PixelWorldParams.from_mapping(OmegaConf.to_container(cfg))
     return Task(
@@ -108,6 +115,7 @@ def _pixelworld_episode(params, device, policy, seed: int, frames: int) -> np.nd
     return np.stack([image_to_rgb(observations[i].reshape(shape), params, scale=4) for i in picked])
 
 
+@_makes("lqr")
 def _lqr(cfg: DictConfig, device) -> Task:
     params = LQRParams.from_mapping(OmegaConf.to_container(cfg))
     return Task(
@@ -216,6 +224,7 @@ def gym_horizon(env_id: str, horizon: int | None, kwargs: dict) -> int:
     return int(horizon)
 
 
+@_makes("gym")
 def _gymnasium(cfg: DictConfig, device) -> Task:
     kwargs = OmegaConf.to_container(cfg.kwargs)
     horizon = gym_horizon(cfg.id, cfg.horizon, kwargs)
@@ -244,6 +253,7 @@ def _gymnasium(cfg: DictConfig, device) -> Task:
     )
 
 
+@_makes("tetherball")
 def _tetherball(cfg: DictConfig, device) -> Task:
     from rwdr.envs.tetherball.batched import TetherballBatchEnv  # imports MuJoCo
     from rwdr.envs.tetherball.model import TetherballParams

@@ -1,9 +1,9 @@
 """The config catalogue, generated from the schema: every key of every option of every config
-group has a declared range (``rwdr.config.RANGES``) or says why any value is valid, and
-``validate`` refuses a value outside that range with one line naming the key. The keys come from
-the structured-config schemas in Hydra's ConfigStore and the options from ``conf/``, so a new
-key or option without a decision fails here. In-process (compose, then validate); a few cases
-go through ``python -m rwdr.train`` for the exit status, stderr and the files left behind."""
+group has a range declared on its field (``rwdr.ranges.ranged``) or says why any value is valid,
+and ``validate`` refuses a value outside that range with one line naming the key. The keys come
+from the structured-config schemas in Hydra's ConfigStore and the options from ``conf/``, so a
+new key or option without a decision fails here. In-process (compose, then validate); a few
+cases go through ``python -m rwdr.train`` for the exit status, stderr and the files left behind."""
 
 from __future__ import annotations
 
@@ -24,6 +24,7 @@ from rwdr import config
 from rwdr.config import ConfigError, Items, Number, OneOf, Unranged, range_of, validate
 from rwdr.errors import one_line
 from rwdr.objectives import REPS
+from rwdr.ranges import RANGE
 from tests.support.cli import ROOT, TINY_PIXELWORLD, rwdr_train
 
 CONF = ROOT / "conf"
@@ -91,7 +92,7 @@ def test_the_schemas_are_the_ones_expected():
 
 
 def test_every_key_of_every_schema_has_a_decided_range():
-    """A new key fails here until RANGES says what it allows (or why anything goes); a number
+    """A new key fails here until its field says what it allows (or why anything goes); a number
     or list is never left unranged, a choice is a str."""
     undecided, wrong = [], []
     for schema in stored_schemas():
@@ -109,13 +110,16 @@ def test_every_key_of_every_schema_has_a_decided_range():
                 wrong.append(f"{schema.__name__}.{name}: a choice of a {kind}")
             if isinstance(allowed, Unranged) and not allowed.reason:
                 wrong.append(f"{schema.__name__}.{name}: unranged without a reason")
-    assert not undecided, f"keys with no entry in rwdr.config.RANGES: {sorted(undecided)}"
+    assert not undecided, f"keys that declare no range (rwdr.ranges.ranged): {sorted(undecided)}"
     assert not wrong, wrong
 
 
-def test_no_range_names_a_key_that_does_not_exist():
-    for schema, entries in config.RANGES.items():
-        assert set(entries) <= set(leaf_fields(schema)), schema.__name__
+def test_no_range_is_declared_on_a_nested_schema():
+    for schema in stored_schemas():
+        hints = typing.get_type_hints(schema)
+        for f in dataclasses.fields(schema):
+            if dataclasses.is_dataclass(hints[f.name]):
+                assert RANGE not in f.metadata, f"{schema.__name__}.{f.name}"
 
 
 # -- every option of every group: the defaults pass, every value outside a range fails --------

@@ -26,6 +26,15 @@ from rwdr.objectives.equations import (
     reps_weights,
     sample_kl,
 )
+from rwdr.ranges import (
+    BOOL,
+    COUNT,
+    NON_NEGATIVE,
+    POSITIVE,
+    POSITIVE_INTEGER,
+    check_fields,
+    ranged,
+)
 
 _RETURN_CONST_TOL = 1e-12
 
@@ -224,29 +233,21 @@ class DualSolverOptions:
         ValueError: max_iter must be a positive integer, got 0
     """
 
-    max_iter: int = 100
-    max_restarts: int = 5
-    tolerance_grad: float = 1e-9
-    tolerance_change: float = 1e-14
-    history_size: int = 100
-    eta_min: float = 1e-10
-    eta_max: float = 1e10
-    precondition: bool = True
-    recondition: bool = True
-    convergence_tol: float = 1e-6
-    max_kl_violation: float = 0.1
+    max_iter: int = ranged(POSITIVE_INTEGER, 100)
+    max_restarts: int = ranged(COUNT, 5)
+    tolerance_grad: float = ranged(NON_NEGATIVE, 1e-9)
+    tolerance_change: float = ranged(NON_NEGATIVE, 1e-14)
+    history_size: int = ranged(POSITIVE_INTEGER, 100)
+    eta_min: float = ranged(POSITIVE, 1e-10)
+    eta_max: float = ranged(POSITIVE, 1e10)
+    precondition: bool = ranged(BOOL, True)
+    recondition: bool = ranged(BOOL, True)
+    convergence_tol: float = ranged(NON_NEGATIVE, 1e-6)
+    max_kl_violation: float = ranged(NON_NEGATIVE, 0.1)
 
     def __post_init__(self) -> None:
-        for name in ("max_iter", "history_size"):
-            if not (isinstance(getattr(self, name), int) and getattr(self, name) > 0):
-                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
-        if not (isinstance(self.max_restarts, int) and self.max_restarts >= 0):
-            raise ValueError(f"max_restarts must be an integer >= 0, got {self.max_restarts}")
-        for name in ("tolerance_grad", "tolerance_change", "convergence_tol", "max_kl_violation"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {value}")
-        if not (0 < self.eta_min < self.eta_max < math.inf):
+        check_fields(self)
+        if not self.eta_min < self.eta_max:
             raise ValueError(
                 f"eta_min and eta_max must satisfy 0 < eta_min < eta_max < inf, got "
                 f"{self.eta_min} and {self.eta_max}"
