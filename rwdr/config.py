@@ -1,7 +1,8 @@
 """Structured configs: the types Hydra checks, and the value checks it cannot express.
 
-The values live in ``conf/`` (YAML); these dataclasses only declare each key and its type, so a
-key that is misspelt or a value of the wrong type fails when Hydra composes the config. What
+The values live in ``conf/`` (YAML), each with its reason; these dataclasses declare each key,
+its type and its range, and hold a default only for a key no YAML sets (one place per value),
+so a key that is misspelt or a value of the wrong type fails when Hydra composes the config. What
 each key's value may be is declared once, on its field (:func:`rwdr.ranges.ranged`; a task's
 constants on the env's params); :func:`validate` checks every key against it and then the
 relations between keys, with one line naming the key.
@@ -164,9 +165,9 @@ class TetherballTaskConf(TaskConf):
     # initial policy std, as a fraction of the demos' weight std
     exploration: float = ranged(POSITIVE, MISSING)
     nthread: int = ranged(THREADS, MISSING)  # mujoco.rollout threads
-    standardize: bool = ranged(BOOL, True)  # contexts standardised before the reducers
+    standardize: bool = ranged(BOOL, MISSING)  # contexts standardised before the reducers
     # start contexts their mean and std come from
-    standardize_samples: int = ranged(POSITIVE_INTEGER, 2000)
+    standardize_samples: int = ranged(POSITIVE_INTEGER, MISSING)
     # the first refit waits until the window holds this many turns
     min_window: int = ranged(POSITIVE_INTEGER, MISSING)
     # TetherballParams overrides
@@ -259,9 +260,9 @@ class AlgoConf:
 
 @dataclass
 class PolicyConf:
-    covariance: str = ranged(OneOf(COVARIANCE_TYPES), "diag")  # diag | full
-    init_std: float = ranged(POSITIVE, 1.0)  # paper: identity covariance
-    ridge: float = ranged(Number(low=0, why=NO_UPDATE), 1e-8)  # weighted least squares, relative
+    covariance: str = ranged(OneOf(COVARIANCE_TYPES), MISSING)  # diag | full
+    init_std: float = ranged(POSITIVE, MISSING)  # paper: identity covariance
+    ridge: float = ranged(Number(low=0, why=NO_UPDATE), MISSING)  # weighted least squares, relative
     # 0: a refit that interpolates its samples (as many as coefficients: tetherball's 20
     # demonstrations for 21) leaves a zero residual std, so Sigma is singular
     min_std: float = ranged(
@@ -272,64 +273,67 @@ class PolicyConf:
         ),
         1e-6,
     )
-    trust_region: bool = ranged(BOOL, True)  # project the refit onto KL(new || old) <= kl_bound
+    trust_region: bool = ranged(BOOL, MISSING)  # project the refit onto KL(new || old) <= kl_bound
     kl_bound: float = ranged(POSITIVE, MISSING)  # conf/config.yaml: ${algo.epsilon}
     # nats per iteration (MORE's entropy bound); None: off
-    max_entropy_drop: float | None = ranged(Number(low=0, low_open=True, none="off"), None)
+    max_entropy_drop: float | None = ranged(Number(low=0, low_open=True, none="off"), MISSING)
     # old controller -> new features least squares, relative
-    projection_ridge: float = ranged(NON_NEGATIVE, 1e-10)
+    projection_ridge: float = ranged(NON_NEGATIVE, MISSING)
 
 
 @dataclass
 class EvalConf:
-    episodes: int = ranged(POSITIVE_INTEGER, 1000)  # noise-free evaluation episodes (paper)
+    episodes: int = ranged(POSITIVE_INTEGER, MISSING)  # noise-free evaluation episodes (paper)
     # iterations between evaluations; the last iteration is always evaluated
-    every: int = ranged(POSITIVE_INTEGER, 5)
-    at_start: bool = ranged(BOOL, True)  # also evaluate the start controller (row 0 of metrics.csv)
+    every: int = ranged(POSITIVE_INTEGER, MISSING)
+    # also evaluate the start controller (row 0 of metrics.csv)
+    at_start: bool = ranged(BOOL, MISSING)
 
 
 @dataclass
 class LogConf:
-    tensorboard: bool = ranged(BOOL, True)
+    tensorboard: bool = ranged(BOOL, MISSING)
     # component images also every this many iterations (0: at evals)
-    components_every: int = ranged(Number(low=0, integer=True, why="0: at the evaluations only"), 5)
-    components_shown: int = ranged(POSITIVE_INTEGER, 8)
+    components_every: int = ranged(
+        Number(low=0, integer=True, why="0: at the evaluations only"), MISSING
+    )
+    components_shown: int = ranged(POSITIVE_INTEGER, MISSING)
     # evaluations between filmstrips of an evaluation episode (0: off)
-    video_every: int = ranged(Number(low=0, integer=True, why="0: off"), 2)
-    video_frames: int = ranged(POSITIVE_INTEGER, 16)
-    progress: bool = ranged(BOOL, True)
+    video_every: int = ranged(Number(low=0, integer=True, why="0: off"), MISSING)
+    video_frames: int = ranged(POSITIVE_INTEGER, MISSING)
+    progress: bool = ranged(BOOL, MISSING)
 
 
 @dataclass
 class BaselineConf:
     """``none`` (the REPS learner) or ``ddpg`` (TorchRL DDPG on the raw features;
-    docs/method.md, "Baselines")."""
+    docs/method.md, "Baselines"); ddpg's values are in conf/baseline/ddpg.yaml, and ``none``
+    uses none of them."""
 
-    name: str = ranged(OneOf(BASELINES), "none")
-    actor_lr: float = ranged(POSITIVE, 1e-4)
-    critic_lr: float = ranged(POSITIVE, 1e-3)
-    critic_weight_decay: float = ranged(NON_NEGATIVE, 1e-2)
-    gamma: float = ranged(Number(low=0, high=1, why="a discount"), 0.99)
+    name: str = ranged(OneOf(BASELINES), MISSING)
+    actor_lr: float = ranged(POSITIVE, MISSING)
+    critic_lr: float = ranged(POSITIVE, MISSING)
+    critic_weight_decay: float = ranged(NON_NEGATIVE, MISSING)
+    gamma: float = ranged(Number(low=0, high=1, why="a discount"), MISSING)
     tau: float = ranged(
-        Number(low=0, high=1, low_open=True, why="0: the target networks never move"), 0.001
+        Number(low=0, high=1, low_open=True, why="0: the target networks never move"), MISSING
     )
-    batch_size: int = ranged(POSITIVE_INTEGER, 64)
-    buffer_size: int = ranged(POSITIVE_INTEGER, 1_000_000)
-    hidden: list[int] = ranged(
-        Items(POSITIVE_INTEGER, why="the hidden layers' widths"), default_factory=lambda: [400, 300]
-    )
-    ou_theta: float = ranged(NON_NEGATIVE, 0.15)
-    ou_sigma: float = ranged(NON_NEGATIVE, 0.2)
-    # update-to-data ratio (Lillicrap et al.: 1)
+    batch_size: int = ranged(POSITIVE_INTEGER, MISSING)
+    buffer_size: int = ranged(POSITIVE_INTEGER, MISSING)
+    hidden: list[int] = ranged(Items(POSITIVE_INTEGER, why="the hidden layers' widths"), MISSING)
+    ou_theta: float = ranged(NON_NEGATIVE, MISSING)
+    ou_sigma: float = ranged(NON_NEGATIVE, MISSING)
+    # update-to-data ratio (conf/baseline/ddpg.yaml: why not Lillicrap et al.'s 1)
     updates_per_step: float = ranged(
-        Number(low=0, low_open=True, why="0: no update ever runs"), 1.0
+        Number(low=0, low_open=True, why="0: no update ever runs"), MISSING
     )
-    warmup_steps: int = ranged(COUNT, 0)  # steps collected before the first update
+    warmup_steps: int = ranged(COUNT, MISSING)  # steps collected before the first update
     # auto, true or false: int8 observations in the replay
-    compact_observations: str = ranged(OneOf(("auto", "true", "false"), any_case=True), "auto")
+    compact_observations: str = ranged(OneOf(("auto", "true", "false"), any_case=True), MISSING)
     # torch's fused CPU/GPU Adam kernel (the same update, fewer passes)
-    fused_adam: bool = ranged(BOOL, True)
-    flush_denormal: bool = ranged(BOOL, True)  # subnormal floats as 0 during a DDPG run (x86 CPUs)
+    fused_adam: bool = ranged(BOOL, MISSING)
+    # subnormal floats as 0 during a DDPG run (x86 CPUs)
+    flush_denormal: bool = ranged(BOOL, MISSING)
 
 
 @dataclass
@@ -341,14 +345,16 @@ class Config:
     policy: PolicyConf = field(default_factory=PolicyConf)
     eval: EvalConf = field(default_factory=EvalConf)
     log: LogConf = field(default_factory=LogConf)
-    seed: int = ranged(SEED, 0)
+    seed: int = ranged(SEED, MISSING)
     # seeds seed .. seed+trials-1 in lockstep in one process (rwdr.lockstep)
-    trials: int = ranged(POSITIVE_INTEGER, 1)
-    device: str = ranged(Unranged("cpu or cuda[:N], checked with the CUDA devices present"), "cpu")
-    threads: int = ranged(THREADS, 1)  # torch CPU threads (see conf/config.yaml)
-    iterations: int = ranged(POSITIVE_INTEGER, 50)  # at most; see stop_on_convergence
-    kl_stop: float = ranged(POSITIVE, 0.1)  # docs/method.md, Algorithm 1 step 7
-    stop_on_convergence: bool = ranged(BOOL, False)
+    trials: int = ranged(POSITIVE_INTEGER, MISSING)
+    device: str = ranged(
+        Unranged("cpu or cuda[:N], checked with the CUDA devices present"), MISSING
+    )
+    threads: int = ranged(THREADS, MISSING)  # torch CPU threads (see conf/config.yaml)
+    iterations: int = ranged(POSITIVE_INTEGER, MISSING)  # at most; see stop_on_convergence
+    kl_stop: float = ranged(POSITIVE, MISSING)  # docs/method.md, Algorithm 1 step 7
+    stop_on_convergence: bool = ranged(BOOL, MISSING)
     method: str = ranged(
         Unranged(
             "set by +method=<preset> (Hydra refuses another); checked against "
@@ -357,8 +363,8 @@ class Config:
         "custom",
     )  # a Fig. 4 method name when set through the method group
     # a run folder with summary.json is not run again (sweeps)
-    skip_finished: bool = ranged(BOOL, False)
-    resume: bool = ranged(BOOL, False)  # continue the run folder's last checkpoint.pt (if any)
+    skip_finished: bool = ranged(BOOL, MISSING)
+    resume: bool = ranged(BOOL, MISSING)  # continue the run folder's last checkpoint.pt (if any)
 
 
 def register_configs() -> None:
