@@ -489,7 +489,7 @@ def check_overrides_apply(cfg: DictConfig, overrides: list[str]) -> None:
 
 
 def check_node(node: DictConfig, prefix: str = "") -> None:
-    """Check each key of ``node`` that its option uses against :data:`RANGES`, in schema order
+    """Check each key of ``node`` that its option uses against its field's range, in schema order
     (``algo`` before ``policy``, whose ``kl_bound`` it sets), nested schemas in turn."""
     schema = OmegaConf.get_type(node)
     names = [f.name for f in dataclasses.fields(schema)]
@@ -607,7 +607,7 @@ def check_relations(cfg: DictConfig) -> None:
 
 
 def validate(cfg: DictConfig) -> DictConfig:
-    """Every key against its range (:data:`RANGES`), then the checks between keys; raises
+    """Every key against its range (declared on its field), then the checks between keys; raises
     :class:`ConfigError` with one line naming the key."""
     check_node(cfg)
     check_relations(cfg)
