@@ -17,6 +17,10 @@ Outside Hydra:
 import os
 import warnings
 
+from rwdr import startup
+
+startup.install()  # python -m rwdr.train: a signal during the imports below is one line
+
 # before torchrl is imported (every rwdr module imports this package first): no INFO lines, and
 # no deprecation note for the weight updater that TorchRL's Collector creates itself
 os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")

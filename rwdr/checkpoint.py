@@ -15,6 +15,7 @@ start over with ``resume=false``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pickle
@@ -29,7 +30,7 @@ from torchrl.trainers import TrainerHookBase
 
 from rwdr.errors import first_line
 from rwdr.recorder import flatten, strict_json, writing
-from rwdr.runfolder import accept_run
+from rwdr.runfolder import accept_run, finished_disagreement, last_metrics_row, open_new
 
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS = "checkpoint.prev.pt"
@@ -83,17 +84,24 @@ def set_env_rng_state(env, state: list[torch.Tensor] | None) -> bool:
 
 # ------------------------------------------------------------------------------ files
 def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> Path:
-    """Write ``state`` atomically to ``run_dir/checkpoint.pt``; the old one becomes ``.prev``."""
+    """Write ``state`` atomically to ``run_dir/checkpoint.pt``; the old one becomes ``.prev``.
+    The ``.tmp`` is created afresh (never written through a link) and removed when anything
+    stops the write, a signal included."""
     path = run_dir / CHECKPOINT
     tmp = run_dir / f"{CHECKPOINT}.tmp"
     with writing(tmp, tmp):  # a full disk: the error names the file, no half .tmp stays
-        with open(tmp, "wb") as file:
-            torch.save({"format": FORMAT, **state}, file)
-            file.flush()
-            os.fsync(file.fileno())
-        if path.exists():
-            os.replace(path, run_dir / PREVIOUS)
-        os.replace(tmp, path)
+        try:
+            with open_new(tmp) as file:
+                torch.save({"format": FORMAT, **state}, file)
+                file.flush()
+                os.fsync(file.fileno())
+            if path.exists():
+                os.replace(path, run_dir / PREVIOUS)
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
     return path
 
 
@@ -247,11 +255,17 @@ def check_finished_run(summary_path: Path, config: DictConfig) -> None:
     (added or renamed by a later version of rwdr) are not compared, so a sweep resumed with
     newer code still skips what it finished."""
     try:
-        stored = json.loads(summary_path.read_text()).get("config")
-    except (OSError, ValueError, AttributeError) as error:
+        summary = json.loads(summary_path.read_text())
+    except (OSError, ValueError) as error:
         raise CheckpointError(f"{summary_path} is not a readable summary ({error})") from None
-    if not isinstance(stored, dict):
-        raise CheckpointError(f"{summary_path} holds no config: cannot tell which run it is")
+    problem = finished_disagreement(summary, last_metrics_row(summary_path.parent / "metrics.csv"))
+    if problem:
+        raise CheckpointError(
+            f"skip_finished: {summary_path.parent} does not hold a finished run ({problem}); "
+            "it is left as it is: skip_finished=false runs it again (its files kept as .bak), "
+            "and with resume=true continues it from its checkpoint"
+        )
+    stored = summary["config"]
     before = _comparable(flatten(stored), also=("iterations",))
     now = comparable_config(config, also=("iterations",))
     differences = _differences(before, now, set(before) & set(now))

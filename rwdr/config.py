@@ -359,6 +359,7 @@ THREADS = Number(low=1, high=CPUS, integer=True, why="the CPUs here; more would 
 BOOL = Unranged("true or false: Hydra checks the type")
 PERIOD = Number(low=2, why="steps; a sinusoid sampled once a step needs 2 or more")
 NO_UPDATE = "NaN or inf would skip every update"
+LQR_OVERFLOW = "larger overflows the float32 features within an episode"
 
 # What each key of each schema allows: validate() checks it, and the catalogue test derives an
 # invalid value of every key from it. A key any value is valid for says why (Unranged), so that
@@ -426,11 +427,11 @@ RANGES: dict[type, dict[str, Number | Items | OneOf | Unranged]] = {
         "state_dim": POSITIVE_INTEGER,
         "action_dim": POSITIVE_INTEGER,
         "redundant_features": COUNT,
-        "feature_noise": NON_NEGATIVE,
+        "feature_noise": Number(low=0, high=1e6, why=LQR_OVERFLOW),
         "action_cost": NON_NEGATIVE,
         "init_range": POSITIVE,
         "max_action": POSITIVE,
-        "dt": POSITIVE,
+        "dt": Number(low=0, high=1e6, low_open=True, why=LQR_OVERFLOW),
         "mixing_seed": SEED,
         "irrelevant_dim": COUNT,
         "irrelevant_features": COUNT,

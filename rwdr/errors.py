@@ -79,15 +79,19 @@ class UserPartError(RuntimeError):
     exception is its ``__cause__`` (``HYDRA_FULL_ERROR=1`` shows its traceback)."""
 
     def __init__(self, part: str, doing: str, error: BaseException):
-        super().__init__(f"{part}: {doing} raised {first_line(error)}")
+        if isinstance(error, SystemExit):  # its code is all it says
+            super().__init__(f"{part}: {doing} called sys.exit({error.code!r})")
+        else:
+            super().__init__(f"{part}: {doing} raised {first_line(error)}")
 
 
 class RunFailed(RuntimeError):
     """A sweep job that stopped with a one-line reason (already printed and in error.txt)."""
 
-    def __init__(self, message: str, code: int = EXIT_RUN_ERROR):
+    def __init__(self, message: str, code: int = EXIT_RUN_ERROR, others_ran: bool = True):
         super().__init__(message)
         self.code = code
+        self.others_ran = others_ran  # False: a signal stopped the sweep before its end
 
 
 def exit_with(error: BaseException | str, code: int = EXIT_CONFIG_ERROR) -> None:
@@ -100,7 +104,8 @@ def _condensing_run_and_report(func):
     try:
         return func()
     except RunFailed as error:  # a sweep's failed job, re-raised by Hydra after the others ran
-        exit_with(f"{error} (the sweep's other jobs ran)", error.code)
+        ran = " (the sweep's other jobs ran)" if error.others_ran else ""
+        exit_with(f"{error}{ran}", error.code)
     except (ConfigError, HydraException, OmegaConfBaseException) as error:
         exit_with(error)
     except OSError as error:  # e.g. an output folder that cannot be made or written

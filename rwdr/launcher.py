@@ -51,6 +51,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from rwdr.config import ConfigError
 from rwdr.errors import EXIT_CONFIG_ERROR, EXIT_RUN_ERROR, RunFailed, exit_with
+from rwdr.runfolder import replace_file
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +85,18 @@ def death_reason(exitcode: int) -> str:
         return f"killed by signal {number}"
     cause = _LIKELY_CAUSE.get(sig)
     return f"killed by {sig.name} (signal {number})" + (f": {cause}" if cause else "")
+
+
+def failure_reason(error: BaseException) -> str:
+    """A failed job's reason in words: its message, or what ended it where it says nothing.
+
+    Examples:
+        >>> failure_reason(SystemExit(0)), failure_reason(KeyboardInterrupt())
+        ('called sys.exit(0) without a result', 'KeyboardInterrupt')
+    """
+    if isinstance(error, SystemExit):
+        return f"called sys.exit({error.code!r}) without a result"
+    return str(error).strip() or type(error).__name__
 
 
 def job_folder(config: DictConfig) -> Path:
@@ -282,6 +295,9 @@ class ProcessLauncher(Launcher):
             )
         except BaseException as error:  # SystemExit, KeyboardInterrupt: still this job's result
             ret = JobReturn(status=JobStatus.FAILED, _return_value=error)
+        if ret.status is JobStatus.FAILED:
+            with contextlib.suppress(Exception):  # a reason it cannot record: the line says it
+                _record_failure(job_folder(config), ret._return_value)
         try:
             payload = pickle.dumps(ret)
             pickle.loads(payload)
@@ -332,12 +348,21 @@ def _signals_handled_by(handler):
             signal.signal(s, h)
 
 
+def _record_failure(folder: Path, error: BaseException) -> None:
+    """A failed job's reason into its folder's ``error.txt``, where rwdr.train left none (an
+    exit that bypassed it); a reason already there is rwdr.train's own, and stays."""
+    path = folder / ERROR_FILE
+    with contextlib.suppress(OSError):
+        if not os.path.lexists(path) and folder.is_dir():
+            replace_file(path, failure_reason(error) + "\n")
+
+
 def _died(job: _Job) -> JobReturn:
     """A job that ended without a result: its reason goes into its folder's error.txt."""
     reason = death_reason(job.process.exitcode)
     try:
         job.folder.mkdir(parents=True, exist_ok=True)
-        (job.folder / ERROR_FILE).write_text(reason + "\n")
+        replace_file(job.folder / ERROR_FILE, reason + "\n")
     except OSError as error:
         reason += f" ({job.folder / ERROR_FILE} not written: {error.strerror})"
     print(f"rwdr: error: {job.folder}: {reason}", file=sys.stderr)
@@ -355,8 +380,7 @@ def _summary(
     the jobs' common one (else 3), or 128 + the signal that stopped the sweep."""
     reasons = []
     for job in failed:
-        error = job.result._return_value
-        text = str(error).strip() or type(error).__name__
+        text = failure_reason(job.result._return_value)
         reasons.append(f"{os.path.relpath(job.folder, sweep_dir)} ({text})")
     line = f"{len(failed)} of {total} jobs failed" + (": " + "; ".join(reasons) if reasons else "")
     codes = {getattr(job.result._return_value, "code", EXIT_RUN_ERROR) for job in failed}
@@ -365,4 +389,4 @@ def _summary(
         name = signal.Signals(stopped_by[0]).name
         line = f"stopped by {name}, {not_started} jobs not started; {line}"
         code = 128 + stopped_by[0]
-    return RunFailed(line, code)
+    return RunFailed(line, code, others_ran=not stopped_by)

@@ -13,6 +13,7 @@ each refit inside its trial's own random streams (:class:`TrialRandom`).
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import sys
 import time
@@ -53,7 +54,7 @@ from rwdr.hooks import run_summary
 from rwdr.policies import LinearGaussianPolicy
 from rwdr.recorder import open_run_outputs, write_summary
 from rwdr.refit import NonFiniteBatchError
-from rwdr.runfolder import accept_run
+from rwdr.runfolder import accept_run, finished_disagreement, last_metrics_row, replace_file
 from rwdr.runlock import RunFolderBusy, RunFolderLock
 
 TRIAL_FOLDER = "seed={seed}"
@@ -241,6 +242,7 @@ class Trial:
     failure: str | None = None  # why it stopped early (error.txt)
     stopped: bool = False  # converged or failed: no more refits, rows or checkpoints
     summary: dict = field(default_factory=dict)
+    finished: bool = False  # resumed already finished, with its summary.json: left as it is
 
     @property
     def reducer(self):
@@ -373,6 +375,17 @@ def resume_points(trials: list[tuple[int, DictConfig, Path]]) -> dict[int, dict 
     return points
 
 
+def _finished_summary(folder: Path, iteration: int) -> dict | None:
+    """The trial's summary.json where it is the finished run of ``iteration``, else None."""
+    try:
+        summary = json.loads((folder / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if finished_disagreement(summary, last_metrics_row(folder / "metrics.csv")) is not None:
+        return None
+    return summary if summary["iterations"] == iteration else None
+
+
 def run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str]) -> dict:
     """``cfg.trials`` trials in lockstep; each writes its folder as a single run writes its
     own, holding it (``rwdr.runlock``) as a single run does. Finished trials are skipped with
@@ -436,7 +449,7 @@ def _run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str], hold
     def fail(trial: Trial, message: str) -> None:
         trial.failure = f"{message}; {last_checkpoint_note(trial.folder)}"
         trial.stopped = True
-        (trial.folder / ERROR_FILE).write_text(trial.failure + "\n")
+        replace_file(trial.folder / ERROR_FILE, trial.failure + "\n")
         print(f"rwdr: trial seed={trial.seed} stopped: {trial.failure}", file=sys.stderr)
 
     stepper = LockstepStepper(trials, fail, policy)
@@ -480,6 +493,9 @@ def _run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str], hold
             if checkpoint is not None:  # after the collector's first reset, as a single run
                 trial.checkpointer.restore(checkpoint)
                 trial.stopped = trial.log.converged or trial.log.iteration >= cfg.iterations
+                summary = _finished_summary(trial.folder, trial.log.iteration)
+                if trial.stopped and summary is not None:
+                    trial.finished, trial.summary = True, summary
         policy.refresh()  # the restored controllers
         if done == 0 and cfg.eval.at_start:
             for trial in trials:
@@ -494,7 +510,7 @@ def _run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str], hold
     wall = time.perf_counter() - start
     for trial in trials:
         metrics, tensorboard = trial.outputs
-        if trial.failure is None:
+        if trial.failure is None and not trial.finished:
             share = wall / count  # the trial's share of the job's wall time, as DDPG's trials
             trial.summary = run_summary(
                 trial.log, trial.reducer.n_components, task.success_keys, share

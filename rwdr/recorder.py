@@ -12,16 +12,21 @@ import io
 import json
 import math
 import os
-import shutil
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from rwdr.runfolder import accept_run
+from rwdr.runfolder import (
+    accept_run,
+    backup_name,
+    copy_aside,
+    open_new,
+    replace_file,
+    set_aside_finished,
+)
 
 # Columns every run writes, in this order; task success rates and diagnostics follow.
 BASE_COLUMNS = (
@@ -101,16 +106,12 @@ class MetricsCSV:
             if resume_after is not None and path.exists():
                 self._file = self._reopen(resume_after)
             else:
-                if path.exists():  # a rerun starts over; keep what the earlier attempt wrote
-                    path.replace(self._backup_name())
-                self._file = open(path, "w", newline="")  # noqa: SIM115  (kept open for the run)
+                if os.path.lexists(path):  # a rerun starts over; keep what the earlier one wrote
+                    path.replace(backup_name(path))
+                self._file = open_new(path, text=True)
                 csv.DictWriter(self._file, self.columns).writeheader()
                 self._file.flush()
         self._writer = csv.DictWriter(self._file, self.columns, extrasaction="ignore")
-
-    def _backup_name(self) -> Path:
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        return self.path.with_name(f"{self.path.stem}.{stamp}.csv.bak")
 
     def _unusable(self, what: str) -> MetricsFileError:
         return MetricsFileError(
@@ -163,16 +164,17 @@ class MetricsCSV:
     def _reopen(self, resume_after: int):
         kept, dropped = self._kept_rows(resume_after)
         if dropped:
-            shutil.copy2(self.path, self._backup_name())
-        tmp = self.path.with_name(f"{self.path.name}.tmp")
-        with writing(tmp, tmp), open(tmp, "w", newline="") as file:
+            copy_aside(self.path)
+
+        def rows(file) -> None:
             writer = csv.DictWriter(file, self.columns)
             writer.writeheader()
             writer.writerows(kept)
-            file.flush()
-            os.fsync(file.fileno())
-        tmp.replace(self.path)
-        return open(self.path, "a", newline="")  # noqa: SIM115  (kept open for the run)
+
+        tmp = self.path.with_name(f"{self.path.name}.tmp")
+        with writing(tmp, tmp):
+            replace_file(self.path, rows)
+        return open_new(self.path, text=True, append=True)
 
     def write(self, row: dict[str, Any]) -> None:
         with writing(self.path):
@@ -210,10 +212,9 @@ def write_summary(path: Path, summary: dict[str, Any], config: DictConfig) -> No
     """summary.json, strict JSON (no NaN: null), written to a temporary file first so a kill
     never leaves half of it."""
     payload = {**summary, "config": OmegaConf.to_container(config, resolve=True)}
-    tmp = path.with_suffix(".json.tmp")
+    tmp = path.with_name(f"{path.name}.tmp")
     with writing(tmp, tmp):
-        tmp.write_text(json.dumps(strict_json(payload), indent=2, allow_nan=False))
-        tmp.replace(path)
+        replace_file(path, json.dumps(strict_json(payload), indent=2, allow_nan=False))
 
 
 # TensorBoard sections of the metrics columns that are not results (eval_*, train_*)
@@ -286,6 +287,9 @@ def open_run_outputs(
     from tqdm.auto import tqdm
 
     resumed_at = resumed_at or {}
+    if not resumed_at:  # a fresh start: an earlier run's summary and checkpoints go first
+        with writing(run_dir / "summary.json"):
+            set_aside_finished(run_dir)
     metrics = MetricsCSV(
         run_dir / "metrics.csv", success_names, extra_columns, resumed_at.get("iteration")
     )

@@ -11,8 +11,14 @@ refused run staged, so the folder keeps the record of the run that wrote it.
 
 from __future__ import annotations
 
+import contextlib
+import csv
 import os
+import shutil
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import IO, Any
 
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
@@ -20,6 +26,9 @@ from hydra.types import RunMode
 from rwdr.config import ConfigError
 
 HYDRA_FILES = ("config.yaml", "hydra.yaml", "overrides.yaml")  # what Hydra writes per job
+# A finished run's files, in the order a fresh start moves them aside: summary.json first, so
+# that no moment of the move leaves a folder that claims a run it does not hold
+FINISHED_FILES = ("summary.json", "checkpoint.pt", "checkpoint.prev.pt")
 STAGED_SUFFIX = ".staged"  # hydra.output_subdir=<name>.staged: moved to <name> on acceptance
 _accepted: set[Path] = set()  # run folders of this process whose run began writing outputs
 
@@ -64,11 +73,22 @@ def _staging(run_dir: Path) -> tuple[Path, Path] | None:
 
 
 def _install(staged: Path, final: Path) -> None:
-    final.mkdir(exist_ok=True)
-    for name in HYDRA_FILES:
-        if (staged / name).exists():
-            os.replace(staged / name, final / name)
-    _remove_if_empty(staged)
+    """``staged`` becomes ``final`` whole or not at all: the old record is renamed aside, the
+    staged folder renamed into place, and the old one removed only then (a failed rename puts
+    it back)."""
+    if not final.exists():
+        os.replace(staged, final)
+        return
+    old = final.with_name(f"{final.name}.old")
+    if old.exists():  # an earlier install cut short between its renames
+        shutil.rmtree(old, ignore_errors=True)
+    os.replace(final, old)
+    try:
+        os.replace(staged, final)
+    except BaseException:
+        os.replace(old, final)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def _drop(staged: Path) -> None:
@@ -87,10 +107,10 @@ def _remove_if_empty(folder: Path) -> None:
 def accept_run(run_dir: Path) -> None:
     """The run begins writing its outputs: Hydra's staged record of it replaces the folder's."""
     run_dir = Path(run_dir)
-    _accepted.add(run_dir)
     staging = _staging(run_dir)
-    if staging is not None:
+    if staging is not None and staging[0].exists():
         _install(*staging)
+    _accepted.add(run_dir)
 
 
 def run_accepted(run_dir: Path) -> bool:
@@ -112,3 +132,112 @@ def settle_hydra_files(run_dir: Path, keep_if_none: bool = True) -> None:
         _install(staged, final)
     else:
         _drop(staged)
+
+
+# ------------------------------------------------------------------------------ safe writes
+def open_new(path: Path, text: bool = False, append: bool = False) -> IO[Any]:
+    """``path`` opened for writing as a file this process creates (``O_CREAT | O_EXCL``), never
+    through a link: whatever is at ``path`` (a stale file, a planted symbolic link) is unlinked
+    first, which removes a link and leaves what it points to alone. ``append``: the existing
+    regular file at ``path`` opened to append, refused where it is a link (``O_NOFOLLOW``)."""
+    flags = os.O_WRONLY | os.O_NOFOLLOW | os.O_CLOEXEC
+    if append:
+        flags |= os.O_APPEND
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(path)
+        flags |= os.O_CREAT | os.O_EXCL
+    fd = os.open(path, flags, 0o644)
+    if text:
+        return os.fdopen(fd, "a" if append else "w", newline="")
+    return os.fdopen(fd, "ab" if append else "wb")
+
+
+def replace_file(path: Path, write: Callable[[IO[Any]], None] | str, text: bool = True) -> None:
+    """Write ``path`` whole or not at all: ``write`` (a callable given the open file, or the
+    text itself) fills ``<path>.tmp``, created by :func:`open_new`, which is synced and renamed
+    over ``path`` (a rename replaces a link at ``path``, it never writes through it). The
+    ``.tmp`` is removed when anything stops the write, a signal included."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.tmp")
+    try:
+        with open_new(tmp, text=text) as file:
+            if callable(write):
+                write(file)
+            else:
+                file.write(write)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def backup_name(path: Path) -> Path:
+    """``<stem>.<time>.<ext>.bak`` beside ``path`` (``metrics.20260101-120000.csv.bak``)."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    stem, dot, ext = path.name.partition(".")
+    candidate = path.with_name(f"{stem}.{stamp}.{ext}.bak" if dot else f"{stem}.{stamp}.bak")
+    for n in range(2, 1000):  # two fresh starts within a second keep both
+        if not os.path.lexists(candidate):
+            break
+        candidate = path.with_name(f"{stem}.{stamp}-{n}.{ext}.bak")
+    return candidate
+
+
+def set_aside_finished(run_dir: Path) -> None:
+    """A fresh start in a folder that holds an earlier run: its summary.json and checkpoints
+    are renamed to ``.bak`` (each rename atomic, summary.json first) before the new run writes
+    its first row, so the folder never pairs the old summary with the new metrics."""
+    for name in FINISHED_FILES:
+        path = Path(run_dir) / name
+        if os.path.lexists(path):
+            os.replace(path, backup_name(path))
+
+
+def copy_aside(path: Path) -> None:
+    """A copy of ``path`` as its ``.bak`` (the original stays, as a resume continues it)."""
+    shutil.copy2(path, backup_name(path), follow_symlinks=False)
+
+
+# ------------------------------------------------------------------------------ finished runs
+def last_metrics_row(path: Path) -> dict[str, str] | None:
+    """metrics.csv's last complete row, or None (no file, no rows); rows cut short skipped."""
+    try:
+        with open(path, newline="") as file:
+            rows = [r for r in csv.DictReader(file) if None not in r.values() and None not in r]
+    except (OSError, UnicodeDecodeError, csv.Error):
+        return None
+    return rows[-1] if rows else None
+
+
+def finished_disagreement(summary: Any, last_row: dict[str, Any] | None) -> str | None:
+    """What keeps a folder's summary.json from being its finished run, or None: it must be an
+    object with a config, and its ``iterations`` and ``env_steps`` must be those of metrics.csv's
+    last row (``last_row``; None where there is no row), as a finished run leaves them."""
+    if not isinstance(summary, dict):
+        return "summary.json is not a JSON object"
+    config = summary.get("config")
+    if not isinstance(config, dict) or not config:
+        return "summary.json holds no config"
+    if last_row is None:
+        return f"summary.json says {summary.get('iterations')!r} iterations, metrics.csv has no row"
+    for key, column in (("iterations", "iteration"), ("env_steps", "env_steps")):
+        said, found = summary.get(key), _number(last_row.get(column))
+        if said is not None and found is not None and _number(said) != found:
+            return (
+                f"summary.json says {key}={said!r}, metrics.csv's last row has "
+                f"{column}={last_row.get(column)}"
+            )
+        if said is None and key == "iterations":
+            return "summary.json says no iterations"
+    return None
+
+
+def _number(value) -> float | None:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return None

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import importlib
+import inspect
+import math
+import signal
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -21,6 +24,12 @@ from rwdr.envs.lqr import LQRParams, RedundantLQREnv
 from rwdr.envs.pixelworld import PixelWorldEnv, PixelWorldParams, image_to_rgb
 from rwdr.errors import UserPartError
 from rwdr.evaluate import episode_observations
+
+# What the user's env code may raise: everything but the signals rwdr.train turns into its own
+# exception (a BaseException that is neither of these); sys.exit and a KeyboardInterrupt raised
+# by the env are its failures, not a request to stop rwdr quietly.
+USER_EXITS = (Exception, SystemExit, KeyboardInterrupt)
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 @dataclass
@@ -61,6 +70,11 @@ def make_task(cfg: DictConfig, device: torch.device) -> Task:
         "gym": _gymnasium,
         "tetherball": _tetherball,
     }[cfg.name]
+    if cfg.get("kwargs") and cfg.name != "gym":
+        raise ConfigError(
+            f"task.kwargs is passed to gymnasium.make, for task=gym only; task={cfg.name} would "
+            "ignore it: drop the task.kwargs overrides"
+        )
     task = maker(cfg, device)
     task.refit_episodes = cfg.get("refit_episodes", task.refit_episodes)
     return with_distractors(task, cfg)
@@ -128,17 +142,41 @@ def _make_gymnasium(env_id: str, horizon: int, kwargs: dict) -> gym.Env:
     if module:  # Gymnasium imports it too; importing here first tells its errors apart
         try:
             importlib.import_module(module)
-        except Exception as error:
+        except USER_EXITS as error:
             raise UserPartError(part, f"importing {module}", error) from error
+    check_env_kwargs(env_id, kwargs)
     try:
         env = gym.make(env_id, max_episode_steps=horizon, **kwargs)
     except gym.error.Error as error:  # an unknown id or version: the config names no env
         text = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
         raise ConfigError(f"task.id {env_id!r} cannot be made by Gymnasium: {text}") from None
-    except Exception as error:
+    except USER_EXITS as error:
         doing = f"making the env with task.kwargs={kwargs}" if kwargs else "making the env"
         raise UserPartError(part, doing, error) from error
     return _UserEnv(env, part)
+
+
+def check_env_kwargs(env_id: str, kwargs: dict) -> None:
+    """Refuse a ``task.kwargs`` key that the env's constructor does not take, where its
+    signature says (a constructor with ``**kwargs`` takes any); an id or entry point that
+    cannot be looked up is left to ``gym.make``, which names it."""
+    try:
+        spec = gym.spec(env_id.split(":", 1)[-1])
+        entry = spec.entry_point
+        creator = entry if callable(entry) else gym.envs.registration.load_env_creator(entry)
+        parameters = inspect.signature(creator).parameters.values()
+    except Exception:
+        return
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters):
+        return
+    taken = {p.name for p in parameters if p.kind is not inspect.Parameter.VAR_POSITIONAL}
+    taken |= {"render_mode"}  # gym.make passes it on, and an env without it refuses it itself
+    unknown = [key for key in kwargs if key not in taken]
+    if unknown:
+        raise ConfigError(
+            f"task.kwargs.{unknown[0]}: the constructor of task.id {env_id!r} takes no argument "
+            f"{unknown[0]!r}; it takes {', '.join(sorted(taken - {'self'})) or 'none'}"
+        )
 
 
 class _UserEnv(gym.Wrapper):
@@ -155,7 +193,11 @@ class _UserEnv(gym.Wrapper):
             return call(*args, **kwargs)
         except UserPartError:
             raise
-        except Exception as error:
+        except KeyboardInterrupt as error:
+            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+                raise  # Python's own handler: it may be the user's Ctrl-C (rwdr.api.fit)
+            raise UserPartError(self._part, doing, error) from error
+        except USER_EXITS as error:
             raise UserPartError(self._part, doing, error) from error
 
     def reset(self, **kwargs):
@@ -168,29 +210,37 @@ class _UserEnv(gym.Wrapper):
             "its step", self.env.step, action
         )
         self._check_observation(observation, "step")
-        try:
-            reward = float(reward)
-        except (TypeError, ValueError) as error:
-            raise UserPartError(
-                self._part,
-                "its step",
-                TypeError(
-                    f"its reward must be a number, got {type(reward).__name__} {reward!r:.40}"
-                ),
-            ) from error
-        return observation, reward, terminated, truncated, info
+        return observation, self._checked_reward(reward), terminated, truncated, info
+
+    def _checked_reward(self, reward) -> float:
+        """The reward as the float the batch holds (float32): a number, and one that float32
+        holds (NaN and infinity pass: the batch check names the iteration)."""
+        if isinstance(reward, np.ndarray) and reward.size == 1:
+            reward = reward.reshape(())[()]
+        if not isinstance(reward, int | float | np.number | np.bool_):
+            problem = f"its reward must be a number, got {type(reward).__name__} {reward!r:.40}"
+            raise UserPartError(self._part, "its step", TypeError(problem))
+        value = float(reward)
+        if math.isfinite(value) and abs(value) > FLOAT32_MAX:
+            problem = (
+                f"its reward {value:.3g} does not fit the float32 the batch holds "
+                f"(|reward| <= {FLOAT32_MAX:.3g})"
+            )
+            raise UserPartError(self._part, "its step", OverflowError(problem))
+        return value
 
     def _check_observation(self, observation, doing: str) -> None:
         shape = np.shape(observation)
         if shape != self.observation_space.shape:
-            raise UserPartError(
-                self._part,
-                f"its {doing}",
-                ValueError(
-                    f"it returned an observation of shape {shape}; its observation_space has "
-                    f"shape {self.observation_space.shape}"
-                ),
+            problem = (
+                f"it returned an observation of shape {shape}; its observation_space has "
+                f"shape {self.observation_space.shape}"
             )
+            raise UserPartError(self._part, f"its {doing}", ValueError(problem))
+        kind = np.asarray(observation).dtype
+        if kind.kind not in "biuf":  # what the float32 batch can hold
+            problem = f"it returned an observation of dtype {kind}, not numbers"
+            raise UserPartError(self._part, f"its {doing}", TypeError(problem))
 
     def close(self):
         return self._relay("its close", self.env.close)

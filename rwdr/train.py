@@ -9,6 +9,7 @@ weighted maximum likelihood on the reduced ones. Outputs go to the run's Hydra f
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import signal
 import sys
@@ -22,7 +23,9 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
+from omegaconf.errors import InterpolationResolutionError
 from threadpoolctl import threadpool_limits
+from tqdm.std import tqdm
 
 from rwdr.builders import (
     EVAL_SEED_OFFSET,
@@ -64,11 +67,21 @@ from rwdr.hooks import register_hooks, run_summary
 from rwdr.lockstep import TrialsFailed, run_trials
 from rwdr.recorder import MetricsFileError, open_run_outputs, write_summary
 from rwdr.refit import NonFiniteBatchError
-from rwdr.runfolder import check_job_folder, run_accepted, settle_hydra_files
+from rwdr.runfolder import (
+    check_job_folder,
+    finished_disagreement,
+    last_metrics_row,
+    replace_file,
+    run_accepted,
+    settle_hydra_files,
+)
 from rwdr.runlock import RunFolderBusy, RunFolderLock
 from rwdr.tasks import make_task
 
 register_configs()
+# tqdm's default lock is a multiprocessing semaphore, which a run killed at the wrong moment
+# leaves to the resource tracker's "leaked semaphore" warning; rwdr's bars share one process
+tqdm.set_lock(threading.RLock())
 
 
 def resume_point(cfg: DictConfig, run_dir: Path) -> dict | None:
@@ -82,6 +95,25 @@ def resume_point(cfg: DictConfig, run_dir: Path) -> dict | None:
     check_same_run(path, checkpoint["config"], cfg)
     print(f"rwdr: resuming {run_dir} after iteration {checkpoint['iteration']}", file=sys.stderr)
     return checkpoint
+
+
+def finished_summary(run_dir: Path, checkpoint: dict | None, cfg: DictConfig) -> dict | None:
+    """The summary of the finished run that ``resume=true`` found (its checkpoint at or past
+    ``iterations``, or converged, with a summary.json that agrees with metrics.csv), which is
+    left as it is; None where the run goes on."""
+    if checkpoint is None or not (run_dir / "summary.json").is_file():
+        return None
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if finished_disagreement(summary, last_metrics_row(run_dir / "metrics.csv")) is not None:
+        return None
+    if summary["iterations"] != checkpoint["iteration"]:
+        return None
+    if checkpoint["iteration"] < cfg.iterations and not summary.get("converged"):
+        return None
+    return summary
 
 
 def run(
@@ -113,6 +145,11 @@ def run(
         return run_ddpg(cfg, task, run_dir)
 
     checkpoint = resume_point(cfg, run_dir)
+    finished = finished_summary(run_dir, checkpoint, cfg)
+    if finished is not None:
+        settle_hydra_files(run_dir, keep_if_none=False)  # the finished run's record stays
+        print(f"rwdr: {run_dir} is finished (iteration {checkpoint['iteration']}): nothing to do")
+        return finished
     learner = build_learner(cfg, task, fresh=checkpoint is None)
     if on_learner is not None:
         on_learner(learner)
@@ -169,11 +206,9 @@ def fail(run_dir: Path, message: str, code: int, error: BaseException | None = N
     """:func:`stop`, with the line written to ``error.txt`` too where it can be (on a full
     disk the line says it could not); the run's outputs stay. ``HYDRA_FULL_ERROR=1`` raises
     ``error`` instead, for its traceback."""
-    record = run_dir / ERROR_FILE
     try:
-        record.write_text(message + "\n")
-    except OSError as write_error:
-        record.unlink(missing_ok=True)  # no empty or half reason
+        replace_file(run_dir / ERROR_FILE, message + "\n")
+    except OSError as write_error:  # a full disk, or error.txt is a folder: the line says so
         message += f" (error.txt not written: {write_error.strerror or write_error})"
     if error is not None and os.environ.get("HYDRA_FULL_ERROR") == "1":
         raise error
@@ -202,10 +237,9 @@ def main(cfg: DictConfig) -> float | None:
         with interrupts_as_exceptions():
             return run_in_folder(cfg, run_dir)
     except Interrupted as interrupt:
-        for leftover in run_dir.glob("*.tmp"):  # a write the signal cut short
-            leftover.unlink(missing_ok=True)
-        kept = latest_checkpoint(run_dir)
-        done = load_checkpoint(kept)["iteration"] if kept else 0
+        for leftover in [*run_dir.glob("*.tmp"), *run_dir.glob("seed=*/*.tmp")]:
+            leftover.unlink(missing_ok=True)  # a write the signal cut short
+        done = checkpointed_iteration(run_dir)
         stop(
             f"interrupted by {interrupt.name} after iteration {done}; continue with the same "
             f"overrides and resume=true hydra.run.dir={run_dir}",
@@ -213,6 +247,21 @@ def main(cfg: DictConfig) -> float | None:
         )
     finally:
         lock.release()
+
+
+def checkpointed_iteration(run_dir: Path) -> int:
+    """The iteration a resume continues after: the run's checkpoint's, or for trials in
+    lockstep the latest one every trial has (:func:`rwdr.lockstep.resume_points`)."""
+    trials = sorted(run_dir.glob("seed=*/"))
+    folders = trials if trials and latest_checkpoint(run_dir) is None else [run_dir]
+    done = []
+    for folder in folders:
+        kept = latest_checkpoint(folder)
+        try:
+            done.append(load_checkpoint(kept)["iteration"] if kept else 0)
+        except CheckpointError:
+            done.append(0)
+    return min(done, default=0)
 
 
 class Interrupted(BaseException):
@@ -274,11 +323,16 @@ def run_in_folder(cfg: DictConfig, run_dir: Path) -> float | None:
                 stop(str(error), EXIT_CONFIG_ERROR)
             print(f"rwdr: {run_dir} is finished (summary.json exists): skipped")
             return None
-        (run_dir / ERROR_FILE).unlink(missing_ok=True)
+        try:
+            (run_dir / ERROR_FILE).unlink(missing_ok=True)
+        except OSError as error:  # a folder named error.txt: rwdr.report would read it
+            stop(f"cannot clear {run_dir / ERROR_FILE}: {error.strerror}; remove it", 2)
         try:
             summary = run(cfg, run_dir)
         except (ConfigError, CheckpointError, MetricsFileError) as error:  # Hydra adds lines
             fail(run_dir, one_line(error), EXIT_CONFIG_ERROR, error)
+        except InterpolationResolutionError as error:  # ${oc.env:...}, a loop, an unset key
+            fail(run_dir, f"{error.full_key}: {one_line(error)}", EXIT_CONFIG_ERROR, error)
         except UserPartError as error:
             if run_accepted(run_dir):
                 fail(run_dir, f"{error}; {last_checkpoint_note(run_dir)}", EXIT_RUN_ERROR, error)
@@ -289,10 +343,20 @@ def run_in_folder(cfg: DictConfig, run_dir: Path) -> float | None:
             fail(run_dir, str(error), EXIT_RUN_ERROR, error)
         except OSError as error:  # a full disk, a folder made read-only, ...
             what = f"cannot write {error.filename}: {error.strerror}" if error.filename else error
+            if not run_accepted(run_dir):  # refused before the run wrote anything
+                fail(run_dir, str(what), EXIT_CONFIG_ERROR, error)
             fail(run_dir, f"{what}; {last_checkpoint_note(run_dir)}", EXIT_RUN_ERROR, error)
         except Exception as error:  # a bug: its traceback follows; rwdr.report lists the reason
+            if out_of_memory(error):  # a size the config asked for, not a bug
+                code = EXIT_RUN_ERROR if run_accepted(run_dir) else EXIT_CONFIG_ERROR
+                why = (
+                    f"out of memory ({first_line(error)[:160]}): the batch (task.episodes x "
+                    "task.horizon steps) or the evaluation (eval.episodes) is too large for "
+                    f"this machine; {last_checkpoint_note(run_dir)}"
+                )
+                fail(run_dir, why, code, error)
             with contextlib.suppress(OSError):
-                (run_dir / ERROR_FILE).write_text(f"internal error: {first_line(error)}\n")
+                replace_file(run_dir / ERROR_FILE, f"internal error: {first_line(error)}\n")
             raise
     finally:
         settle_hydra_files(run_dir)
@@ -315,10 +379,29 @@ def run_in_folder(cfg: DictConfig, run_dir: Path) -> float | None:
     return summary["final_eval_return"]
 
 
+def out_of_memory(error: BaseException) -> bool:
+    """Whether ``error`` is an allocation that failed (Python's or torch's allocator)."""
+    if isinstance(error, MemoryError | torch.OutOfMemoryError):
+        return True
+    return isinstance(error, RuntimeError) and "can't allocate memory" in str(error)
+
+
 def cli() -> None:
-    """``python -m rwdr.train``: config errors become one line on stderr and exit status 2."""
-    with report_config_errors():
-        main()
+    """``python -m rwdr.train``: config errors become one line on stderr and exit status 2;
+    a signal before the job's function holds its folder (Hydra composing the config, making
+    the folder and staging its record) is one line too, and the staged record is dropped."""
+    with report_config_errors(), interrupts_as_exceptions():
+        try:
+            main()
+        except Interrupted as interrupt:
+            with contextlib.suppress(Exception):  # no folder yet: nothing to drop
+                run_dir = Path(HydraConfig.get().runtime.output_dir)
+                settle_hydra_files(run_dir, keep_if_none=False)
+            print(
+                f"rwdr: error: interrupted by {interrupt.name} while starting; no run began",
+                file=sys.stderr,
+            )
+            sys.exit(128 + interrupt.signum)
 
 
 if __name__ == "__main__":

@@ -323,10 +323,10 @@ CATALOGUE = [
         ["task=gym", "task.id=tests.support.faulty_env:rwdr_tests/BrokenEntryPoint-v0"],
         "BrokenEntryPoint-v0': making the env raised ModuleNotFoundError",
     ),
-    (  # the env's constructor refuses a kwarg
+    (  # a kwarg the env's constructor does not take, found from its signature
         ["task=gym", "task.id=Pendulum-v1", "+task.kwargs.no_such_option=1"],
-        "task.id 'Pendulum-v1': making the env with task.kwargs={'no_such_option': 1} raised "
-        "TypeError",
+        "task.kwargs.no_such_option: the constructor of task.id 'Pendulum-v1' takes no "
+        "argument 'no_such_option'; it takes g, render_mode",
     ),
     (["hydra.run.dir=/dev/null/run"], "/dev/null/run"),  # an unwritable output folder
     (["task=tetherball", "baseline=ddpg"], "baseline"),  # DDPG does not apply to tetherball
