@@ -429,10 +429,15 @@ class Checkpointer(TrainerHookBase):
         )
         if reducer is None or head is None or env is None:
             return
+        for key, value in head.state_dict().items():  # a NaN controller samples NaN actions
+            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+                raise ValueError(f"modules.head.{key} holds NaN or infinite values")
         observation = env.observation_spec["observation"].zero()
         loc, _ = head(reducer(observation.reshape(-1, observation.shape[-1])))
         if loc.shape[-1] != head.n_actions:
             raise ValueError(f"the controller gives {loc.shape[-1]} actions, not {head.n_actions}")
+        if not bool(torch.isfinite(loc).all()):
+            raise ValueError("the restored controller gives NaN or infinite actions")
 
     def register(self, trainer, name: str = "checkpointer") -> None:
         """At ``post_steps_log``; use :func:`rwdr.hooks.register_hooks`, which puts it after

@@ -24,6 +24,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 
 from rwdr.config import ConfigError
+from rwdr.report.runs import finished_disagreement  # noqa: F401  (shared with rwdr.report)
 
 HYDRA_FILES = ("config.yaml", "hydra.yaml", "overrides.yaml")  # what Hydra writes per job
 # A finished run's files, in the order a fresh start moves them aside: summary.json first, so
@@ -211,33 +212,3 @@ def last_metrics_row(path: Path) -> dict[str, str] | None:
     except (OSError, UnicodeDecodeError, csv.Error):
         return None
     return rows[-1] if rows else None
-
-
-def finished_disagreement(summary: Any, last_row: dict[str, Any] | None) -> str | None:
-    """What keeps a folder's summary.json from being its finished run, or None: it must be an
-    object with a config, and its ``iterations`` and ``env_steps`` must be those of metrics.csv's
-    last row (``last_row``; None where there is no row), as a finished run leaves them."""
-    if not isinstance(summary, dict):
-        return "summary.json is not a JSON object"
-    config = summary.get("config")
-    if not isinstance(config, dict) or not config:
-        return "summary.json holds no config"
-    if last_row is None:
-        return f"summary.json says {summary.get('iterations')!r} iterations, metrics.csv has no row"
-    for key, column in (("iterations", "iteration"), ("env_steps", "env_steps")):
-        said, found = summary.get(key), _number(last_row.get(column))
-        if said is not None and found is not None and _number(said) != found:
-            return (
-                f"summary.json says {key}={said!r}, metrics.csv's last row has "
-                f"{column}={last_row.get(column)}"
-            )
-        if said is None and key == "iterations":
-            return "summary.json says no iterations"
-    return None
-
-
-def _number(value) -> float | None:
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        return None

@@ -5,6 +5,7 @@ tests/test_config_catalogue.py)."""
 import contextlib
 import errno
 import json
+import math
 import os
 import shutil
 import signal
@@ -609,6 +610,10 @@ def _word_iteration(state):
     state["iteration"] = "four"
 
 
+def _nan_head(state):
+    state["modules"]["head"]["K"] = torch.full_like(state["modules"]["head"]["K"], math.nan)
+
+
 HAND_EDITS = {  # edit -> what the line says
     "head K wider than the reducer": (_widen_head, "does not fit this run (ValueError: expected"),
     "head K with another row count": (_add_head_row, "size mismatch for K"),
@@ -616,6 +621,8 @@ HAND_EDITS = {  # edit -> what the line says
     "another dtype": (_double_head, "modules.head.K is a 2-d float64 tensor, this run's"),
     "an rng state of another dtype": (_float_rng, "rng.global.torch is a 1-d float32 tensor"),
     "an iteration that is no count": (_word_iteration, "iteration is 'four', not a count"),
+    # a traceback and "internal error" before issue 23
+    "a NaN controller": (_nan_head, "(ValueError: modules.head.K holds NaN or infinite values)"),
 }
 
 

@@ -165,6 +165,8 @@ def problems(
             what = (
                 f"failed ({error.read_text().strip()})"
                 if error.exists()
+                else f"incomplete ({run.incomplete})"
+                if run.incomplete
                 else "failed or incomplete (no summary.json)"
             )
             out.append((run.method, run.seed, f"{what}, {at}: {where}"))

@@ -9,6 +9,7 @@ import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -30,10 +31,13 @@ class Run:
     name: str = ""  # the folder relative to the sweep, as listed in table.md
     overrides: dict[str, str] | None = None  # the job's command line (.hydra/overrides.yaml)
     labelled_by_folder: bool = False  # a ``<method>/seed=<k>`` folder named the method
+    incomplete: str | None = None  # why its summary.json is not its finished run
 
     @property
     def finished(self) -> bool:
-        return self.summary is not None
+        """A summary.json that agrees with metrics.csv and holds a config
+        (:func:`rwdr.runfolder.finished_disagreement`)."""
+        return self.summary is not None and self.incomplete is None
 
     @property
     def last_iteration(self) -> int | None:
@@ -341,6 +345,101 @@ def load_run(run_dir: Path, root: Path) -> Run:
     overrides = read_overrides(run_dir)
     if overrides is None and _SEED_DIR.match(run_dir.name) and _is_lockstep_job(run_dir.parent):
         overrides = read_overrides(run_dir.parent)  # a trial of a trials=K job: the job's
+    if overrides is None:
+        overrides = sweep_overrides(run_dir, root)
+    incomplete = None
+    if summary is not None:
+        incomplete = finished_disagreement(summary, _last_row(metrics))
     return Run(
-        run_dir, method, seed, metrics, summary, notes, name, overrides, path_method is not None
+        run_dir,
+        method,
+        seed,
+        metrics,
+        summary,
+        notes,
+        name,
+        overrides,
+        path_method is not None,
+        incomplete,
     )
+
+
+def finished_disagreement(summary: Any, last_row: dict[str, Any] | None) -> str | None:
+    """What keeps a folder's summary.json from being its finished run, or None: it must be an
+    object with a config, and its ``iterations`` and ``env_steps`` must be those of metrics.csv's
+    last row (``last_row``; None where there is no row), as a finished run leaves them."""
+    if not isinstance(summary, dict):
+        return "summary.json is not a JSON object"
+    config = summary.get("config")
+    if not isinstance(config, dict) or not config:
+        return "summary.json holds no config"
+    if last_row is None:
+        return f"summary.json says {summary.get('iterations')!r} iterations, metrics.csv has no row"
+    for key, column in (("iterations", "iteration"), ("env_steps", "env_steps")):
+        said, found = summary.get(key), _float_or_none(last_row.get(column))
+        if said is not None and found is not None and _float_or_none(said) != found:
+            return (
+                f"summary.json says {key}={said!r}, metrics.csv's last row has {column}={found:g}"
+            )
+        if said is None and key == "iterations":
+            return "summary.json says no iterations"
+    return None
+
+
+def _float_or_none(value) -> float | None:
+    """A number, or None for what is none (an empty cell, NaN, text)."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return None
+    return number if math.isfinite(number) else None
+
+
+def _last_row(metrics: dict[str, np.ndarray]) -> dict[str, float] | None:
+    iteration = metrics.get("iteration")
+    if iteration is None or iteration.size == 0:
+        return None
+    return {name: float(values[-1]) for name, values in metrics.items()}
+
+
+def _sweep_task_overrides(path: Path) -> list[str]:
+    """The ``hydra.overrides.task`` list of a sweep's ``multirun.yaml`` (its command line)."""
+    lines = path.read_text(errors="replace").splitlines()
+    out, inside = [], False
+    for line in lines:
+        if line.rstrip() == "    task:":
+            inside = True
+            continue
+        if inside:
+            if not line.startswith("    - "):
+                break
+            item = line[6:].strip()
+            if len(item) >= 2 and item[0] == item[-1] and item[0] in "'\"":
+                item = item[1:-1]
+            out.append(item)
+    return out
+
+
+def sweep_overrides(run_dir: Path, root: Path) -> dict[str, str] | None:
+    """A sweep job's overrides where its ``.hydra/`` is missing (a job that died before Hydra
+    wrote it): the sweep's command line from its ``multirun.yaml``, each swept key's value
+    read from the job's folder (``key=value,...``, rwdr's default sub-folder); None outside a
+    sweep."""
+    sweep = next((f for f in [run_dir, *run_dir.parents] if (f / "multirun.yaml").is_file()), None)
+    if sweep is None or (sweep != root and root not in sweep.parents and sweep not in root.parents):
+        return None
+    try:
+        command = _sweep_task_overrides(sweep / "multirun.yaml")
+    except OSError:
+        return None
+    found: dict[str, str] = {}
+    for part in run_dir.relative_to(sweep).parts:
+        found.update(_pairs(part))
+    out = {}
+    for item in command:
+        if "=" not in item:
+            continue
+        key, value = item.split("=", 1)
+        key = key.strip().lstrip("+~")
+        out[key] = found.get(key, value.strip())
+    return out or None
