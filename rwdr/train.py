@@ -224,15 +224,14 @@ def main(cfg: DictConfig) -> float | None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
         check_job_folder(run_dir)
-    except ConfigError as error:  # not this job's folder: write nothing there, not even .hydra
-        settle_hydra_files(run_dir, keep_if_none=False)
-        stop(str(error), EXIT_CONFIG_ERROR)
-    lock = RunFolderLock(run_dir)
-    try:
+        lock = RunFolderLock(run_dir)
         lock.acquire()
-    except RunFolderBusy as error:  # the folder is another run's: write nothing into it
-        settle_hydra_files(run_dir, keep_if_none=False)
+    except (ConfigError, RunFolderBusy) as error:  # not this job's folder, or another run's
+        settle_hydra_files(run_dir, keep_if_none=False)  # write nothing there, not even .hydra
         stop(str(error), EXIT_CONFIG_ERROR)
+    except Interrupted:  # before the run began: nothing of it stays (cli says so)
+        settle_hydra_files(run_dir, keep_if_none=False)
+        raise
     try:
         with interrupts_as_exceptions():
             return run_in_folder(cfg, run_dir)
@@ -393,10 +392,7 @@ def cli() -> None:
     with report_config_errors(), interrupts_as_exceptions():
         try:
             main()
-        except Interrupted as interrupt:
-            with contextlib.suppress(Exception):  # no folder yet: nothing to drop
-                run_dir = Path(HydraConfig.get().runtime.output_dir)
-                settle_hydra_files(run_dir, keep_if_none=False)
+        except Interrupted as interrupt:  # Hydra's staging is dropped by main()
             print(
                 f"rwdr: error: interrupted by {interrupt.name} while starting; no run began",
                 file=sys.stderr,
