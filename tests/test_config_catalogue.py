@@ -341,3 +341,29 @@ def test_from_the_shell_exit_2_one_line_and_no_outputs(tmp_path, overrides, key)
     assert not (tmp_path / "metrics.csv").exists()
     assert {p.name for p in tmp_path.iterdir()} <= LEFT_AT_START
     assert key in (tmp_path / "error.txt").read_text()
+
+
+# -- tracebacks that were the user's input (issue 23): one line, exit 2, no "internal error" --
+USER_INPUT = [
+    (["seed=${oc.env:HOME}"], "seed: While dereferencing interpolation '${oc.env:HOME}'"),
+    (["seed=${oc.env:RWDR_TESTS_UNSET}"], "Environment variable 'RWDR_TESTS_UNSET' not found"),
+    (["seed=${seed}"], "seed: Recursive interpolation detected"),
+    (["task=lqr", "eval.episodes=1000000000000"], "out of memory"),
+    (["task=lqr", "task.feature_noise=1e308"], "task.feature_noise must be a number in [0, "),
+    (["task=lqr", "task.dt=1e308"], "task.dt must be a number in (0, "),
+    (["task=lqr", "+task.kwargs.x=1"], "task.kwargs is passed to gymnasium.make"),
+]
+
+
+@pytest.mark.parametrize(("overrides", "says"), USER_INPUT, ids=case_id)
+def test_user_input_that_used_to_be_a_traceback_is_one_line_and_exit_2(tmp_path, overrides, says):
+    from tests.support.cli import rwdr_train_in_process
+
+    code, stderr = rwdr_train_in_process(
+        *overrides, "iterations=1", "log.progress=false", f"hydra.run.dir={tmp_path}"
+    )
+    lines = stderr.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "Traceback" not in stderr, lines
+    assert lines[0].startswith("rwdr: error: ") and says in lines[0], lines
+    recorded = tmp_path / "error.txt"
+    assert not recorded.exists() or "internal error" not in recorded.read_text()

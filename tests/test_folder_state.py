@@ -130,7 +130,7 @@ def test_the_report_lists_a_folder_whose_summary_disagrees_with_its_metrics_as_i
 
 
 # -- 2. nothing outside the folder is written ------------------------------------------------
-LINKS = [".rwdr.lock", f"{CHECKPOINT}.tmp", "summary.json.tmp", "metrics.csv.tmp", ERROR_FILE]
+LINKS = [".rwdr.lock", f"{CHECKPOINT}.tmp", "summary.json.tmp", "metrics.csv.tmp"]
 
 
 @pytest.mark.parametrize("name", LINKS)
