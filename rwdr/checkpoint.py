@@ -31,6 +31,7 @@ from torchrl.trainers import TrainerHookBase
 from rwdr.errors import first_line
 from rwdr.recorder import flatten, strict_json, writing
 from rwdr.runfolder import accept_run, finished_disagreement, last_metrics_row, open_new
+from rwdr.runlock import verify_held
 
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS = "checkpoint.prev.pt"
@@ -87,6 +88,7 @@ def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> Path:
     """Write ``state`` atomically to ``run_dir/checkpoint.pt``; the old one becomes ``.prev``.
     The ``.tmp`` is created afresh (never written through a link) and removed when anything
     stops the write, a signal included."""
+    verify_held(run_dir)  # the lock file, where it is the lock, still this run's
     path = run_dir / CHECKPOINT
     tmp = run_dir / f"{CHECKPOINT}.tmp"
     with writing(tmp, tmp):  # a full disk: the error names the file, no half .tmp stays

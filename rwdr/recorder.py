@@ -27,6 +27,7 @@ from rwdr.runfolder import (
     replace_file,
     set_aside_finished,
 )
+from rwdr.runlock import verify_held
 
 # Columns every run writes, in this order; task success rates and diagnostics follow.
 BASE_COLUMNS = (
@@ -211,6 +212,7 @@ def strict_json(value: Any) -> Any:
 def write_summary(path: Path, summary: dict[str, Any], config: DictConfig) -> None:
     """summary.json, strict JSON (no NaN: null), written to a temporary file first so a kill
     never leaves half of it."""
+    verify_held(path.parent)
     payload = {**summary, "config": OmegaConf.to_container(config, resolve=True)}
     tmp = path.with_name(f"{path.name}.tmp")
     with writing(tmp, tmp):

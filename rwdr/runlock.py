@@ -18,6 +18,16 @@ import os
 from pathlib import Path
 
 LOCK_FILE = ".rwdr.lock"
+# flock on a directory fails so where it is emulated by POSIX locks (NFS) or not provided
+NO_FOLDER_LOCK = (errno.EBADF, errno.ENOLCK, errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP)
+_held: dict[Path, RunFolderLock] = {}  # the folders this process holds
+
+
+def verify_held(folder: Path) -> None:
+    """:meth:`RunFolderLock.verify` of the lock this process holds on ``folder``, if any."""
+    lock = _held.get(Path(folder))
+    if lock is not None:
+        lock.verify()
 
 
 class RunFolderBusy(RuntimeError):
@@ -32,6 +42,7 @@ class RunFolderLock:
         self.folder = Path(run_dir)
         self.path = self.folder / LOCK_FILE
         self._fd: int | None = None
+        self._inode: tuple[int, int] | None = None  # the lock file's, where it is the lock
 
     def __enter__(self) -> RunFolderLock:
         return self.acquire()
@@ -43,9 +54,35 @@ class RunFolderLock:
         """Take the lock, or raise :class:`RunFolderBusy` naming the holder's pid."""
         self.folder.mkdir(parents=True, exist_ok=True)
         try:
-            fd = os.open(self.folder, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+            fd = self._locked(self.folder, os.O_RDONLY | os.O_DIRECTORY)
+            self._inode = None
         except OSError as error:
-            raise self._unusable(self.folder, error) from None
+            if error.errno not in NO_FOLDER_LOCK:
+                raise self._unusable(self.folder, error) from None
+            # NFS emulates flock with POSIX locks, which need a file open for writing: the
+            # lock file's, whose inode every write then checks (verify)
+            try:
+                fd = self._locked(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW)
+            except OSError as error:  # no flock at all (Lustre without -o flock)
+                raise self._unusable(self.path, error) from None
+            stat = os.fstat(fd)
+            self._inode = (stat.st_dev, stat.st_ino)
+        try:
+            self._record_pid()
+        except OSError as error:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+            raise self._unusable(self.path, error) from None
+        self._fd = fd
+        _held[self.folder] = self
+        return self
+
+    def _locked(self, path: Path, flags: int) -> int:
+        """``path`` opened and flocked; RunFolderBusy where another process holds it."""
+        try:
+            fd = os.open(path, flags | os.O_CLOEXEC, 0o644)
+        except OSError as error:
+            raise self._unusable(path, error) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as error:
@@ -55,15 +92,25 @@ class RunFolderLock:
                     f"{self.folder} is in use by another rwdr run (pid {self._holder()}); wait "
                     "for it to end, or give this run another folder"
                 ) from None
-            raise self._unusable(self.folder, error) from None
+            raise
+        return fd
+
+    def verify(self) -> None:
+        """Where the lock is the lock file's (no lock on the folder itself): stop with
+        :class:`RunFolderBusy` once that file was deleted or replaced, as a second run may then
+        hold a new one."""
+        if self._fd is None or self._inode is None:
+            return
         try:
-            self._record_pid()
-        except OSError as error:
-            fcntl.flock(fd, fcntl.LOCK_UN)
-            os.close(fd)
-            raise self._unusable(self.path, error) from None
-        self._fd = fd
-        return self
+            stat = os.stat(self.path, follow_symlinks=False)
+            same = (stat.st_dev, stat.st_ino) == self._inode
+        except OSError:
+            same = False
+        if not same:
+            raise RunFolderBusy(
+                f"{self.path} was deleted or replaced while this run held it, so another run "
+                "may write this folder: stopped before the next write"
+            )
 
     def _record_pid(self) -> None:
         """The pid into ``.rwdr.lock`` (a regular file: a link there is refused, not followed)."""
@@ -94,6 +141,7 @@ class RunFolderLock:
 
     def release(self) -> None:
         if self._fd is not None:
+            _held.pop(self.folder, None)
             with contextlib.suppress(OSError):  # a record that went missing: nothing to clear
                 fd = os.open(self.path, os.O_WRONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
                 os.ftruncate(fd, 0)

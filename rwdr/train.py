@@ -340,6 +340,8 @@ def run_in_folder(cfg: DictConfig, run_dir: Path) -> float | None:
             fail(run_dir, f"{error}; {last_checkpoint_note(run_dir)}", EXIT_RUN_ERROR, error)
         except TrialsFailed as error:  # each failed trial's folder has its error.txt
             fail(run_dir, str(error), EXIT_RUN_ERROR, error)
+        except RunFolderBusy as error:  # its lock file went (rwdr.runlock.RunFolderLock.verify)
+            fail(run_dir, f"{error}; {last_checkpoint_note(run_dir)}", EXIT_RUN_ERROR, error)
         except OSError as error:  # a full disk, a folder made read-only, ...
             what = f"cannot write {error.filename}: {error.strerror}" if error.filename else error
             if not run_accepted(run_dir):  # refused before the run wrote anything

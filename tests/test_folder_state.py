@@ -165,6 +165,33 @@ def test_deleting_the_lock_file_does_not_let_a_second_run_in(tmp_path):
     assert not (tmp_path / "metrics.csv").exists()
 
 
+def test_where_the_folder_cannot_be_locked_a_deleted_lock_file_stops_the_run(tmp_path, monkeypatch):
+    """NFS: flock on a directory fails (EBADF), so the lock is the lock file's, and each
+    checkpoint write checks that file's inode first."""
+    import errno
+
+    from rwdr.recorder import MetricsCSV
+
+    def no_folder_lock(self, path, flags):
+        if path == self.folder:
+            raise OSError(errno.EBADF, os.strerror(errno.EBADF))
+        return locked(self, path, flags)
+
+    locked, write = RunFolderLock._locked, MetricsCSV.write
+
+    def delete_the_lock_after_row_2(self, row):
+        write(self, row)
+        if row.get("iteration") == 2:
+            (tmp_path / LOCK_FILE).unlink()
+
+    monkeypatch.setattr(RunFolderLock, "_locked", no_folder_lock)
+    monkeypatch.setattr(MetricsCSV, "write", delete_the_lock_after_row_2)
+    code, stderr = rwdr_train_in_process(*LQR, "iterations=4", f"hydra.run.dir={tmp_path}")
+    line = one_error_line(stderr)
+    assert code == 3 and f"{tmp_path / LOCK_FILE} was deleted or replaced" in line, line
+    assert f"last good checkpoint kept: {tmp_path / CHECKPOINT} (iteration 1)" in line
+
+
 # -- 4. every way a user's env can end the process is a failure of the run --------------------
 ENV_FAILURES = {  # mode -> what the line says the env did
     "sys_exit": "its step called sys.exit(0)",
@@ -360,3 +387,15 @@ def test_a_sweep_stopped_by_sigterm_does_not_say_its_other_jobs_ran(capsys):
     with pytest.raises(SystemExit):
         _condensing_run_and_report(lambda: (_ for _ in ()).throw(RunFailed("a job failed")))
     assert "(the sweep's other jobs ran)" in capsys.readouterr().err
+
+
+def test_every_test_docs_reliability_cites_exists():
+    """docs/reliability.md names the test of each guarantee: each name is a test function."""
+    text = (ROOT / "docs" / "reliability.md").read_text()
+    cited = set(re.findall(r"`(?:tests/\w+\.py::)?(test_\w+)(?:\[[^\]]*\])?`", text))
+    defined = {
+        name
+        for path in (ROOT / "tests").glob("test_*.py")
+        for name in re.findall(r"^def (test_\w+)", path.read_text(), re.MULTILINE)
+    }
+    assert len(cited) >= 30 and cited <= defined, sorted(cited - defined)
