@@ -399,3 +399,33 @@ def test_every_test_docs_reliability_cites_exists():
         for name in re.findall(r"^def (test_\w+)", path.read_text(), re.MULTILINE)
     }
     assert len(cited) >= 30 and cited <= defined, sorted(cited - defined)
+
+
+def test_a_resume_refused_for_a_write_at_start_exits_2_and_keeps_hydras_record(finished, tmp_path):
+    """A folder where metrics.csv's temporary file should go: the resume cannot rewrite
+    metrics.csv, before the run began."""
+    folder = copy_of(finished, tmp_path)
+    (folder / "metrics.csv.tmp").mkdir()
+    record = files(folder / ".hydra")
+    code, stderr = rwdr_train_in_process(
+        *LQR, "iterations=4", "resume=true", f"hydra.run.dir={folder}"
+    )
+    line = one_error_line(stderr)
+    assert code == 2 and str(folder / "metrics.csv.tmp") in line, line
+    assert files(folder / ".hydra") == record
+
+
+def test_progress_bars_take_no_multiprocessing_semaphore():
+    """tqdm's default lock is a multiprocessing RLock, whose semaphore a killed run leaves to
+    the resource tracker's "leaked semaphore" warning."""
+    import multiprocessing.synchronize
+
+    from tqdm.auto import tqdm
+
+    import rwdr.train  # noqa: F401  (sets the bars' lock)
+
+    assert not isinstance(tqdm.get_lock(), multiprocessing.synchronize.RLock)
+    assert not any(
+        isinstance(lock, multiprocessing.synchronize.RLock)
+        for lock in getattr(tqdm.get_lock(), "locks", [])
+    )
