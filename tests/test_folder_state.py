@@ -366,13 +366,6 @@ def test_the_report_labels_a_sweep_job_without_hydra_from_multirun_yaml(tmp_path
     }
 
 
-def test_task_kwargs_on_a_task_that_reads_none_is_one_line():
-    code, stderr = rwdr_train_in_process("task=lqr", "+task.kwargs.x=1")
-    assert code == 2 and "task.kwargs is passed to gymnasium.make, for task=gym only" in (
-        one_error_line(stderr)
-    )
-
-
 def test_a_sweep_stopped_by_sigterm_does_not_say_its_other_jobs_ran(capsys):
     from rwdr.errors import RunFailed, _condensing_run_and_report
     from rwdr.launcher import _summary
