@@ -25,7 +25,9 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from rwdr.envs.specs import dataclass_kwargs, done_spec, seed_blocks
-from rwdr.ranges import COUNT, NON_NEGATIVE, POSITIVE, POSITIVE_INTEGER, SEED, ranged
+from rwdr.ranges import COUNT, NON_NEGATIVE, POSITIVE, POSITIVE_INTEGER, SEED, Number, ranged
+
+OVERFLOW = "larger overflows the float32 features within an episode"
 
 
 @dataclass(frozen=True)
@@ -33,11 +35,11 @@ class LQRParams:
     state_dim: int = ranged(POSITIVE_INTEGER, 2)
     action_dim: int = ranged(POSITIVE_INTEGER, 2)
     redundant_features: int = ranged(COUNT, 20)
-    feature_noise: float = ranged(NON_NEGATIVE, 0.01)
+    feature_noise: float = ranged(Number(low=0, high=1e6, why=OVERFLOW), 0.01)
     action_cost: float = ranged(NON_NEGATIVE, 0.1)
     init_range: float = ranged(POSITIVE, 1.0)
     max_action: float = ranged(POSITIVE, 1.0)
-    dt: float = ranged(POSITIVE, 0.1)
+    dt: float = ranged(Number(low=0, high=1e6, low_open=True, why=OVERFLOW), 0.1)
     horizon: int = ranged(POSITIVE_INTEGER, 50)
     mixing_seed: int = ranged(SEED, 0)
     # an unrelated process seen in the features too: a random walk z in R^irrelevant_dim
