@@ -1,7 +1,7 @@
 # rwdr: REPS / RWR with return-weighted dimensionality reduction (Parisi et al., IROS 2017).
 #   python -m rwdr.train task=pixelworld reducer=rwpca algo=reps seed=0
 # Groups: task (pixelworld gym lqr tetherball), reducer (none pca rwpca kpca pre_pca cmi), algo (reps rwr),
-# baseline (none ddpg), method (Fig. 4 presets). Every constant is here or in a group file, never in code.
+# baseline (none ddpg ppo), method (Fig. 4 presets). Every constant is here or in a group file, never in code.
 defaults:
   - base_config
   - _self_

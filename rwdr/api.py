@@ -360,7 +360,7 @@ def fit(
         what
         for what, applies in (
             (f"trials={cfg.trials}", cfg.trials > 1),
-            ("baseline=ddpg", cfg.baseline.name == "ddpg"),
+            (f"baseline={cfg.baseline.name}", cfg.baseline.name != "none"),
             ("skip_finished=true", cfg.skip_finished),
         )
         if applies

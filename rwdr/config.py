@@ -52,7 +52,7 @@ from rwdr.refit import EPISODE_SELECTIONS
 TASKS: dict[str, TaskKind] = {}
 REDUCERS = tuple(REDUCER_CLASSES)
 ALGORITHMS = tuple(ALGORITHM_CLASSES)
-BASELINES = ("none", "ddpg")
+BASELINES = ("none", "ddpg", "ppo")
 
 
 def conf_dir() -> Path:
@@ -306,9 +306,9 @@ class LogConf:
 
 @dataclass
 class BaselineConf:
-    """``none`` (the REPS learner) or ``ddpg`` (TorchRL DDPG on the raw features;
-    docs/method.md, "Baselines"); ddpg's values are in conf/baseline/ddpg.yaml, and ``none``
-    uses none of them."""
+    """``none`` (the REPS learner), ``ddpg`` or ``ppo`` (TorchRL DDPG / PPO on the raw
+    features; docs/method.md, "Baselines"); their values are in conf/baseline/<name>.yaml
+    (:data:`BASELINE_KEYS`: which keys each uses), and ``none`` uses none of them."""
 
     name: str = ranged(OneOf(BASELINES), MISSING)
     actor_lr: float = ranged(POSITIVE, MISSING)
@@ -334,6 +334,18 @@ class BaselineConf:
     fused_adam: bool = ranged(BOOL, MISSING)
     # subnormal floats as 0 during a DDPG run (x86 CPUs)
     flush_denormal: bool = ranged(BOOL, MISSING)
+    # PPO (conf/baseline/ppo.yaml); gamma and hidden above are shared with DDPG
+    lr: float = ranged(POSITIVE, MISSING)  # Adam's step size, actor and critic
+    adam_eps: float = ranged(POSITIVE, MISSING)
+    gae_lambda: float = ranged(Number(low=0, high=1, why="GAE's lambda"), MISSING)
+    clip_epsilon: float = ranged(
+        Number(low=0, low_open=True, why="0: the ratio is clipped to 1 and nothing moves"),
+        MISSING,
+    )
+    epochs: int = ranged(POSITIVE_INTEGER, MISSING)  # passes over each batch
+    minibatch_size: int = ranged(POSITIVE_INTEGER, MISSING)  # frames per Adam step
+    critic_coef: float = ranged(POSITIVE, MISSING)  # weight of the critic's loss
+    entropy_coef: float = ranged(NON_NEGATIVE, MISSING)  # 0: no entropy term
 
 
 @dataclass
@@ -394,9 +406,13 @@ ALGORITHM_KEYS = {
     "reps": {"name", "epsilon", "advantage", "ridge", "standardize", "time_features", "solver"},
     "rwr": {"name", "epsilon", "beta"},  # epsilon: the trust region's default bound
 }
+PPO_KEYS = {"name", "gamma", "hidden", "lr", "adam_eps", "gae_lambda", "clip_epsilon"}
+PPO_KEYS |= {"epochs", "minibatch_size", "critic_coef", "entropy_coef"}
 BASELINE_KEYS = {
     "none": {"name"},
-    "ddpg": {f.name for f in dataclasses.fields(BaselineConf)},
+    # every key but PPO's own
+    "ddpg": {f.name for f in dataclasses.fields(BaselineConf)} - (PPO_KEYS - {"gamma", "hidden"}),
+    "ppo": PPO_KEYS,
 }
 
 
@@ -427,7 +443,7 @@ def option_keys(group: str, name: str) -> set[str] | None:
 def inapplicable_overrides(cfg: DictConfig, overrides: list[str]) -> dict[str, str]:
     """{override: why} for each ``reducer.*``, ``algo.*`` or ``baseline.*`` override that the
     option ``cfg`` chose does not use."""
-    ddpg = cfg.baseline.name == "ddpg"
+    deep = cfg.baseline.name != "none"
     found = {}
     for override in overrides:
         key = override.split("=", 1)[0].lstrip("+~")
@@ -435,9 +451,10 @@ def inapplicable_overrides(cfg: DictConfig, overrides: list[str]) -> dict[str, s
         if not rest or group not in ("reducer", "algo", "baseline"):
             continue
         name = cfg[group].name
-        if ddpg and group in ("reducer", "algo"):
+        if deep and group in ("reducer", "algo"):
             found[override] = (
-                f"{key} does not apply with baseline=ddpg (DDPG learns on the raw features)"
+                f"{key} does not apply with baseline={cfg.baseline.name} "
+                f"({cfg.baseline.name.upper()} learns on the raw features)"
             )
             continue
         allowed = option_keys(group, name)
@@ -479,9 +496,10 @@ def check_overrides_apply(cfg: DictConfig, overrides: list[str]) -> None:
         raise ConfigError(next(iter(found.values())))
     method = cfg.get("method", "custom")
     if method != "custom":
-        chosen = "ddpg" if cfg.baseline.name == "ddpg" else cfg.reducer.name
+        deep = cfg.baseline.name != "none"
+        chosen = cfg.baseline.name if deep else cfg.reducer.name
         if chosen != method:
-            contradiction = "baseline=ddpg" if chosen == "ddpg" else f"reducer={chosen}"
+            contradiction = f"baseline={chosen}" if deep else f"reducer={chosen}"
             raise ConfigError(
                 f"+method={method} with {contradiction} would run {chosen} and report it as "
                 f"{method}: drop one of the two"
@@ -580,7 +598,8 @@ def check_relations(cfg: DictConfig) -> None:
         _require(
             baseline.name == "none",
             "baseline",
-            "none with task=tetherball (DDPG explores per step; a turn is one episodic action)",
+            "none with task=tetherball (DDPG and PPO explore per step; a turn is one episodic "
+            "action)",
             baseline.name,
         )
     env_params = TASKS[task.name].params
@@ -589,6 +608,12 @@ def check_relations(cfg: DictConfig) -> None:
             env_params.from_mapping(OmegaConf.to_container(task)).check_relations("task.")
         except ValueError as error:
             raise ConfigError(str(error)) from None
+    _require(
+        baseline.name != "ppo" or cfg.trials == 1,
+        "trials",
+        "1 with baseline=ppo (one job per seed: run seeds as a sweep, -m seed=0,1,2)",
+        cfg.trials,
+    )
     if baseline.name == "ddpg":
         for key in ("batch_size", "warmup_steps"):  # updates wait until the buffer holds both
             _require(

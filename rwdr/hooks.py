@@ -114,15 +114,7 @@ class IterationLog(TrainerHookBase):
     def _log_tensorboard(self, row: dict, evaluated: bool) -> None:
         step = row["env_steps"]
         self.tensorboard.scalars(namespaced_scalars(row), step)
-        weights = self.stepper.last_weights
-        self.tensorboard.histograms(
-            {
-                # d_i / mean(d): 1 for a uniform weighting, so that iterations compare
-                "reps/weights": None if weights is None else weights / weights.mean(),
-                "controller/std": self.stepper.head.covariance_matrix.diagonal().sqrt(),
-            },
-            step,
-        )
+        self.tensorboard.histograms(self.stepper.histograms(), step)
         every = self.config.log.components_every  # 0: at the evaluations only
         extra = every > 0 and self.iteration % every == 0
         if self.components is not None and (evaluated or extra or self.iteration == 1):

@@ -155,6 +155,15 @@ class RefitStepper(OptimizationStepper):
         self.last: dict[str, float] = {}
         self.last_weights: torch.Tensor | None = None  # the last refit's sample weights
 
+    def histograms(self) -> dict[str, torch.Tensor | None]:
+        """The iteration's TensorBoard histograms (rwdr.hooks.IterationLog)."""
+        weights = self.last_weights
+        return {
+            # d_i / mean(d): 1 for a uniform weighting, so that iterations compare
+            "reps/weights": None if weights is None else weights / weights.mean(),
+            "controller/std": self.head.covariance_matrix.diagonal().sqrt(),
+        }
+
     def _value_features(self, observation, step, reduced=None) -> torch.Tensor:
         """psi = [phi~(x), time features]; ``reduced`` = phi~(x) when already computed."""
         psi = self.reducer(observation) if reduced is None else reduced

@@ -111,6 +111,10 @@ def run(
         if cfg.resume:  # its replay buffer (up to 1e6 frames) is not checkpointed
             print("rwdr: baseline=ddpg does not resume: starting over", file=sys.stderr)
         return run_ddpg(cfg, task, run_dir)
+    if cfg.baseline.name == "ppo":
+        from rwdr.baselines.ppo import run_ppo
+
+        return run_ppo(cfg, task, run_dir, resume_point(cfg, run_dir), overrides)
 
     checkpoint = resume_point(cfg, run_dir)
     learner = build_learner(cfg, task, fresh=checkpoint is None)
