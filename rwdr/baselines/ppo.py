@@ -74,7 +74,9 @@ PPO_COLUMNS = ("updates", *LOSS_COLUMNS, "action_std")
 
 
 def _mlp(n_in: int, n_out: int, hidden: list[int], gain: float) -> MLP:
-    net = MLP(in_features=n_in, out_features=n_out, num_cells=list(hidden), activation_class=nn.Tanh)
+    net = MLP(
+        in_features=n_in, out_features=n_out, num_cells=list(hidden), activation_class=nn.Tanh
+    )
     for layer in net.modules():
         if isinstance(layer, nn.Linear):
             nn.init.orthogonal_(layer.weight, gain)
@@ -291,4 +293,3 @@ def run_ppo(cfg: DictConfig, task: Task, run_dir: Path, checkpoint, overrides: l
         tensorboard.close()
     write_summary(run_dir / "summary.json", summary, cfg)
     return summary
-
