@@ -45,11 +45,9 @@ out = {"K": K, "counts": counts, "collect_s": t1 - t0, "replay_s": t2 - t1, "upd
        "critic_check_s": t4 - t3, "iteration_s": t4 - t0, "iteration_per_trial_s": (t4 - t0) / K,
        "updates_per_trial_s": (t3 - t2) / K, "ms_per_update_per_trial": 1000 * (t3 - t2) / sum(counts),
        "max_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6}
-if ref_updates:  # TorchRL's DDPGAgent.update (the pre-lockstep path), same buffer, for reference
-    seed_everything(0)
-    agent = ddpg.make_agent(b, task.n_features, env.action_spec_unbatched, cpu)
+if ref_updates:  # a single run's learner (K = 1) on the same buffer, for reference
+    single = ddpg.make_lockstep_learner(b, [0], task.n_features, env.action_spec_unbatched, cpu)
     t5 = time.perf_counter()
-    for _ in range(ref_updates):
-        agent.update(buffers[0].sample())
-    out["torchrl_agent_ms_per_update"] = 1000 * (time.perf_counter() - t5) / ref_updates
+    single.train(buffers[:1], [ref_updates])
+    out["single_learner_ms_per_update"] = 1000 * (time.perf_counter() - t5) / ref_updates
 print(json.dumps(out), flush=True)

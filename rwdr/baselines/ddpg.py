@@ -49,18 +49,15 @@ from __future__ import annotations
 import copy
 import math
 import time
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
-import torch.nn.functional as F
 from omegaconf import DictConfig
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
-from tensordict.utils import expand_as_right, expand_right
 from torch import nn
-from torch.func import functional_call
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer, TensorSpec
 from torchrl.envs import DTypeCastTransform, InitTracker, TransformedEnv
 from torchrl.envs.utils import ExplorationType, exploration_type
@@ -159,77 +156,17 @@ class CriticNet(nn.Module):
         return self.output(h)
 
 
-# -- the learner -------------------------------------------------------------------------------
-@dataclass
-class DDPGAgent:
-    actor: Actor  # observation -> action (the deterministic policy, used for evaluation)
-    critic: ValueOperator  # observation, action -> state_action_value
-    exploration: TensorDictSequential  # actor + OU noise (the collector's policy)
-    noise: OrnsteinUhlenbeckProcessModule
-    loss: DDPGLoss
-    target_updater: SoftUpdate
-    actor_optimizer: torch.optim.Optimizer
-    critic_optimizer: torch.optim.Optimizer
-
-    def update(self, batch: TensorDictBase) -> TensorDict:
-        """One gradient step of actor and critic on ``batch``, then the soft target update."""
-        losses = self.loss(batch)
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        # Both backward before either step: the actor loss graph reads the critic weights.
-        (losses["loss_actor"] + losses["loss_value"]).backward()
-        self.critic_optimizer.step()
-        self.actor_optimizer.step()
-        self.target_updater.step()
-        return TensorDict(
-            critic_loss=losses["loss_value"].detach(),
-            actor_loss=losses["loss_actor"].detach(),
-            q_sampled=losses["pred_value"].mean(),
-        )
-
-
-def make_agent(
+# -- the networks of one trial -------------------------------------------------------------------
+def make_networks(
     baseline: DictConfig, n_features: int, action_spec: Bounded, device: torch.device
-) -> DDPGAgent:
-    """Networks, OU exploration, DDPGLoss, SoftUpdate and the two Adams from ``cfg.baseline``.
-
-    ``action_spec`` is the env's unbatched action spec (a ``Bounded`` box).
-    """
+) -> tuple[ActorNet, CriticNet]:
+    """A trial's actor and critic from ``cfg.baseline``, drawn from the global generator in
+    that order. ``action_spec`` is the env's unbatched action spec (a ``Bounded`` box)."""
     hidden = list(baseline.hidden)
     spec = action_spec.to(device)
-    actor = Actor(ActorNet(n_features, hidden, spec), spec=spec).to(device)
-    critic = ValueOperator(
-        CriticNet(n_features, hidden, spec),
-        in_keys=["observation", "action"],
-        out_keys=["state_action_value"],
-    ).to(device)
-    scale = ActionBox(spec).scale.to(device)
-    noise = OrnsteinUhlenbeckProcessModule(
-        spec, theta=baseline.ou_theta, sigma=baseline.ou_sigma * scale, device=device
-    )
-    loss = DDPGLoss(actor, critic, delay_actor=True, delay_value=True)
-    loss.make_value_estimator(ValueEstimators.TD0, gamma=baseline.gamma)
-    target_updater = SoftUpdate(loss, tau=baseline.tau)  # before the first loss call
-    # The loss's parameters are the modules' own Parameter objects (plus the ActionBox buffers,
-    # which must not go to the optimisers): the collector's actor is the one that learns.
-    # fused: one kernel for the whole update (None: torch's default per-tensor loop on the CPU)
-    fused = True if baseline.fused_adam else None
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=baseline.actor_lr, fused=fused)
-    critic_optimizer = torch.optim.Adam(
-        critic.parameters(),
-        lr=baseline.critic_lr,
-        weight_decay=baseline.critic_weight_decay,  # L2 on the critic only (Lillicrap et al.)
-        fused=fused,
-    )
-    return DDPGAgent(
-        actor=actor,
-        critic=critic,
-        exploration=TensorDictSequential(actor, noise),
-        noise=noise,
-        loss=loss,
-        target_updater=target_updater,
-        actor_optimizer=actor_optimizer,
-        critic_optimizer=critic_optimizer,
+    return (
+        ActorNet(n_features, hidden, spec).to(device),
+        CriticNet(n_features, hidden, spec).to(device),
     )
 
 
@@ -360,49 +297,32 @@ DDPG_COLUMNS = (
 )
 
 
-# -- trials in lockstep: K learners as one -----------------------------------------------------
-class StackedLinear(nn.Module):
-    """K ``nn.Linear`` layers of one shape as one: weight [K, out, in], bias [K, out], mapping
-    [K, B, in] to [K, B, out], slice k bit for bit what layer k gives alone, gradients included.
+# -- the learner: K trials' DDPG from TorchRL's parts, vmapped over stacked parameters -----------
+class Ensemble(nn.Module):
+    """K networks of one architecture as one module on [K, B, ...] inputs, slice k network k's:
+    their parameters and buffers stacked on a leading K dim (``TensorDict.from_modules``), the
+    forward the networks' own, vmapped over K with the slices put in a parameter-less copy
+    (``params.to_module`` inside ``torch.vmap``: tensordict's model ensembling)."""
 
-    On the CPU (one thread) ``baddbmm`` splits along K into the very ``addmm`` that ``nn.Linear``
-    calls, and so does its backward, except where a gradient's matmul has one row: the
-    one-output layer (the critic's) runs as K ``F.linear`` calls instead. ``vmap`` of
-    ``nn.Linear`` (``torch.func.functional_call`` on stacked parameters) rounds otherwise, by
-    1e-7 even at K = 1 (measured), which would set a trial in lockstep apart from its single
-    run within an iteration. tests/test_ddpg.py checks the bits.
-    """
-
-    def __init__(self, layers: list[nn.Linear]):
+    def __init__(self, nets: list[nn.Module]):
         super().__init__()
-        self.weight = nn.Parameter(torch.stack([layer.weight.detach() for layer in layers]))
-        self.bias = nn.Parameter(torch.stack([layer.bias.detach() for layer in layers]))
+        self.params = TensorDict.from_modules(*nets, as_module=True)
+        # not a submodule: its meta tensors are placeholders, never parameters
+        self.__dict__["base"] = copy.deepcopy(nets[0]).to("meta")
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.weight.shape[1] == 1:
-            trials = zip(x.unbind(0), self.weight.unbind(0), self.bias.unbind(0), strict=True)
-            return torch.stack([F.linear(*trial) for trial in trials])
-        return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight.transpose(1, 2))
+    def _one(self, params: TensorDictBase, *inputs: torch.Tensor) -> torch.Tensor:
+        with params.to_module(self.base):
+            return self.base(*inputs)
 
-
-def stack_networks(nets: list[nn.Module]) -> nn.Module:
-    """``nets[0]``'s architecture running all K nets at once on [K, B, ...] inputs: each of its
-    ``nn.Linear`` layers becomes the :class:`StackedLinear` of the K nets' layers; the rest of
-    the forward (ReLU, tanh, cat, the ActionBox) is the nets' own and broadcasts over K."""
-    ensemble = copy.deepcopy(nets[0])
-    for name, module in nets[0].named_modules():
-        if isinstance(module, nn.Linear):
-            ensemble.set_submodule(name, StackedLinear([net.get_submodule(name) for net in nets]))
-        elif any(True for _ in module.parameters(recurse=False)):
-            raise TypeError(f"stack_networks: {name!r} holds parameters outside nn.Linear")
-    return ensemble
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return torch.vmap(self._one)(self.params, *inputs)
 
 
 class LockstepActor(TensorDictModuleBase):
-    """The K actors of a :func:`stack_networks` ensemble on a tensordict of K equal row blocks,
-    block k trial k's: ``observation`` [K * B, ..., n] -> ``action`` [K * B, ..., a]."""
+    """The K actors of an :class:`Ensemble` on a tensordict of K equal row blocks, block k
+    trial k's: ``observation`` [K * B, ..., n] -> ``action`` [K * B, ..., a]."""
 
-    def __init__(self, actors: nn.Module, trials: int):
+    def __init__(self, actors: Ensemble, trials: int):
         super().__init__()
         self.actors = actors
         self.trials = trials
@@ -415,10 +335,36 @@ class LockstepActor(TensorDictModuleBase):
         return tensordict.set("action", action.reshape(*observation.shape[:-1], -1))
 
 
-class BlockNoise(TensorDictModuleBase):
-    """TorchRL's OU exploration ``noise`` (its parameters, keys, update and action clipping) on K
-    row blocks: block k draws its Gaussian increments from ``generators[k]``, where trial k alone
-    draws them from the global generator. Off unless exploration is RANDOM, as ``noise``."""
+@contextmanager
+def drawing_from(generator: torch.Generator):
+    """The default generator of ``generator``'s device runs ``generator``'s stream inside the
+    block (and ``generator`` continues from where the block left it): TorchRL's OU module
+    draws its increments from the default generator."""
+    device = generator.device
+    if device.type == "cpu":
+        get, put = torch.get_rng_state, torch.set_rng_state
+    else:
+
+        def get():
+            return torch.cuda.get_rng_state(device)
+
+        def put(state):
+            torch.cuda.set_rng_state(state, device)
+
+    saved = get()
+    put(generator.get_state())
+    try:
+        yield
+    finally:
+        generator.set_state(get())
+        put(saved)
+
+
+class TrialNoise(TensorDictModuleBase):
+    """TorchRL's OU exploration module ``noise`` on K equal row blocks, block k drawing from
+    ``generators[k]`` where trial k alone draws from the default generator: one call of the
+    module per block, so a trial's noise is its single run's and no other trial's seed
+    changes it."""
 
     def __init__(self, noise: OrnsteinUhlenbeckProcessModule, generators: list[torch.Generator]):
         super().__init__()
@@ -427,46 +373,15 @@ class BlockNoise(TensorDictModuleBase):
         self.in_keys = list(noise.in_keys)
         self.out_keys = list(noise.out_keys)
 
-    def increments(self, like: torch.Tensor) -> torch.Tensor:
-        rows = like.shape[0] // len(self.generators)
-        shape = (rows, *like.shape[1:])
-        return torch.cat(
-            [
-                torch.randn(shape, generator=g, device=like.device, dtype=like.dtype)
-                for g in self.generators
-            ]
-        )
-
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if exploration_type() not in (ExplorationType.RANDOM, None):
-            return tensordict
-        ou, key = self.noise.ou, self.noise.ou.key
-        is_init = tensordict.get(self.noise.is_init_key).squeeze(-1)
-        action = tensordict.get(key)
-        if ou.steps_key in tensordict.keys():
-            noise = tensordict.get(ou.noise_key).clone()
-            steps = tensordict.get(ou.steps_key).clone()
-        else:
-            noise = torch.zeros(action.shape, device=action.device)
-            steps = torch.zeros(tensordict.batch_size, dtype=torch.long, device=action.device)
-        # the exact sequence of _OrnsteinUhlenbeckProcess.add_sample (torchrl 0.14)
-        noise = torch.masked_fill(noise, expand_right(is_init, noise.shape), 0)
-        steps = torch.masked_fill(steps, expand_right(is_init, steps.shape), 0)
-        prev = noise + ou.x0
-        noise = (
-            prev
-            + ou.theta * (ou.mu - prev) * ou.dt
-            + ou.current_sigma(expand_as_right(steps, prev))
-            * np.sqrt(ou.dt)
-            * self.increments(prev)
-        )
-        tensordict.set(ou.noise_key, noise - ou.x0)
-        action = action + self.noise.eps * noise
-        if self.noise.safe:  # its forward hook: the action projected into the box
-            action = self.noise.spec[key].project(action)
-        tensordict.set(key, action)
-        tensordict.set(ou.steps_key, steps + 1)
-        return tensordict
+            return tensordict  # the module is a no-op then
+        blocks = tensordict.split(tensordict.shape[0] // len(self.generators))
+        noisy = []
+        for block, generator in zip(blocks, self.generators, strict=True):
+            with drawing_from(generator):
+                noisy.append(self.noise(block))
+        return tensordict.update(torch.cat(noisy))
 
 
 def continued_generator(seed: int, device: torch.device) -> torch.Generator:
@@ -487,6 +402,7 @@ LOSS_KEYS = (
     "action",
     ("next", "observation"),
     ("next", "reward"),
+    ("next", "done"),
     ("next", "terminated"),
 )
 # Columns of LockstepDDPG.update's [K, 3] statistics
@@ -494,84 +410,125 @@ UPDATE_STATS = ("critic_loss", "actor_loss", "q_sampled")
 
 
 class LockstepDDPG:
-    """K DDPG learners as one: actors, critics and targets stacked (:func:`stack_networks`),
-    one loss and one backward pass for all K, each trial its own Adam state and step count.
+    """K DDPG learners (a single run: K = 1) made of TorchRL's parts on stacked parameters.
 
-    An update is ``DDPGAgent.update`` for every trial at once (``DDPGLoss`` with TD(0), the
-    critic's and the actor's Adam, ``SoftUpdate``), written out for the stack: bit for bit on
-    the CPU with one thread (tests/test_ddpg.py). ``agents[k]`` gives trial k's initial
-    networks; the optimiser settings, the OU noise and its generators are shared as given.
+    The K actors and critics are each one :class:`Ensemble` (parameters [K, ...]) inside
+    TorchRL's ``Actor`` and ``ValueOperator``; one ``DDPGLoss`` (TD(0), target actor and
+    critic, ``reduction="none"``) computes every trial's losses on its own minibatch of a
+    [K, N] batch, ``SoftUpdate(tau)`` moves the stacked targets, and one ``torch.optim.Adam``
+    per network steps the stacked leaves: Adam, weight decay and the soft update are
+    elementwise, so slice k follows trial k's own updates. The summed per-trial mean losses
+    give each slice its trial's gradient. A trial that sits an update out (fewer updates this
+    iteration) has its parameters, targets and Adam moments put back after the step; the Adam
+    step count is one per stacked tensor, so its bias correction counts that update
+    (docs/method.md, "Baselines").
     """
 
     def __init__(
         self,
-        agents: list[DDPGAgent],
+        baseline: DictConfig,
+        nets: list[tuple[ActorNet, CriticNet]],
         generators: list[torch.Generator],
-        tau: float,
-        gamma: float,
+        action_spec: Bounded,
+        device: torch.device,
     ):
-        self.trials = len(agents)
-        self.actor = stack_networks([agent.actor.module for agent in agents])
-        self.critic = stack_networks([agent.critic.module for agent in agents])
-        self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)
-        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
-        device = self.actor.box.center.device
-        self.gamma = torch.tensor(gamma, device=device)  # float32, as TD0Estimator's
-        self.lerp_weight = 1 - (1 - tau)  # as SoftUpdate(tau), whose eps is 1 - tau
-        self.policy = LockstepActor(self.actor, self.trials)
-        noise = BlockNoise(agents[0].noise, generators)
-        self.exploration = TensorDictSequential(self.policy, noise)
-        self.optimizers = [
-            TrialAdam(self.critic, self.trials, agents[0].critic_optimizer),
-            TrialAdam(self.actor, self.trials, agents[0].actor_optimizer),
-        ]
-        self.online = [*self.actor.parameters(), *self.critic.parameters()]
-        self.targets = [*self.target_actor.parameters(), *self.target_critic.parameters()]
+        self.trials = len(nets)
+        spec = action_spec.to(device)
+        self.actor = Actor(Ensemble([actor for actor, _ in nets]), spec=spec)
+        self.critic = ValueOperator(
+            Ensemble([critic for _, critic in nets]),
+            in_keys=["observation", "action"],
+            out_keys=["state_action_value"],
+        )
+        self.loss = DDPGLoss(
+            self.actor, self.critic, delay_actor=True, delay_value=True, reduction="none"
+        )
+        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=baseline.gamma)
+        self.target_updater = SoftUpdate(self.loss, tau=baseline.tau)  # before the first loss
+        # The loss trains the ensembles' own stacked Parameters (the ActionBox buffers are not
+        # optimised): the collector's actor is the one that learns. fused: one kernel for the
+        # whole update (None: torch's default per-tensor loop on the CPU).
+        fused = True if baseline.fused_adam else None
+        self.actor_optimizer = torch.optim.Adam(
+            self.actor.parameters(), lr=baseline.actor_lr, fused=fused
+        )
+        self.critic_optimizer = torch.optim.Adam(
+            self.critic.parameters(),
+            lr=baseline.critic_lr,
+            weight_decay=baseline.critic_weight_decay,  # L2 on the critic only (Lillicrap et al.)
+            fused=fused,
+        )
+        scale = ActionBox(spec).scale.to(device)
+        self.noise = OrnsteinUhlenbeckProcessModule(
+            spec, theta=baseline.ou_theta, sigma=baseline.ou_sigma * scale, device=device
+        )
+        self.policy = LockstepActor(self.actor.module, self.trials)
+        self.exploration = TensorDictSequential(self.policy, TrialNoise(self.noise, generators))
 
     def q(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Q [K * B, ...] of K row blocks of observations and actions, block k trial k's."""
         blocks = (self.trials, -1)
-        q = self.critic(
+        q = self.critic.module(
             observation.reshape(*blocks, observation.shape[-1]),
             action.reshape(*blocks, action.shape[-1]),
         )
         return q.reshape(observation.shape[:-1])
+
+    def _trial_state(self) -> list[torch.Tensor]:
+        """Every stacked tensor an update changes: online and target parameters (with the
+        ActionBox buffers, which it leaves alone) and the Adam moments."""
+        loss = self.loss
+        tensors = [
+            t
+            for params in (
+                loss.actor_network_params,
+                loss.value_network_params,
+                loss.target_actor_network_params,
+                loss.target_value_network_params,
+            )
+            for t in params.values(True, True)
+        ]
+        for optimizer in (self.actor_optimizer, self.critic_optimizer):
+            for state in optimizer.state.values():
+                tensors += [state["exp_avg"], state["exp_avg_sq"]]
+        return tensors
+
+    @contextmanager
+    def sitting_out(self, idle: torch.Tensor):
+        """Trials ``idle`` (bool [K]) end the block as they began it; a moment that the block
+        creates starts at 0 for them, as it would at their own first update."""
+        before = self._trial_state()
+        saved = [t.detach()[idle].clone() for t in before]
+        yield
+        known = {id(t) for t in before}
+        with torch.no_grad():
+            for t, slices in zip(before, saved, strict=True):
+                t[idle] = slices
+            for t in self._trial_state():
+                if id(t) not in known:
+                    t[idle] = 0
 
     def update(self, batch: TensorDictBase, active: list[bool]) -> torch.Tensor:
         """One gradient step of the ``active`` trials on their minibatches ``batch`` [K, N]
         (an inactive trial's rows are computed and dropped), then their soft target updates.
 
         Returns [K, 3]: each trial's critic loss, actor loss and mean Q of the minibatch
-        (:data:`UPDATE_STATS`).
+        (:data:`UPDATE_STATS`), the values ``DDPGLoss`` gives that trial alone.
         """
-        observation = batch.get("observation")
-        with torch.no_grad():  # TD(0) with the target actor and critic
-            next_observation = batch.get(("next", "observation"))
-            next_q = self.target_critic(next_observation, self.target_actor(next_observation))
-            alive = (~batch.get(("next", "terminated"))).int()
-            target = (batch.get(("next", "reward")) + self.gamma * alive * next_q).squeeze(-1)
-        q = self.critic(observation, batch.get("action")).squeeze(-1)
-        critic_loss = F.mse_loss(q, target, reduction="none").mean(-1)
-        # the actor's loss reads the critic with its weights held fixed
-        fixed = {name: p.detach() for name, p in self.critic.named_parameters()}
-        q_actor = functional_call(self.critic, fixed, (observation, self.actor(observation)))
-        actor_loss = (-q_actor.squeeze(-1)).mean(-1)
-        for p in self.online:
-            p.grad = None
-        (actor_loss + critic_loss).sum().backward()
-        for optimizer in self.optimizers:
-            optimizer.step(active)
-        self.soft_update(active)
-        return torch.stack([critic_loss.detach(), actor_loss.detach(), q.detach().mean(-1)], -1)
-
-    @torch.no_grad()
-    def soft_update(self, active: list[bool]) -> None:
-        for target, online in zip(self.targets, self.online, strict=True):
-            if all(active):
-                target.lerp_(online, self.lerp_weight)
-                continue
-            for k in (k for k, on in enumerate(active) if on):
-                target[k].lerp_(online[k], self.lerp_weight)
+        losses = self.loss(batch)
+        critic_loss = losses["loss_value"].mean(-1)
+        actor_loss = losses["loss_actor"].mean(-1)
+        on = torch.tensor(active, device=critic_loss.device)
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        # Both backward before either step: the actor loss graph reads the critic weights.
+        torch.where(on, actor_loss + critic_loss, 0).sum().backward()
+        with self.sitting_out(~on) if not all(active) else nullcontext():
+            self.critic_optimizer.step()
+            self.actor_optimizer.step()
+            self.target_updater.step()
+        q = losses["pred_value"].detach().mean(-1)
+        return torch.stack([critic_loss.detach(), actor_loss.detach(), q], -1)
 
     def train(self, buffers: list[TensorDictReplayBuffer], counts: list[int]) -> list[dict]:
         """``counts[k]`` updates of trial k, each on a minibatch of its own buffer, in lockstep:
@@ -593,31 +550,10 @@ class LockstepDDPG:
             if n == 0:
                 means.append({})
                 continue
-            trial = torch.stack(stats[:n])[:, k]  # as DDPGAgent's per-update scalars, stacked
+            trial = torch.stack(stats[:n])[:, k]
             columns = (trial[:, j].contiguous().mean().item() for j in range(len(UPDATE_STATS)))
             means.append(dict(zip(UPDATE_STATS, columns, strict=True)))
         return means
-
-
-class TrialAdam:
-    """Adam, configured as ``like``, over the K trials' slices of ``net``'s stacked parameters:
-    each slice its own moments and step count, so that a trial that sits a step out keeps its
-    state and bias correction exactly as its own Adam would (one Adam on the whole stack would
-    count that step for it)."""
-
-    def __init__(self, net: nn.Module, trials: int, like: torch.optim.Optimizer):
-        self.params = list(net.parameters())
-        self.slices = [[p.detach()[k] for p in self.params] for k in range(trials)]
-        self.optimizer = torch.optim.Adam(
-            [s for trial in self.slices for s in trial], **like.defaults
-        )
-
-    def step(self, active: list[bool]) -> None:
-        """Each active trial's step on the stack's gradients; the others are left as they are."""
-        for k, (slices, on) in enumerate(zip(self.slices, active, strict=True)):
-            for k_slice, p in zip(slices, self.params, strict=True):
-                k_slice.grad = p.grad[k] if on else None
-        self.optimizer.step()
 
 
 def make_lockstep_learner(
@@ -626,14 +562,14 @@ def make_lockstep_learner(
     """The trials' learners as one :class:`LockstepDDPG`, trial k's networks initialised and
     its noise seeded as in the single run of ``seeds[k]``: rwdr.train seeds the global
     generators (``seed_everything``), the task and its envs draw nothing from them (their
-    envs carry their own), :func:`make_agent` draws the init, and the OU noise continues that
-    stream (:func:`continued_generator`)."""
-    agents, generators = [], []
+    envs carry their own), :func:`make_networks` draws the init, and the OU noise continues
+    that stream (:func:`continued_generator`)."""
+    nets, generators = [], []
     for seed in seeds:
         seed_everything(seed)
-        agents.append(make_agent(baseline, n_features, action_spec, device))
+        nets.append(make_networks(baseline, n_features, action_spec, device))
         generators.append(continued_generator(seed, device))
-    return LockstepDDPG(agents, generators, baseline.tau, baseline.gamma)
+    return LockstepDDPG(baseline, nets, generators, action_spec, device)
 
 
 # -- the run -----------------------------------------------------------------------------------
