@@ -24,7 +24,8 @@ tr = episode_batch(batch, task.success_keys, "first").samples.select(*ddpg.TRANS
 buf.extend(tr)
 L.train([buf], [round(b.updates_per_step * tr.numel())])
 with torch.no_grad():
-    unit = torch.tanh(L.actor.body(batch.get("observation").reshape(1, -1, 441)))[0]
+    action = L.actor.module(batch.get("observation").reshape(1, -1, 441))[0]
+    unit = ddpg.ActionBox(env.action_spec_unbatched).to_unit(action)  # tanh of the last layer
 print(sys.argv[1], "fraction |tanh| > 0.99 per action dim:", (unit.abs() > 0.99).float().mean(0).tolist(),
       "mean unit action:", unit.mean(0).tolist(), "std:", unit.std(0).tolist())
 col.shutdown()

@@ -37,11 +37,12 @@ noise is off under DETERMINISTIC exploration, and evaluation calls the actor alo
 
 Trials in lockstep (:func:`run_ddpg_trials`; a single run is its K = 1 case): K seeds share one
 env of K row blocks, one collector and one evaluation; the K learners are one
-:class:`LockstepDDPG` (stacked networks, one backward pass, each trial its own Adam state, replay
-buffer and OU generator). Each trial is initialised as the single run of its seed and takes that
-run's updates, written out for the stack (``DDPGLoss`` + ``SoftUpdate`` + Adam, one trial each,
-serve as the reference in tests/test_ddpg.py): on the CPU with one thread a trial's outputs are
-its single run's, bit for bit.
+:class:`LockstepDDPG`: TorchRL's ``DDPGLoss``, ``SoftUpdate``, OU module and ``torch.optim.Adam``
+over the K trials' networks stacked on a leading dim and vmapped (:class:`Ensemble`), each
+trial its own replay buffer and OU generator. Each trial is initialised as the single run of
+its seed and takes that run's updates; vmap's batched matmuls round differently at K > 1, so a
+trial equals its single run to float32 rounding, not bit for bit (docs/method.md,
+"Baselines"); the same seeds twice give the same bits.
 """
 
 from __future__ import annotations
@@ -639,7 +640,8 @@ def lockstep_ddpg_trials(cfg: DictConfig, task: Task, trials: list[tuple[int, Pa
     :class:`LockstepDDPG` (trial k's init and OU noise those of its single run), one replay
     buffer per trial (its own sampling generator), one evaluation of all K per evaluation
     point. Each trial writes what a single run writes, to its folder: trial k's numbers are
-    those of the single run of its seed, bit for bit on the CPU with one thread. The columns
+    those of the single run of its seed to float32 rounding (the same seeds twice: the same
+    bits). The columns
     ``seconds`` and ``update_seconds`` and the summary's ``wall_seconds`` hold a trial's share
     of the lockstep's time (1/K of it).
     """
