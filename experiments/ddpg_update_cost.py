@@ -1,0 +1,60 @@
+"""Milliseconds per DDPG update per trial at K = 1 and K = 5 trials in lockstep (pixelworld's
+441 features, the default DDPG config: batch 64, 400-300 networks, fused Adam, subnormals
+flushed), one torch thread, random minibatches: 20 warm-up updates, then the best of 3 rounds
+of UPDATES (default 300). docs/method.md, "Defaults", quotes it.
+
+    python experiments/ddpg_update_cost.py [UPDATES]
+"""
+
+import sys
+import time
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_dir
+from tensordict import TensorDict
+
+from rwdr.baselines.ddpg import LOSS_KEYS, make_lockstep_learner
+from rwdr.config import register_configs
+from rwdr.tasks import make_task
+
+torch.set_num_threads(1)
+torch.set_flush_denormal(True)  # baseline.flush_denormal, as a run sets it
+register_configs()
+conf = str(Path(__file__).resolve().parents[1] / "conf")
+with initialize_config_dir(config_dir=conf, version_base="1.3"):
+    cfg = compose("config", overrides=["baseline=ddpg"])
+updates = int(sys.argv[1]) if len(sys.argv) > 1 else 300
+task = make_task(cfg.task, torch.device("cpu"))
+spec = task.make_env(1, 0).action_spec_unbatched
+n, f = cfg.baseline.batch_size, task.n_features
+for trials in (1, 5):
+    learner = make_lockstep_learner(cfg.baseline, list(range(trials)), f, spec, torch.device("cpu"))
+
+    def batch(trials: int, g: torch.Generator) -> TensorDict:
+        shape = (trials, n)
+        flag = torch.zeros(*shape, 1, dtype=torch.bool)
+        return TensorDict(
+            observation=torch.randint(-1, 3, (*shape, f), generator=g).float(),
+            action=(torch.rand(*shape, 2, generator=g) - 0.5) * 0.1,
+            next=TensorDict(
+                observation=torch.randint(-1, 3, (*shape, f), generator=g).float(),
+                reward=torch.randn(*shape, 1, generator=g),
+                done=flag,
+                terminated=flag.clone(),
+                batch_size=shape,
+            ),
+            batch_size=shape,
+        ).select(*LOSS_KEYS)
+
+    g = torch.Generator().manual_seed(0)
+    batches = [batch(trials, g) for _ in range(20)]
+    for b in batches:
+        learner.update(b, [True] * trials)
+    rounds = []
+    for _ in range(3):
+        start = time.perf_counter()
+        for i in range(updates):
+            learner.update(batches[i % 20], [True] * trials)
+        rounds.append(1000 * (time.perf_counter() - start) / updates / trials)
+    print(f"K={trials}: {min(rounds):.2f} ms per update per trial (rounds {rounds})", flush=True)
