@@ -224,6 +224,11 @@ class RefitStepper(OptimizationStepper):
                 refit = self._complete_features_refit(phi, actions, weights)
                 controller = torch.cat([controller, whitened(old_head, refit)], 1)
             self.reducer.fit(phi, weights, returns=returns, controller_means=controller)
+        elif self.trust_region is not None and getattr(self.reducer, "holds_selection", False):
+            # cmi: the features the old controller reads stay selected while it needs them, so
+            # that the trust region's path starts within its bound (rwdr.reducers.cmi)
+            controller = whitened_means(old_head, old_features)
+            self.reducer.fit(phi, weights, returns=returns, controller_means=controller)
         else:
             self.reducer.fit(phi, weights, returns=returns)
         features = self.reducer(phi)

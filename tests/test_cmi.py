@@ -352,3 +352,94 @@ def test_selection_equals_reference_on_full_pixelworld_batches():
     for seed in (10, 11):
         features, returns, weights = pixelworld_batch(seed, episodes=25, horizon=1000)
         assert_fit_matches_reference(features, 251, weights, returns)
+
+
+# ------------------------------------------------------------------------------------------
+# Held features: CMI's re-selection and the trust region (issue 26, item 5)
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_cmi_refit_respects_the_kl_bound_when_its_selection_changes(seed):
+    """The old controller reads features 0 and 1 (CMI's first selection, against a return of
+    those); the window's returns then depend on 4 and 5 only, so CMIM re-selects {4, 5}. Without
+    held features no point of the trust region's path is within the bound (the old map cannot be
+    expressed on 4 and 5: KL ~ 0.5 |K|^2 / sigma^2 >> 0.9); with them the refit is feasible
+    and its KL is within ``policy.kl_bound``."""
+    from tensordict import TensorDict
+
+    from rwdr.contextual import ContextualRefitStepper, EpisodeWindow
+    from rwdr.objectives import make_algorithm
+    from rwdr.policies import LinearGaussianHead
+    from rwdr.trust_region import TrustRegion
+
+    bound = 0.9
+    generator = torch.Generator().manual_seed(seed)
+    n, m, a = 400, 6, 2
+    s = torch.randn(n, m, generator=generator)
+    reducer = CMISelector(m, k=2, controller_kl=0.1 * bound)
+    reducer.fit(s, returns=s[:, 0] + s[:, 1])
+    assert sorted(reducer.selected.tolist()) == [0, 1]
+    head = LinearGaussianHead(2, a, covariance="full")
+    K = 2.0 + torch.rand(a, 2, generator=generator, dtype=torch.float64)
+    head.set_parameters(torch.zeros(a, dtype=torch.float64), K, 0.09 * torch.eye(a).double())
+    stepper = ContextualRefitStepper(
+        make_algorithm("reps", epsilon=bound),
+        reducer,
+        head,
+        EpisodeWindow(n),
+        {},
+        exclude_key=None,
+        trust_region=TrustRegion(bound),
+    )
+    with torch.no_grad():
+        loc, tril = head(reducer(s))
+        theta = loc + (tril @ torch.randn(n, a, 1, generator=generator)).squeeze(-1)
+    rewards = 3.0 * s[:, 4] - 3.0 * s[:, 5] + 0.05 * torch.randn(n, generator=generator)
+    batch = TensorDict(
+        observation=s,
+        action=theta,
+        next=TensorDict(observation=s, reward=rewards[:, None], batch_size=[n]),
+        batch_size=[n],
+    )
+    stepper.step(None, batch)
+    chosen = reducer.selected[: reducer.selected.shape[0] - int(reducer.n_held)]
+    assert sorted(chosen.tolist()) == [4, 5]  # the selection changed
+    assert int(reducer.n_held) > 0  # and held what the controller reads
+    assert stepper.last["tr_infeasible"] == 0
+    assert stepper.last["kl"] <= bound * (1 + 1e-6)
+
+
+def test_cmi_without_controller_means_reselects_as_before():
+    """The plain re-selection (no trust region): nothing held, k features."""
+    generator = torch.Generator().manual_seed(0)
+    s = torch.randn(300, 5, generator=generator)
+    reducer = CMISelector(5, k=2).fit(s, returns=s[:, 0] + s[:, 1])
+    reducer.fit(s, returns=s[:, 3] - s[:, 4])
+    assert sorted(reducer.selected.tolist()) == [3, 4] and int(reducer.n_held) == 0
+
+
+def test_cmi_drops_a_held_feature_the_controller_no_longer_reads():
+    """Means that do not depend on the old features: nothing needs holding."""
+    generator = torch.Generator().manual_seed(1)
+    s = torch.randn(300, 5, generator=generator)
+    reducer = CMISelector(5, k=2).fit(s, returns=s[:, 0] + s[:, 1])
+    flat = torch.ones(300, 3, dtype=torch.float64)
+    reducer.fit(s, returns=s[:, 3] - s[:, 4], controller_means=flat)
+    assert int(reducer.n_held) == 0 and reducer.n_components == 2
+    reads = torch.stack([s[:, 0].double(), s[:, 1].double()], 1) * 10
+    reducer.fit(s, returns=s[:, 0] + s[:, 1])  # back to {0, 1}
+    reducer.fit(s, returns=s[:, 3] - s[:, 4], controller_means=reads)
+    assert sorted(reducer.selected[2:].tolist()) == [0, 1] and int(reducer.n_held) == 2
+    assert reducer.n_components == 4
+    # k stays 2 on later fits (held features do not grow the CMIM selection)
+    reducer.fit(s, returns=s[:, 3] - s[:, 4], controller_means=flat)
+    assert reducer.n_components == 2
+
+
+def test_cmi_loads_a_checkpoint_from_before_held_features():
+    reducer = CMISelector(4, k=2).fit(torch.randn(50, 4), returns=torch.randn(50))
+    state = {k: v for k, v in reducer.state_dict().items() if k != "n_held"}
+    fresh = CMISelector(4, k=2)
+    fresh.load_state_dict(state)
+    assert int(fresh.n_held) == 0 and torch.equal(fresh.selected, reducer.selected)

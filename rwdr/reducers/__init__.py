@@ -160,6 +160,10 @@ class Standardized(_Reducer):
     def dims_rule(self) -> str | None:
         return getattr(self.inner, "dims_rule", None)
 
+    @property
+    def holds_selection(self) -> bool:
+        return getattr(self.inner, "holds_selection", False)
+
     def standardize(self, features: Tensor) -> Tensor:
         self._check_input_width(features)
         features = self._as_floating(features, self.loc)

@@ -560,8 +560,19 @@ class CMISelector(_Reducer):
 
     ``k`` = number of features kept; ``None`` = the number of components PCA keeps for
     ``explained_variance`` on the first fit's batch (the paper matched pre-PCA's dimension),
-    kept for later fits. Buffers: ``selected`` [k], ``mean`` [k], ``marginal_information`` [m]
-    (I(X_j; Y) in nats per feature), ``fitted``. Every ``fit`` reselects. The greedy search
+    kept for later fits. Buffers: ``selected`` [k + held], ``mean``, ``marginal_information``
+    [m] (I(X_j; Y) in nats per feature), ``fitted``, ``n_held``. Every ``fit`` reselects.
+
+    Held features (issue 26, item 5): a re-selection that drops features the controller reads
+    leaves no point of the trust region's path within its bound (the old mean map cannot be
+    expressed on the new features). When ``fit`` gets ``controller_means`` (the old controller's
+    whitened means on the batch, ``rwdr.trust_region.whitened_means``; the refit passes them when
+    its trust region is on), the previously selected features that CMIM dropped stay in the
+    selection, after the ``k`` chosen ones, until the controller no longer needs them: a held
+    feature is dropped (cheapest first) only while the old means, regressed on the features that
+    remain, leave a KL of at most ``controller_kl`` (:meth:`_held_features`), which is then the
+    trust region's start, so the refit stays feasible. Without ``controller_means`` a fit is
+    the paper's plain re-selection. The greedy search
     runs on the CPU, on one thread (see :func:`single_intra_op_thread`), from the entries off
     each pixel's background (:class:`SparseCodes`): a pixelworld batch (N=20000, m=441,
     k=251) takes ~0.2 s per fit here, ~20x less than counting every sample of every pair,
@@ -576,6 +587,8 @@ class CMISelector(_Reducer):
     [4]
     """
 
+    holds_selection = True  # fit takes controller_means: rwdr.refit passes them (trust region)
+
     def __init__(
         self,
         n_features: int | None = None,
@@ -586,6 +599,7 @@ class CMISelector(_Reducer):
         explained_variance: float = 0.99,
         candidates_per_round: int = 16,
         eigenvalue_tolerance: float = 1e-10,
+        controller_kl: float = 0.1,
     ):
         super().__init__()
         n_features = _check_positive_int("n_features", n_features)
@@ -602,11 +616,20 @@ class CMISelector(_Reducer):
             "candidates_per_round", candidates_per_round, allow_none=False
         )
         self.eigenvalue_tolerance = float(eigenvalue_tolerance)
+        if not (isinstance(controller_kl, int | float) and controller_kl > 0):
+            raise ValueError(f"controller_kl must be a positive number; got {controller_kl!r}")
+        self.controller_kl = float(controller_kl)
         size = n_features or 0
         self.register_buffer("selected", torch.arange(size))
         self.register_buffer("mean", torch.zeros(size))
         self.register_buffer("marginal_information", torch.zeros(size))
         self.register_buffer("fitted", torch.tensor(False))
+        self.register_buffer("n_held", torch.tensor(0))  # the last entries of ``selected``
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # checkpoints from before held features had none
+        state_dict.setdefault(prefix + "n_held", torch.tensor(0))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @property
     def n_features(self) -> int | None:
@@ -622,7 +645,7 @@ class CMISelector(_Reducer):
                 raise ValueError(f"k must be at most n_features={features.shape[1]}; got {self.k}")
             return self.k
         if bool(self.fitted):
-            return self.selected.shape[0]
+            return self.selected.shape[0] - int(self.n_held)
         eigenvalues, _ = sorted_eigh(sample_covariance(as_float64(features)))
         return count_components(
             eigenvalues, self.explained_variance_threshold, self.eigenvalue_tolerance
@@ -649,7 +672,13 @@ class CMISelector(_Reducer):
         return uniform_bin_codes(as_float64(on_cpu), self.bins).T.contiguous()
 
     @torch.no_grad()
-    def fit(self, features: Tensor, weights: Tensor | None = None, returns: Tensor | None = None):
+    def fit(
+        self,
+        features: Tensor,
+        weights: Tensor | None = None,
+        returns: Tensor | None = None,
+        controller_means: Tensor | None = None,
+    ):
         features = _check_features(features, self.n_features, check_finite=False, float64=False)
         with single_intra_op_thread():
             codes = self._codes(features)  # raises on NaN or inf, before any target error
@@ -660,12 +689,59 @@ class CMISelector(_Reducer):
             selected, marginal = cmim_select(
                 codes, target_codes, k, self.bins, self.target_bins, self.candidates_per_round
             )
+        held = torch.zeros(0, dtype=selected.dtype)
+        if controller_means is not None and bool(self.fitted):
+            held = self._held_features(features, selected, controller_means)
+        selected = torch.cat([selected, held])
         chosen = features.index_select(1, selected.to(features.device))  # = features[:, selected]
         self._store("mean", as_float64(chosen).mean(dim=0))
         self._store("selected", selected)
         self._store("marginal_information", marginal)
         self._store("fitted", torch.tensor(True))
+        self._store("n_held", torch.tensor(held.shape[0]))
         return self
+
+    def _held_features(self, features: Tensor, chosen: Tensor, controller_means: Tensor) -> Tensor:
+        """The previous selection's features outside ``chosen`` that stay selected (input
+        indices, in their previous order).
+
+        The KL of expressing the old controller on a set T of features is the trust region's
+        start: ``0.5 mean_x |W(x) - c - B z_T(x)|^2`` minimised over (c, B), W the old
+        controller's whitened means [N, a] (``controller_means``), z the centred features
+        (least squares with uniform weights, as ``rwdr.trust_region.project_controller``). It is
+        0 with every old feature in T. The candidates are dropped one by one, the one whose
+        removal alone costs least first, while the KL stays within ``controller_kl``.
+        """
+        chosen_set = set(chosen.tolist())
+        candidates = [j for j in self.selected.tolist() if j not in chosen_set]
+        if not candidates:
+            return torch.zeros(0, dtype=chosen.dtype)
+        W = as_float64(controller_means).to(features.device)
+        W = W - W.mean(0)
+        columns = torch.cat([chosen, torch.tensor(candidates, dtype=chosen.dtype)])
+        Z = as_float64(features.index_select(1, columns.to(features.device)))
+        Z = Z - Z.mean(0)
+        n = Z.shape[0]
+        gram, cross, total = Z.T @ Z / n, Z.T @ W / n, float(W.pow(2).sum()) / n
+        jitter = 1e-12 * float(gram.diagonal().sum().clamp_min(1e-300)) / gram.shape[0]
+
+        def kl(positions: list[int]) -> float:
+            if not positions:
+                return 0.5 * total
+            index = torch.tensor(positions, device=gram.device)
+            g = gram[index][:, index] + jitter * torch.eye(len(positions), dtype=gram.dtype)
+            b = cross[index]
+            explained = float((b * torch.linalg.solve(g, b)).sum())
+            return 0.5 * max(total - explained, 0.0)
+
+        keep = list(range(columns.shape[0]))
+        first = len(chosen)
+        cost = {p: kl([q for q in keep if q != p]) for p in range(first, len(keep))}
+        for position in sorted(cost, key=lambda p: (cost[p], p)):
+            trial = [q for q in keep if q != position]
+            if kl(trial) <= self.controller_kl:
+                keep = trial
+        return columns[[q for q in keep if q >= first]].to(chosen.dtype)
 
     def forward(self, features: Tensor) -> Tensor:
         if self.n_features is None:  # never fitted, width unknown: the identity
