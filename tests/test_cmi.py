@@ -443,3 +443,15 @@ def test_cmi_loads_a_checkpoint_from_before_held_features():
     fresh = CMISelector(4, k=2)
     fresh.load_state_dict(state)
     assert int(fresh.n_held) == 0 and torch.equal(fresh.selected, reducer.selected)
+
+
+def test_cmi_first_fit_holds_what_the_start_controller_reads():
+    """Before its first fit the selector is every feature (the imitation start reads them all):
+    the first re-selection holds the ones the start controller needs."""
+    generator = torch.Generator().manual_seed(2)
+    s = torch.randn(300, 4, generator=generator)
+    reducer = CMISelector(4, k=1)
+    reads = s[:, [0, 2]].double() * 10  # the start reads features 0 and 2
+    reducer.fit(s, returns=s[:, 3], controller_means=reads)
+    assert reducer.selected[0].item() == 3
+    assert sorted(reducer.selected[1:].tolist()) == [0, 2] and int(reducer.n_held) == 2

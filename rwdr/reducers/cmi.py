@@ -561,22 +561,22 @@ class CMISelector(_Reducer):
     ``k`` = number of features kept; ``None`` = the number of components PCA keeps for
     ``explained_variance`` on the first fit's batch (the paper matched pre-PCA's dimension),
     kept for later fits. Buffers: ``selected`` [k + held], ``mean``, ``marginal_information``
-    [m] (I(X_j; Y) in nats per feature), ``fitted``, ``n_held``. Every ``fit`` reselects.
+    [m] (I(X_j; Y) in nats per feature), ``fitted``, ``n_held``. Every ``fit`` reselects. The
+    greedy search runs on the CPU, on one thread (see :func:`single_intra_op_thread`), from the
+    entries off each pixel's background (:class:`SparseCodes`): a pixelworld batch (N=20000,
+    m=441, k=251) takes ~0.2 s per fit here, ~20x less than counting every sample of every pair,
+    with the same selection (experiments/bench_cmi.py).
 
     Held features (issue 26, item 5): a re-selection that drops features the controller reads
     leaves no point of the trust region's path within its bound (the old mean map cannot be
     expressed on the new features). When ``fit`` gets ``controller_means`` (the old controller's
     whitened means on the batch, ``rwdr.trust_region.whitened_means``; the refit passes them when
-    its trust region is on), the previously selected features that CMIM dropped stay in the
-    selection, after the ``k`` chosen ones, until the controller no longer needs them: a held
-    feature is dropped (cheapest first) only while the old means, regressed on the features that
-    remain, leave a KL of at most ``controller_kl`` (:meth:`_held_features`), which is then the
-    trust region's start, so the refit stays feasible. Without ``controller_means`` a fit is
-    the paper's plain re-selection. The greedy search
-    runs on the CPU, on one thread (see :func:`single_intra_op_thread`), from the entries off
-    each pixel's background (:class:`SparseCodes`): a pixelworld batch (N=20000, m=441,
-    k=251) takes ~0.2 s per fit here, ~20x less than counting every sample of every pair,
-    with the same selection (experiments/bench_cmi.py).
+    its trust region is on), the previously selected features that CMIM dropped (every feature
+    before the first fit) stay in the selection, after the ``k`` chosen ones, until the
+    controller no longer needs them: a held feature is dropped (cheapest first) only while the
+    old means, regressed on the features that remain, leave a KL of at most ``controller_kl``
+    (:meth:`_held_features`), which is then the trust region's start, so the refit stays
+    feasible. Without ``controller_means`` a fit is the paper's plain re-selection.
 
     >>> import torch
     >>> from rwdr.reducers import CMISelector
@@ -690,7 +690,7 @@ class CMISelector(_Reducer):
                 codes, target_codes, k, self.bins, self.target_bins, self.candidates_per_round
             )
         held = torch.zeros(0, dtype=selected.dtype)
-        if controller_means is not None and bool(self.fitted):
+        if controller_means is not None:  # unfitted, the selection is every feature
             held = self._held_features(features, selected, controller_means)
         selected = torch.cat([selected, held])
         chosen = features.index_select(1, selected.to(features.device))  # = features[:, selected]
@@ -713,7 +713,8 @@ class CMISelector(_Reducer):
         removal alone costs least first, while the KL stays within ``controller_kl``.
         """
         chosen_set = set(chosen.tolist())
-        candidates = [j for j in self.selected.tolist() if j not in chosen_set]
+        previous = self.selected if bool(self.fitted) else torch.arange(features.shape[1])
+        candidates = [j for j in previous.tolist() if j not in chosen_set]
         if not candidates:
             return torch.zeros(0, dtype=chosen.dtype)
         W = as_float64(controller_means).to(features.device)
