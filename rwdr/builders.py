@@ -169,7 +169,19 @@ def imitation_start(cfg: DictConfig, task: Task, reducer, head: LinearGaussianHe
     """
     contexts, actions = task.demonstrations(cfg.seed + DEMONSTRATION_SEED_OFFSET)
     features = reducer(contexts)
-    head.fit(features, actions, torch.ones(actions.shape[0], device=actions.device))
+    uniform = torch.ones(actions.shape[0], device=actions.device)
+    columns = task.start_columns
+    if columns is not None and features.shape[1] == task.n_features:
+        # a richer context basis (task.context_features): 20 demonstrations cannot determine
+        # its hundreds of columns, so the start reads the linear block only (K = 0 elsewhere);
+        # a reducer that already mixes the columns at the start (pre_pca) gets all of them
+        linear = make_head(cfg, features[:, columns].shape[1], task.n_actions).to(features.device)
+        linear.fit(features[:, columns], actions, uniform)
+        K = torch.zeros_like(head.K, dtype=torch.float64)
+        K[:, columns] = linear.K.to(torch.float64)
+        head.set_parameters(linear.k.to(torch.float64), K, linear.covariance_matrix.double())
+    else:
+        head.fit(features, actions, uniform)
     spread = actions.std(0, correction=0) * cfg.task.exploration
     head.set_covariance(head.covariance_matrix + torch.diag(spread**2))
 

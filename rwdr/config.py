@@ -22,6 +22,7 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from rwdr.envs.context_features import CONTEXT_FEATURES
 from rwdr.envs.distractors import CHOICES as DISTRACTOR_KINDS
 from rwdr.envs.lqr import LQRParams
 from rwdr.envs.pixelworld import PixelWorldParams
@@ -170,6 +171,8 @@ class TetherballTaskConf(TaskConf):
     standardize_samples: int = ranged(POSITIVE_INTEGER, MISSING)
     # the first refit waits until the window holds this many turns
     min_window: int = ranged(POSITIVE_INTEGER, MISSING)
+    # the controller's context basis (rwdr.envs.context_features)
+    context_features: str = ranged(OneOf(CONTEXT_FEATURES), MISSING)
     # TetherballParams overrides
     params: dict[str, Any] = ranged(
         Unranged("TetherballParams fields, checked by TetherballParams.from_kwargs"),

@@ -49,6 +49,9 @@ class Task:
     initial_observations: Callable[[int, int], torch.Tensor] | None = None
     # seed -> (observations [N, m], actions [N, a]): demonstrations for an imitation start
     demonstrations: Callable[[int], tuple[torch.Tensor, torch.Tensor]] | None = None
+    # the observation columns the imitation start regresses on (None: all): a richer context
+    # basis than its demonstrations can determine starts from its linear block
+    start_columns: slice | None = None
     # step-based tasks: which of a batch's episodes the refit keeps ("complete" or "first";
     # docs/method.md, "Gymnasium tasks")
     refit_episodes: str = "complete"
@@ -255,6 +258,7 @@ def _gymnasium(cfg: DictConfig, device) -> Task:
 
 @_makes("tetherball")
 def _tetherball(cfg: DictConfig, device) -> Task:
+    from rwdr.envs.context_features import ContextBasis
     from rwdr.envs.tetherball.batched import TetherballBatchEnv  # imports MuJoCo
     from rwdr.envs.tetherball.model import TetherballParams
     from rwdr.envs.tetherball.planner import InterceptPlanner, demonstrations
@@ -264,27 +268,33 @@ def _tetherball(cfg: DictConfig, device) -> Task:
         params = TetherballParams.from_kwargs(**OmegaConf.to_container(cfg.params))
     except (TypeError, ValueError) as error:
         raise ConfigError(f"task.params: {error}") from None
+    simulator = TetherballSimulator(params)
+    # the controller's context basis (rwdr.envs.context_features); linear: the context itself
+    kind = cfg.get("context_features", "linear")
+    basis = None if kind == "linear" else ContextBasis.for_simulator(kind, simulator)
+    features = (lambda s: s) if basis is None else basis  # noqa: E731
 
     def make_env(batch: int, seed: int) -> EnvBase:
-        return TetherballBatchEnv(batch, params, seed=seed, nthread=cfg.nthread, device=device)
+        return TetherballBatchEnv(
+            batch, params, seed=seed, nthread=cfg.nthread, device=device, features=basis
+        )
 
     def initial_observations(n: int, seed: int) -> torch.Tensor:
         simulator = TetherballSimulator(params)
         contexts, _, _ = simulator.reset_batch(np.random.default_rng(seed), n)
-        return torch.as_tensor(contexts, dtype=torch.float32, device=device)
+        return torch.as_tensor(features(contexts), dtype=torch.float32, device=device)
 
     def imitation_demonstrations(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
         demos = demonstrations(
             InterceptPlanner(params), np.random.default_rng(seed), cfg.demonstrations
         )
         as_tensor = lambda x: torch.as_tensor(x, dtype=torch.float32, device=device)  # noqa: E731
-        return as_tensor(demos["contexts"]), as_tensor(demos["weights"])
+        return as_tensor(features(demos["contexts"])), as_tensor(demos["weights"])
 
-    simulator = TetherballSimulator(params)
     return Task(
         name="tetherball",
         make_env=make_env,
-        n_features=simulator.context_dim,
+        n_features=simulator.context_dim if basis is None else basis.dim,
         n_actions=simulator.action_dim,
         episodes=cfg.episodes,
         horizon=1,
@@ -293,13 +303,16 @@ def _tetherball(cfg: DictConfig, device) -> Task:
         exclude_key="unstable",
         initial_observations=initial_observations,
         demonstrations=imitation_demonstrations,
+        start_columns=None if basis is None else basis.blocks["linear"],
         render_episode=lambda policy, seed, frames: _tetherball_turn(
-            cfg, device, policy, seed, frames
+            cfg, device, policy, seed, frames, features
         ),
     )
 
 
-def _tetherball_turn(cfg: DictConfig, device, policy, seed: int, frames: int) -> np.ndarray:
+def _tetherball_turn(
+    cfg: DictConfig, device, policy, seed: int, frames: int, features=lambda s: s
+) -> np.ndarray:
     """``frames`` evenly spaced pictures of one turn of the noise-free controller, through
     MuJoCo's renderer (needs an OpenGL context: MUJOCO_GL=egl on a headless machine)."""
     from tensordict import TensorDict
@@ -312,7 +325,9 @@ def _tetherball_turn(cfg: DictConfig, device, policy, seed: int, frames: int) ->
     )
     try:
         context, _ = env.reset(seed=seed)
-        observation = torch.as_tensor(context, device=device)[None]
+        observation = torch.as_tensor(
+            features(context[None].astype(np.float64)), dtype=torch.float32, device=device
+        )
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
             td = policy(TensorDict(observation=observation, batch_size=[1]))
         weights = td.get("action")[0].double().cpu().numpy()

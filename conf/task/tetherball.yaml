@@ -22,6 +22,9 @@ task:
   demonstrations: 20      # imitation start: 20 demos in random contexts (paper)
   exploration: 0.5        # initial std = this x the demos' per-weight std (rwdr; not in the paper)
   nthread: 2              # mujoco.rollout threads
+  # the controller's basis: linear (the 20 context variables) | quadratic (+ the 210 products of
+  # the standardised context) | rbf (+ 100 Gaussian bumps); rwdr/envs/context_features.py
+  context_features: linear
   params: {}              # TetherballParams overrides, e.g. {n_links: 16}
 
 algo:

@@ -34,6 +34,8 @@ class TetherballBatchEnv(EnvBase):
         params: the game (default :class:`TetherballParams`).
         seed: seed of the turns' random stream.
         nthread: threads of ``mujoco.rollout``.
+        features: the controller's context basis (``rwdr.envs.context_features.ContextBasis``:
+            contexts [B, 20] -> features [B, dim]); None: the 20 context variables.
     """
 
     def __init__(
@@ -43,15 +45,21 @@ class TetherballBatchEnv(EnvBase):
         seed: int | None = None,
         nthread: int = 1,
         device="cpu",
+        features=None,
     ):
         super().__init__(batch_size=torch.Size([batch]), device=device)
         self.simulator = TetherballSimulator(params)
         self.nthread = nthread
+        self.features = features
         bs, sim = self.batch_size, self.simulator
         low, high = (torch.as_tensor(b, dtype=torch.float32) for b in sim.context_bounds())
         limit = sim.params.max_weight
+        if features is None:
+            observation = Bounded(low.expand(*bs, -1), high.expand(*bs, -1), device=self.device)
+        else:  # products and kernels of the context: no box worth stating
+            observation = Unbounded(shape=(*bs, features.dim), device=self.device)
         self.observation_spec = Composite(
-            observation=Bounded(low.expand(*bs, -1), high.expand(*bs, -1), device=self.device),
+            observation=observation,
             **{flag: flag_spec(bs, self.device) for flag in FLAGS},
             shape=bs,
             device=self.device,
@@ -90,7 +98,8 @@ class TetherballBatchEnv(EnvBase):
         return out
 
     def _observation(self) -> torch.Tensor:
-        return torch.as_tensor(self._contexts, dtype=torch.float32, device=self.device)
+        contexts = self._contexts if self.features is None else self.features(self._contexts)
+        return torch.as_tensor(contexts, dtype=torch.float32, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         b = self.batch_size[0]
