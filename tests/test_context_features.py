@@ -119,7 +119,7 @@ def _start_return_rate(kind: str, turns: int = 200) -> float:
 
 @pytest.mark.slow
 def test_imitation_start_of_a_richer_basis_returns_as_the_linear_one():
-    """~2 min here (three starts, 200 turns each). Fitted on all 230 quadratic columns, the
+    """~65 s here (three starts, 200 turns each). Fitted on all 230 quadratic columns, the
     20 demonstrations' start returned 0.45 of these turns against the linear start's 0.89; read
     from the linear block only it returns as the linear start does."""
     linear = _start_return_rate("linear")
