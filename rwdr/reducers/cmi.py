@@ -719,7 +719,9 @@ class CMISelector(_Reducer):
             return torch.zeros(0, dtype=chosen.dtype)
         W = as_float64(controller_means).to(features.device)
         W = W - W.mean(0)
-        columns = torch.cat([chosen, torch.tensor(candidates, dtype=chosen.dtype)])
+        columns = torch.cat(
+            [chosen, torch.tensor(candidates, dtype=chosen.dtype, device=chosen.device)]
+        )
         Z = as_float64(features.index_select(1, columns.to(features.device)))
         Z = Z - Z.mean(0)
         n = Z.shape[0]
@@ -730,7 +732,8 @@ class CMISelector(_Reducer):
             if not positions:
                 return 0.5 * total
             index = torch.tensor(positions, device=gram.device)
-            g = gram[index][:, index] + jitter * torch.eye(len(positions), dtype=gram.dtype)
+            eye = torch.eye(len(positions), dtype=gram.dtype, device=gram.device)
+            g = gram[index][:, index] + jitter * eye
             b = cross[index]
             explained = float((b * torch.linalg.solve(g, b)).sum())
             return 0.5 * max(total - explained, 0.0)
