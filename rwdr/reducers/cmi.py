@@ -740,6 +740,8 @@ class CMISelector(_Reducer):
 
         keep = list(range(columns.shape[0]))
         first = len(chosen)
+        if kl(keep[:first]) <= self.controller_kl:  # the chosen ones carry it: hold nothing
+            return torch.zeros(0, dtype=chosen.dtype)
         cost = {p: kl([q for q in keep if q != p]) for p in range(first, len(keep))}
         for position in sorted(cost, key=lambda p: (cost[p], p)):
             trial = [q for q in keep if q != position]
