@@ -1,29 +1,45 @@
 """One DDPG iteration per trial at K trials in lockstep (pixelworld, default DDPG config, one
 thread): python experiments/ddpg_lockstep_iteration.py K [REFERENCE_UPDATES]"""
-import sys, time, json, resource
+
+import json
+import resource
+import sys
+import time
 from pathlib import Path
+
 import torch
+
 torch.set_num_threads(1)
 from hydra import compose, initialize_config_dir
 from torchrl.envs import InitTracker, TransformedEnv
-from rwdr.config import register_configs
-from rwdr.tasks import make_task
-from rwdr.builders import make_collector, seed_everything
-from rwdr.refit import episode_batch
+
 from rwdr.baselines import ddpg
+from rwdr.builders import make_collector
+from rwdr.config import register_configs
+from rwdr.refit import episode_batch
+from rwdr.tasks import make_task
+
 register_configs()
-K = int(sys.argv[1]); ref_updates = int(sys.argv[2]) if len(sys.argv) > 2 else 0
-with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"):
+K = int(sys.argv[1])
+ref_updates = int(sys.argv[2]) if len(sys.argv) > 2 else 0
+with initialize_config_dir(
+    config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"
+):
     cfg = compose("config", overrides=["baseline=ddpg"])
-b = cfg.baseline; cpu = torch.device("cpu")
+b = cfg.baseline
+cpu = torch.device("cpu")
 task = make_task(cfg.task, cpu)
-seeds = list(range(K)); rows = task.episodes
+seeds = list(range(K))
+rows = task.episodes
 env = TransformedEnv(task.make_env(K * rows, ddpg.lockstep_seed(seeds)), InitTracker())
 learner = ddpg.make_lockstep_learner(b, seeds, task.n_features, env.action_spec_unbatched, cpu)
 frames = rows * task.horizon
 collector = make_collector(env, learner.exploration, K * frames)
 compact = ddpg.compacts_observations(b, cfg.task, env.observation_spec["observation"])
-buffers = [ddpg.make_replay_buffer(b, min(b.buffer_size, cfg.iterations * frames), cpu, s, compact) for s in seeds]
+buffers = [
+    ddpg.make_replay_buffer(b, min(b.buffer_size, cfg.iterations * frames), cpu, s, compact)
+    for s in seeds
+]
 t0 = time.perf_counter()
 batch = next(iter(collector))
 t1 = time.perf_counter()
@@ -41,10 +57,19 @@ with torch.no_grad():
 checks = [ddpg.critic_check(qk, bk, b.gamma) for qk, bk in zip(q.split(rows), blocks)]
 t4 = time.perf_counter()
 collector.shutdown()
-out = {"K": K, "counts": counts, "collect_s": t1 - t0, "replay_s": t2 - t1, "updates_s": t3 - t2,
-       "critic_check_s": t4 - t3, "iteration_s": t4 - t0, "iteration_per_trial_s": (t4 - t0) / K,
-       "updates_per_trial_s": (t3 - t2) / K, "ms_per_update_per_trial": 1000 * (t3 - t2) / sum(counts),
-       "max_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6}
+out = {
+    "K": K,
+    "counts": counts,
+    "collect_s": t1 - t0,
+    "replay_s": t2 - t1,
+    "updates_s": t3 - t2,
+    "critic_check_s": t4 - t3,
+    "iteration_s": t4 - t0,
+    "iteration_per_trial_s": (t4 - t0) / K,
+    "updates_per_trial_s": (t3 - t2) / K,
+    "ms_per_update_per_trial": 1000 * (t3 - t2) / sum(counts),
+    "max_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6,
+}
 if ref_updates:  # a single run's learner (K = 1) on the same buffer, for reference
     single = ddpg.make_lockstep_learner(b, [0], task.n_features, env.action_spec_unbatched, cpu)
     t5 = time.perf_counter()

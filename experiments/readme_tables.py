@@ -67,6 +67,7 @@ def pages() -> list[Path]:
             found.append(path)
     return found
 
+
 BLOCK = re.compile(
     r"(<!-- generated: (?P<spec>[^>]*?) -->\n)(?P<body>.*?)(<!-- end generated -->)", re.S
 )
