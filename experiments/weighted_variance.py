@@ -19,7 +19,6 @@ import argparse
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict
 
 ENV = "InvertedPendulum-v5"
 DISTRACTORS = 60
@@ -52,20 +51,9 @@ def first_batch_ratios(seed: int) -> dict:
     stepper = learner.stepper
     episodes = episode_batch(batch, stepper.success_keys, stepper.episode_selection)
     samples = episodes.samples
-    phi, step = samples.get("observation"), samples.get("step_count")
-    dual_input = TensorDict(
-        psi=stepper._value_features(phi, step),
-        return_to_go=samples.get("return_to_go"),
-        next=TensorDict(
-            psi=stepper._value_features(samples.get(("next", "observation")), step + 1),
-            reward=samples.get(("next", "reward")),
-            terminated=samples.get(("next", "terminated")),
-            batch_size=samples.batch_size,
-        ),
-        batch_size=samples.batch_size,
-    )
+    phi = samples.get("observation")
     with torch.enable_grad():
-        result = stepper.algorithm(dual_input)
+        result = stepper.algorithm(stepper.dual_input(samples))
     weights = result["weights"].double()
     z = stepper.reducer.standardize(phi).double()
     w = weights / weights.sum()

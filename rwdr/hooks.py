@@ -8,6 +8,7 @@ the checkpointer in the one order that makes a resume exact.
 from __future__ import annotations
 
 import math
+import sys
 import time
 from typing import TYPE_CHECKING
 
@@ -167,3 +168,22 @@ def register_hooks(trainer: Trainer, log: IterationLog, checkpointer: Checkpoint
     that row twice (or lose it)."""
     log.register(trainer)
     checkpointer.register(trainer)
+
+
+def restore_or_evaluate_start(
+    checkpointer: Checkpointer, checkpoint, log: IterationLog, task_name: str, at_start: bool, dims
+) -> None:
+    """Before the first iteration: a resumed run restores its checkpoint (after the collector's
+    first reset, which it discards), saying so where an env keeps no random state (the run is
+    then not bit-identical to an uninterrupted one); a fresh run evaluates its start controller
+    when ``eval.at_start`` asks for it, with ``dims`` features."""
+    if checkpoint is not None:
+        unrestored = checkpointer.restore(checkpoint)
+        if unrestored:
+            print(
+                f"rwdr: the {' and '.join(unrestored)} env of task {task_name} keeps no "
+                "random state: the resumed run is not bit-identical to an uninterrupted one",
+                file=sys.stderr,
+            )
+    elif at_start:
+        log.evaluate_start(dims)

@@ -180,9 +180,21 @@ class RefitStepper(OptimizationStepper):
         samples = episodes.samples
         self.iterations_done += 1
         check_finite_batch(samples, self.iterations_done)
-        phi, step = samples.get("observation"), samples.get("step_count")
+        phi = samples.get("observation")
         reduced = self.reducer(phi)  # also the old controller's features in the KL
-        dual_input = TensorDict(
+        with torch.enable_grad():  # the dual is minimised by L-BFGS with autograd
+            result = self.algorithm(self.dual_input(samples, reduced))
+        rates = {f"train_{k}": v for k, v in episodes.successes.items()}
+        self._record(result, episodes.episode_returns, samples.numel(), rates)
+        returns = samples.get("return_to_go").squeeze(-1)
+        return self._refit_controller(result, phi, samples.get("action"), returns, reduced)
+
+    def dual_input(self, samples: TensorDictBase, reduced=None) -> TensorDict:
+        """What the REPS dual reads of a batch's refitted samples: psi of each state and of its
+        next state, the return to go, the reward and termination (``reduced`` = phi~(x) when
+        already computed)."""
+        phi, step = samples.get("observation"), samples.get("step_count")
+        return TensorDict(
             psi=self._value_features(phi, step, reduced),
             return_to_go=samples.get("return_to_go"),
             next=TensorDict(
@@ -193,12 +205,6 @@ class RefitStepper(OptimizationStepper):
             ),
             batch_size=samples.batch_size,
         )
-        with torch.enable_grad():  # the dual is minimised by L-BFGS with autograd
-            result = self.algorithm(dual_input)
-        rates = {f"train_{k}": v for k, v in episodes.successes.items()}
-        self._record(result, episodes.episode_returns, samples.numel(), rates)
-        returns = samples.get("return_to_go").squeeze(-1)
-        return self._refit_controller(result, phi, samples.get("action"), returns, reduced)
 
     def _record(self, result, episode_returns, n_samples: int, rates: dict) -> None:
         """The iteration's training diagnostics (the metrics row's train and dual columns)."""

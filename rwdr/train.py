@@ -63,7 +63,7 @@ from rwdr.errors import (
     one_line,
     report_config_errors,
 )
-from rwdr.hooks import register_hooks, run_summary
+from rwdr.hooks import register_hooks, restore_or_evaluate_start, run_summary
 from rwdr.lockstep import TrialsFailed, run_trials
 from rwdr.recorder import MetricsFileError, open_run_outputs, write_summary
 from rwdr.refit import NonFiniteBatchError
@@ -183,16 +183,9 @@ def run(
     )
     register_hooks(trainer, log, checkpointer)
     try:
-        if checkpoint is not None:  # after the collector's first reset, which it discards
-            unrestored = checkpointer.restore(checkpoint)
-            if unrestored:
-                print(
-                    f"rwdr: the {' and '.join(unrestored)} env of task {task.name} keeps no "
-                    "random state: the resumed run is not bit-identical to an uninterrupted one",
-                    file=sys.stderr,
-                )
-        if checkpoint is None and cfg.eval.at_start:
-            log.evaluate_start(reducer.n_components)
+        restore_or_evaluate_start(
+            checkpointer, checkpoint, log, task.name, cfg.eval.at_start, reducer.n_components
+        )
         if log.iteration < cfg.iterations and not log.converged:
             trainer.train()
     finally:

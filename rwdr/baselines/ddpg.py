@@ -65,6 +65,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import Actor, OrnsteinUhlenbeckProcessModule, ValueOperator
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
+from rwdr.baselines import TRANSITION_KEYS
 from rwdr.builders import EVAL_SEED_OFFSET, make_collector, seed_everything
 from rwdr.config import ConfigError, command_line_overrides
 from rwdr.evaluate import evaluate_trials, evaluation_columns
@@ -76,14 +77,6 @@ from rwdr.tasks import Task
 # initial outputs for the policy and value estimates were near zero". Not in BaselineConf.
 FINAL_LAYER_INIT = 3e-3
 
-TRANSITION_KEYS = (
-    "observation",
-    "action",
-    ("next", "observation"),
-    ("next", "reward"),
-    ("next", "done"),
-    ("next", "terminated"),
-)
 OBSERVATION_KEYS = ("observation", ("next", "observation"))
 # Pixelworld's image codes (conf/task/pixelworld.yaml): integers in the int8 range make its
 # noise-free observations exactly representable in one byte a pixel.

@@ -28,7 +28,6 @@ Adam and every random state) and summary.json are rwdr's own (:func:`run_ppo`).
 from __future__ import annotations
 
 import functools
-import sys
 import time
 from pathlib import Path
 
@@ -44,10 +43,11 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from torchrl.trainers import OptimizationStepper, Trainer
 
+from rwdr.baselines import TRANSITION_KEYS
 from rwdr.builders import EVAL_SEED_OFFSET, make_collector, make_episode_drawer, make_trainer
 from rwdr.checkpoint import Checkpointer
 from rwdr.evaluate import evaluate
-from rwdr.hooks import IterationLog, register_hooks, run_summary
+from rwdr.hooks import IterationLog, register_hooks, restore_or_evaluate_start, run_summary
 from rwdr.recorder import open_run_outputs, write_summary
 from rwdr.refit import check_finite_batch, episode_batch
 from rwdr.tasks import Task
@@ -58,14 +58,7 @@ ACTOR_INIT_GAIN = 1.0
 CRITIC_INIT_GAIN = 0.01
 
 # the entries of a collected batch that GAE and the loss read
-BATCH_KEYS = (
-    "observation",
-    "action",
-    ("next", "observation"),
-    ("next", "reward"),
-    ("next", "done"),
-    ("next", "terminated"),
-)
+BATCH_KEYS = TRANSITION_KEYS
 # ClipPPOLoss's outputs averaged over an iteration's minibatches, as metrics.csv columns
 LOSS_COLUMNS = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "kl_approx")
 LOSS_COLUMNS += ("clip_fraction",)
@@ -271,16 +264,9 @@ def run_ppo(cfg: DictConfig, task: Task, run_dir: Path, checkpoint, overrides: l
     checkpointer = Checkpointer(run_dir, cfg, modules=modules, envs=envs, log=log)
     register_hooks(trainer, log, checkpointer)
     try:
-        if checkpoint is not None:  # after the collector's first reset, which it discards
-            unrestored = checkpointer.restore(checkpoint)
-            if unrestored:
-                print(
-                    f"rwdr: the {' and '.join(unrestored)} env of task {task.name} keeps no "
-                    "random state: the resumed run is not bit-identical to an uninterrupted one",
-                    file=sys.stderr,
-                )
-        if checkpoint is None and cfg.eval.at_start:
-            log.evaluate_start(task.n_features)
+        restore_or_evaluate_start(
+            checkpointer, checkpoint, log, task.name, cfg.eval.at_start, task.n_features
+        )
         if log.iteration < cfg.iterations:
             trainer.train()
     finally:
