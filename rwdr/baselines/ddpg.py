@@ -391,14 +391,7 @@ def continued_generator(seed: int, device: torch.device) -> torch.Generator:
 
 
 # The minibatch entries the loss reads
-LOSS_KEYS = (
-    "observation",
-    "action",
-    ("next", "observation"),
-    ("next", "reward"),
-    ("next", "done"),
-    ("next", "terminated"),
-)
+LOSS_KEYS = TRANSITION_KEYS
 # Columns of LockstepDDPG.update's [K, 3] statistics
 UPDATE_STATS = ("critic_loss", "actor_loss", "q_sampled")
 
