@@ -201,31 +201,35 @@ TASKS.update(
 
 @dataclass
 class ReducerConf:
+    """``reducer``: valued in conf/reducer/base_values.yaml (every option's starting values) and
+    conf/reducer/<name>.yaml (what the option sets itself)."""
+
     name: str = ranged(OneOf(REDUCERS), MISSING)
     explained_variance: float = ranged(FRACTION, MISSING)
     # one of DIMS_RULES (docs/method.md, "Dimension rules")
     dims_rule: str = ranged(OneOf(DIMS_RULES), MISSING)
     # controller rule: kept subspace within this x kl_bound
-    controller_kl_fraction: float = ranged(POSITIVE, 0.1)
+    controller_kl_fraction: float = ranged(POSITIVE, MISSING)
     # share, union: of the controller's whitened mean variance kept
-    controller_share: float = ranged(FRACTION, 0.95)
+    controller_share: float = ranged(FRACTION, MISSING)
     # hysteresis: refits in a row asking for fewer dims before n falls
-    dims_patience: int = ranged(POSITIVE_INTEGER, 3)
-    weighting: str = ranged(OneOf(WEIGHTINGS), "rows")  # rwpca: rows (the paper's Cov(D Phi)) | cov
-    max_components: int | None = ranged(Number(low=1, integer=True, none="no cap"), None)
-    landmarks: int = ranged(POSITIVE_INTEGER, 1000)  # kpca
+    dims_patience: int = ranged(POSITIVE_INTEGER, MISSING)
+    # rwpca: rows (the paper's Cov(D Phi)) | cov
+    weighting: str = ranged(OneOf(WEIGHTINGS), MISSING)
+    max_components: int | None = ranged(Number(low=1, integer=True, none="no cap"), MISSING)
+    landmarks: int = ranged(POSITIVE_INTEGER, MISSING)  # kpca
     # kpca; None = median heuristic
     bandwidth: float | None = ranged(
-        Number(low=0, low_open=True, none="the median heuristic"), None
+        Number(low=0, low_open=True, none="the median heuristic"), MISSING
     )
     # pre_pca: samples of the initial controller
-    pretrain_samples: int = ranged(Number(low=0, integer=True, why="0: one batch's steps"), 0)
+    pretrain_samples: int = ranged(Number(low=0, integer=True, why="0: one batch's steps"), MISSING)
     # cmi: features kept; None = the dimension PCA finds on the first batch
     k: int | None = ranged(
-        Number(low=1, integer=True, none="the dimension PCA finds on the first batch"), None
+        Number(low=1, integer=True, none="the dimension PCA finds on the first batch"), MISSING
     )
     # cmi: discretisation of features and return
-    bins: int = ranged(Number(low=2, integer=True, why="one bin carries no information"), 8)
+    bins: int = ranged(Number(low=2, integer=True, why="one bin carries no information"), MISSING)
 
 
 def options_schema(name: str, options: type) -> type:
@@ -247,17 +251,20 @@ DualSolverConf = options_schema("DualSolverConf", DualSolverOptions)
 
 @dataclass
 class AlgoConf:
+    """``algo``: valued in conf/algo/base_values.yaml and conf/algo/<name>.yaml; ``solver`` holds
+    :class:`rwdr.objectives.DualSolverOptions`' own defaults (the Python API's too)."""
+
     name: str = ranged(OneOf(ALGORITHMS), MISSING)
     epsilon: float = ranged(POSITIVE, MISSING)  # KL bound (REPS; reps: below log N, validate())
     # return_to_go | bellman (REPS step-based)
-    advantage: str = ranged(OneOf(ADVANTAGES), "return_to_go")
+    advantage: str = ranged(OneOf(ADVANTAGES), MISSING)
     # on v, standardised features (docs/method.md, "Hazards")
-    ridge: float = ranged(Number(low=0, why=NO_UPDATE), 1e-3)
+    ridge: float = ranged(Number(low=0, why=NO_UPDATE), MISSING)
     # psi standardised, returns scaled in the dual (method.md "Hazards")
-    standardize: bool = ranged(BOOL, True)
+    standardize: bool = ranged(BOOL, MISSING)
     # t/T, (t/T)^2, (t/T)^3 in psi (docs/method.md, "Hazards")
-    time_features: bool = ranged(BOOL, True)
-    beta: float = ranged(POSITIVE, 10.0)  # RWR temperature
+    time_features: bool = ranged(BOOL, MISSING)
+    beta: float = ranged(POSITIVE, MISSING)  # RWR temperature
     solver: DualSolverConf = field(default_factory=DualSolverConf)  # how the dual is minimised
 
 
@@ -274,7 +281,7 @@ class PolicyConf:
             low_open=True,
             why="the std floor: 0 lets Sigma turn singular, NaN skips every update",
         ),
-        1e-6,
+        MISSING,
     )
     trust_region: bool = ranged(BOOL, MISSING)  # project the refit onto KL(new || old) <= kl_bound
     kl_bound: float = ranged(POSITIVE, MISSING)  # conf/config.yaml: ${algo.epsilon}

@@ -1,11 +1,9 @@
 # Filter feature selection by conditional mutual information with the return (greedy CMIM),
-# refit each iteration (paper Sec. IV).
+# refit each iteration (paper Sec. IV); k and bins: conf/reducer/base_values.yaml.
 defaults:
-  - base_reducer
+  - base_values
   - _self_
 
 name: cmi
 explained_variance: 0.99   # only used to pick k when k is null
 dims_rule: threshold
-k: null                    # null = the dimension PCA finds on the first batch (paper: 256 on pixelworld)
-bins: 8

@@ -1,10 +1,9 @@
-# Return-weighted kernel PCA: K_d = D K, RBF kernel, median-heuristic bandwidth, M landmarks.
+# Return-weighted kernel PCA: K_d = D K, RBF kernel, median-heuristic bandwidth, M landmarks
+# (landmarks, bandwidth: conf/reducer/base_values.yaml).
 defaults:
-  - base_reducer
+  - base_values
   - _self_
 
 name: kpca
 explained_variance: 0.99
 dims_rule: threshold
-landmarks: 1000
-bandwidth: null            # null = median heuristic

@@ -1,6 +1,6 @@
 # No reduction: phi~ = phi (the paper's "vanilla").
 defaults:
-  - base_reducer
+  - base_values
   - _self_
 
 name: none

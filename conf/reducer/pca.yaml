@@ -1,6 +1,6 @@
 # PCA on each iteration's batch, uniform weights.
 defaults:
-  - base_reducer
+  - base_values
   - _self_
 
 name: pca

@@ -1,6 +1,6 @@
 # PCA fitted once, before learning, on samples of the initial controller; then frozen.
 defaults:
-  - base_reducer
+  - base_values
   - _self_
 
 name: pre_pca

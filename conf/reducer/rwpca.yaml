@@ -1,6 +1,7 @@
 # Return-weighted PCA (paper Sec. III-B): eigenproblem Cov(D Phi) T = lambda T, D = diag(d).
+# weighting (rows, the paper's, or cov): conf/reducer/base_values.yaml.
 defaults:
-  - base_reducer
+  - base_values
   - _self_
 
 name: rwpca
@@ -9,4 +10,3 @@ explained_variance: 0.99   # paper
 # rwPCA's refits stay in the trust region on pixelworld (docs/method.md, "Defaults");
 # task=tetherball sets controller.
 dims_rule: threshold
-weighting: rows            # rows: the paper's Cov(D Phi) | cov: weighted covariance

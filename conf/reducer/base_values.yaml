@@ -1,0 +1,17 @@
+# The value of each reducer.* key that a reducer=<name> option does not set itself: every option
+# starts from these (its own file sets name, explained_variance, dims_rule and what differs), so
+# each value is written once. Not an option (base_*): pick one of the others.
+defaults:
+  - base_reducer
+  - _self_
+
+controller_kl_fraction: 0.1  # dims_rule=controller: the kept subspace moves the controller by at most this x kl_bound
+controller_share: 0.95       # dims_rule=share, union: of the controller's whitened mean variance kept
+dims_patience: 3             # dims_rule=hysteresis: refits in a row asking for fewer dims before n falls
+max_components: null         # null: no cap
+weighting: rows              # rwpca: rows (the paper's Cov(D Phi)) | cov (weighted covariance)
+landmarks: 1000              # kpca: M landmarks
+bandwidth: null              # kpca: null = median heuristic
+pretrain_samples: 0          # pre_pca: samples of the initial controller (0: one batch's steps; conf/reducer/pre_pca.yaml sets the paper's)
+k: null                      # cmi: features kept; null = the dimension PCA finds on the first batch (paper: 256 on pixelworld)
+bins: 8                      # cmi: discretisation of features and return
