@@ -26,13 +26,14 @@ from rwdr.envs.context_features import CONTEXT_FEATURES
 from rwdr.envs.distractors import CHOICES as DISTRACTOR_KINDS
 from rwdr.envs.lqr import LQRParams
 from rwdr.envs.pixelworld import PixelWorldParams
-from rwdr.objectives import ADVANTAGES, DualSolverOptions
 from rwdr.objectives import ALGORITHMS as ALGORITHM_CLASSES
+from rwdr.objectives import DualSolverOptions
+from rwdr.objectives.losses import ADVANTAGE, BETA, EPSILON, RIDGE
 from rwdr.policies import COVARIANCE_TYPES
 from rwdr.ranges import (
     BOOL,
     COUNT,
-    FRACTION,
+    NO_UPDATE,
     NON_NEGATIVE,
     POSITIVE,
     POSITIVE_INTEGER,
@@ -44,8 +45,20 @@ from rwdr.ranges import (
     range_of,
     ranged,
 )
-from rwdr.reducers import CONTROLLER_DIMS_RULES, DIMS_RULES, WEIGHTINGS
+from rwdr.reducers import CONTROLLER_DIMS_RULES
 from rwdr.reducers import REDUCERS as REDUCER_CLASSES
+from rwdr.reducers.base import (
+    BANDWIDTH,
+    BINS,
+    CONTROLLER_SHARE,
+    DIMS_PATIENCE,
+    DIMS_RULE,
+    EXPLAINED_VARIANCE,
+    FEATURES_KEPT,
+    LANDMARKS,
+    MAX_COMPONENTS,
+    WEIGHTING,
+)
 from rwdr.refit import EPISODE_SELECTIONS
 
 # The choices each group or key allows: the modules that implement them own the lists.
@@ -74,7 +87,6 @@ class ConfigError(ValueError):
 CPUS = max(os.cpu_count() or 1, 2)
 THREADS = Number(low=1, high=CPUS, integer=True, why="the CPUs here; more would only contend")
 PERIOD = Number(low=2, why="steps; a sinusoid sampled once a step needs 2 or more")
-NO_UPDATE = "NaN or inf would skip every update"
 
 
 @dataclass
@@ -205,31 +217,26 @@ class ReducerConf:
     conf/reducer/<name>.yaml (what the option sets itself)."""
 
     name: str = ranged(OneOf(REDUCERS), MISSING)
-    explained_variance: float = ranged(FRACTION, MISSING)
+    # the ranges of the constructors' options are declared in rwdr.reducers.base (read there too)
+    explained_variance: float = ranged(EXPLAINED_VARIANCE, MISSING)
     # one of DIMS_RULES (docs/method.md, "Dimension rules")
-    dims_rule: str = ranged(OneOf(DIMS_RULES), MISSING)
+    dims_rule: str = ranged(DIMS_RULE, MISSING)
     # controller rule: kept subspace within this x kl_bound
     controller_kl_fraction: float = ranged(POSITIVE, MISSING)
     # share, union: of the controller's whitened mean variance kept
-    controller_share: float = ranged(FRACTION, MISSING)
+    controller_share: float = ranged(CONTROLLER_SHARE, MISSING)
     # hysteresis: refits in a row asking for fewer dims before n falls
-    dims_patience: int = ranged(POSITIVE_INTEGER, MISSING)
+    dims_patience: int = ranged(DIMS_PATIENCE, MISSING)
     # rwpca: rows (the paper's Cov(D Phi)) | cov
-    weighting: str = ranged(OneOf(WEIGHTINGS), MISSING)
-    max_components: int | None = ranged(Number(low=1, integer=True, none="no cap"), MISSING)
-    landmarks: int = ranged(POSITIVE_INTEGER, MISSING)  # kpca
-    # kpca; None = median heuristic
-    bandwidth: float | None = ranged(
-        Number(low=0, low_open=True, none="the median heuristic"), MISSING
-    )
+    weighting: str = ranged(WEIGHTING, MISSING)
+    max_components: int | None = ranged(MAX_COMPONENTS, MISSING)
+    landmarks: int = ranged(LANDMARKS, MISSING)  # kpca
+    bandwidth: float | None = ranged(BANDWIDTH, MISSING)  # kpca; None = median heuristic
     # pre_pca: samples of the initial controller
     pretrain_samples: int = ranged(Number(low=0, integer=True, why="0: one batch's steps"), MISSING)
     # cmi: features kept; None = the dimension PCA finds on the first batch
-    k: int | None = ranged(
-        Number(low=1, integer=True, none="the dimension PCA finds on the first batch"), MISSING
-    )
-    # cmi: discretisation of features and return
-    bins: int = ranged(Number(low=2, integer=True, why="one bin carries no information"), MISSING)
+    k: int | None = ranged(FEATURES_KEPT, MISSING)
+    bins: int = ranged(BINS, MISSING)  # cmi: discretisation of features and return
 
 
 def options_schema(name: str, options: type) -> type:
@@ -255,16 +262,17 @@ class AlgoConf:
     :class:`rwdr.objectives.DualSolverOptions`' own defaults (the Python API's too)."""
 
     name: str = ranged(OneOf(ALGORITHMS), MISSING)
-    epsilon: float = ranged(POSITIVE, MISSING)  # KL bound (REPS; reps: below log N, validate())
+    # the ranges of REPS's and RWR's options are declared in rwdr.objectives.losses (read there too)
+    epsilon: float = ranged(EPSILON, MISSING)  # KL bound (REPS; reps: below log N, validate())
     # return_to_go | bellman (REPS step-based)
-    advantage: str = ranged(OneOf(ADVANTAGES), MISSING)
+    advantage: str = ranged(ADVANTAGE, MISSING)
     # on v, standardised features (docs/method.md, "Hazards")
-    ridge: float = ranged(Number(low=0, why=NO_UPDATE), MISSING)
+    ridge: float = ranged(RIDGE, MISSING)
     # psi standardised, returns scaled in the dual (method.md "Hazards")
     standardize: bool = ranged(BOOL, MISSING)
     # t/T, (t/T)^2, (t/T)^3 in psi (docs/method.md, "Hazards")
     time_features: bool = ranged(BOOL, MISSING)
-    beta: float = ranged(POSITIVE, MISSING)  # RWR temperature
+    beta: float = ranged(BETA, MISSING)  # RWR temperature
     solver: DualSolverConf = field(default_factory=DualSolverConf)  # how the dual is minimised
 
 

@@ -135,6 +135,7 @@ FRACTION = Number(low=0, high=1, low_open=True)
 UNIT = Number(low=0, high=1)  # a coordinate of the unit square
 SEED = Number(low=0, high=2**32, high_open=True, integer=True, why="NumPy's seed range")
 BOOL = Unranged("true or false: Hydra checks the type")
+NO_UPDATE = "NaN or inf would skip every update"  # the reason a ridge is finite
 
 
 def ranged(allowed: Range, default: Any = dataclasses.MISSING, **kwargs) -> Any:
@@ -162,10 +163,21 @@ def range_of(schema: type, key: str) -> Range:
     raise KeyError(f"{schema.__name__}.{key} declares no range (rwdr.ranges.ranged)")
 
 
-def check_value(allowed: Range, name: str, value: Any) -> None:
-    """ValueError ``"<name> must be <range>, got <value>"`` where ``allowed`` refuses ``value``."""
+def check_value(allowed: Range, name: str, value: Any) -> Any:
+    """``value``; ValueError ``"<name> must be <range>, got <value>"`` where ``allowed`` refuses
+    it (constructors check their arguments with the declarations their config fields carry).
+
+    Examples:
+        >>> check_value(FRACTION, "share", 0.5)
+        0.5
+        >>> check_value(FRACTION, "share", 0)
+        Traceback (most recent call last):
+        ...
+        ValueError: share must be a number in (0, 1], got 0
+    """
     if not allowed.allows(value):
         raise ValueError(f"{name} must be {allowed.describe()}, got {value!r}")
+    return value
 
 
 def check_fields(obj: Any, prefix: str = "") -> None:

@@ -355,11 +355,12 @@ def test_set_keys_and_validation():
     torch.testing.assert_close(loss(renamed)["weights"], REPS()(td)["weights"])
     with pytest.raises(ValueError):
         loss.set_keys(foo="bar")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="epsilon must be a positive finite number, got 0.0"):
         REPS(epsilon=0.0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="epsilon must be a positive finite number, got -1.0"):
         REPS(epsilon=-1.0)
-    with pytest.raises(ValueError, match="unknown advantage"):
+    refused = "advantage must be one of return_to_go, bellman, got 'gae'"
+    with pytest.raises(ValueError, match=refused):
         REPS(advantage="gae")
     assert isinstance(make_algorithm("reps", epsilon=0.9), REPS)
     assert make_algorithm("reps", epsilon=0.9).epsilon == 0.9

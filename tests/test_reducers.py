@@ -638,8 +638,9 @@ def test_cmi_full_size_is_reasonably_fast():
 
 @pytest.mark.parametrize("value", [0.0, -0.1, 1.5, float("nan")])
 def test_explained_variance_must_be_a_fraction(value):
+    refused = rf"explained_variance must be a number in \(0, 1\], got {value!r}"
     for cls in (PCA, ReturnWeightedPCA, KernelRWPCA, PrePCA):
-        with pytest.raises(ValueError, match=r"explained_variance must be a fraction in \(0, 1\]"):
+        with pytest.raises(ValueError, match=refused):
             cls(explained_variance=value)
 
 

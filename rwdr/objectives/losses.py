@@ -31,8 +31,16 @@ from rwdr.objectives.equations import (
     rwr_weights,
     sample_kl,
 )
+from rwdr.ranges import NO_UPDATE, POSITIVE, Number, OneOf, check_value
 
 ADVANTAGES = ("return_to_go", "bellman")
+# What each option allows, declared once: REPS and RWR check their arguments against these
+# (rwdr.ranges.check_value) and rwdr.config's AlgoConf fields declare the same objects, so a
+# direct call and an algo.* key are refused with the same words.
+EPSILON = POSITIVE  # the KL bound
+ADVANTAGE = OneOf(ADVANTAGES)
+RIDGE = Number(low=0, why=NO_UPDATE)
+BETA = POSITIVE  # RWR's temperature
 
 
 def _result_td(result: dict) -> TensorDict:
@@ -120,12 +128,9 @@ class REPS(LossModule):
         ridge_constant: float | None = None,
         solver: DualSolverOptions | dict | None = None,
     ) -> None:
-        if not epsilon > 0:
-            raise ValueError(f"epsilon must be > 0, got {epsilon}")
-        if advantage not in ADVANTAGES:
-            raise ValueError(f"unknown advantage {advantage!r}; allowed: {list(ADVANTAGES)}")
-        if ridge < 0:
-            raise ValueError(f"ridge must be >= 0, got {ridge}")
+        check_value(EPSILON, "epsilon", epsilon)
+        check_value(ADVANTAGE, "advantage", advantage)
+        check_value(RIDGE, "ridge", ridge)
         if solver is None:
             solver = DualSolverOptions()
         elif isinstance(solver, dict):
@@ -254,8 +259,7 @@ class RWR(LossModule):
     out_keys = ["weights", "eta", "kl", "ess", "skipped", "converged"]
 
     def __init__(self, beta: float = 10.0) -> None:
-        if not beta > 0:
-            raise ValueError(f"beta must be > 0, got {beta}")
+        check_value(BETA, "beta", beta)
         super().__init__()
         self.beta = float(beta)
 

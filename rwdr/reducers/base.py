@@ -7,6 +7,7 @@ import torch
 from torch import Tensor, nn
 
 from rwdr.linalg import as_float64, column_means, gram_matrix, scaled_rows, symmetric_eigh
+from rwdr.ranges import FRACTION, POSITIVE, POSITIVE_INTEGER, Number, OneOf, check_value
 
 WEIGHTINGS = ("rows", "cov")
 # relative diagonal loading of the components' Gram matrix in controller_dims: components with
@@ -34,31 +35,27 @@ CONTROLLER_DIMS_RULES = ("controller", "share", "union", "union_refit")
 # the complete features (rwdr.refit), so a direction the start controller (K = 0) cannot
 # protect still enters
 
+# What each option allows, declared once: the constructors check their arguments against these
+# (rwdr.ranges.check_value) and rwdr.config's ReducerConf fields declare the same objects, so a
+# direct call and a reducer.* key are refused with the same words.
+EXPLAINED_VARIANCE = FRACTION
+DIMS_RULE = OneOf(DIMS_RULES)
+MAX_COMPONENTS = Number(low=1, integer=True, none="no cap")
+CONTROLLER_KL = POSITIVE
+CONTROLLER_SHARE = FRACTION
+DIMS_PATIENCE = POSITIVE_INTEGER
+WEIGHTING = OneOf(WEIGHTINGS)  # rwpca
+LANDMARKS = POSITIVE_INTEGER  # kpca
+BANDWIDTH = Number(low=0, low_open=True, none="the median heuristic")  # kpca
+FEATURES_KEPT = Number(low=1, integer=True, none="the dimension PCA finds on the first batch")
+BINS = Number(low=2, integer=True, why="one bin carries no information")  # cmi
+N_FEATURES = Number(low=1, integer=True, none="set by the first fit")
+
 
 # --------------------------------------------------------------------------------------------
-# Argument checks: clear errors that name the argument and what is allowed.
+# Data checks: clear errors that name the argument and what is allowed (the options' ranges
+# are the declarations above).
 # --------------------------------------------------------------------------------------------
-
-
-def _check_choice(name: str, value: str, allowed: tuple[str, ...]) -> str:
-    if value not in allowed:
-        raise ValueError(f"{name} must be one of {', '.join(allowed)}; got {value!r}")
-    return value
-
-
-def _check_fraction(name: str, value: float) -> float:
-    if not (isinstance(value, int | float) and 0.0 < value <= 1.0):
-        raise ValueError(f"{name} must be a fraction in (0, 1]; got {value!r}")
-    return float(value)
-
-
-def _check_positive_int(name: str, value: int | None, allow_none: bool = True) -> int | None:
-    if value is None and allow_none:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        allowed = "a positive integer or None" if allow_none else "a positive integer"
-        raise ValueError(f"{name} must be {allowed}; got {value!r}")
-    return value
 
 
 def _check_features(
@@ -409,7 +406,7 @@ class Identity(_Reducer):
 
     def __init__(self, n_features: int | None = None):
         super().__init__()
-        self.n_features = _check_positive_int("n_features", n_features)
+        self.n_features = check_value(N_FEATURES, "n_features", n_features)
 
     @property
     def n_components(self) -> int | None:
@@ -455,18 +452,18 @@ class _EigenReducer(_Reducer):
         dims_patience: int = 3,
     ):
         super().__init__()
-        if not (isinstance(controller_kl, int | float) and controller_kl > 0):
-            raise ValueError(f"controller_kl must be a positive number; got {controller_kl!r}")
-        self.controller_kl = float(controller_kl)
-        self.controller_share = _check_fraction("controller_share", controller_share)
-        self.dims_patience = _check_positive_int("dims_patience", dims_patience, allow_none=False)
-        self.explained_variance_threshold = _check_fraction(
-            "explained_variance", explained_variance
+        self.controller_kl = float(check_value(CONTROLLER_KL, "controller_kl", controller_kl))
+        self.controller_share = float(
+            check_value(CONTROLLER_SHARE, "controller_share", controller_share)
         )
-        self.dims_rule = _check_choice("dims_rule", dims_rule, DIMS_RULES)
-        self.max_components = _check_positive_int("max_components", max_components)
+        self.dims_patience = check_value(DIMS_PATIENCE, "dims_patience", dims_patience)
+        self.explained_variance_threshold = float(
+            check_value(EXPLAINED_VARIANCE, "explained_variance", explained_variance)
+        )
+        self.dims_rule = check_value(DIMS_RULE, "dims_rule", dims_rule)
+        self.max_components = check_value(MAX_COMPONENTS, "max_components", max_components)
         self.eigenvalue_tolerance = float(eigenvalue_tolerance)
-        n_features = _check_positive_int("n_features", n_features)
+        n_features = check_value(N_FEATURES, "n_features", n_features)
         size = n_features or 0
         # Before the first fit: the identity (mean 0, components eye(m)), n == m.
         self.register_buffer("mean", torch.zeros(size))

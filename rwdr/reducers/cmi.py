@@ -11,10 +11,14 @@ import torch
 from torch import Tensor
 
 from rwdr.linalg import as_float64
+from rwdr.ranges import POSITIVE_INTEGER, Number, check_value
 from rwdr.reducers.base import (
+    BINS,
+    CONTROLLER_KL,
+    EXPLAINED_VARIANCE,
+    FEATURES_KEPT,
+    N_FEATURES,
     _check_features,
-    _check_fraction,
-    _check_positive_int,
     _check_sample_vector,
     _check_weights,
     _Reducer,
@@ -146,6 +150,8 @@ class ConditionalInformationTable:
 SPARSE_FRACTION_LIMIT = 0.25
 # Rows sampled to guess each column's most frequent value (only speed depends on the guess).
 REFERENCE_SAMPLE_ROWS = 512
+# the return's discretisation (a constructor argument only; None: as many bins as the features)
+TARGET_BINS = Number(low=1, integer=True, none="bins")
 
 
 @dataclass
@@ -602,23 +608,21 @@ class CMISelector(_Reducer):
         controller_kl: float = 0.1,
     ):
         super().__init__()
-        n_features = _check_positive_int("n_features", n_features)
-        self.k = _check_positive_int("k", k)
+        n_features = check_value(N_FEATURES, "n_features", n_features)
+        self.k = check_value(FEATURES_KEPT, "k", k)
         if self.k is not None and n_features is not None and self.k > n_features:
             raise ValueError(f"k must be at most n_features={n_features}; got {k}")
-        self.bins = _check_positive_int("bins", bins, allow_none=False)
-        self.target_bins = _check_positive_int("target_bins", target_bins) or self.bins
+        self.bins = check_value(BINS, "bins", bins)
+        self.target_bins = check_value(TARGET_BINS, "target_bins", target_bins) or self.bins
         self.center = bool(center)
-        self.explained_variance_threshold = _check_fraction(
-            "explained_variance", explained_variance
+        self.explained_variance_threshold = float(
+            check_value(EXPLAINED_VARIANCE, "explained_variance", explained_variance)
         )
-        self.candidates_per_round = _check_positive_int(
-            "candidates_per_round", candidates_per_round, allow_none=False
+        self.candidates_per_round = check_value(
+            POSITIVE_INTEGER, "candidates_per_round", candidates_per_round
         )
         self.eigenvalue_tolerance = float(eigenvalue_tolerance)
-        if not (isinstance(controller_kl, int | float) and controller_kl > 0):
-            raise ValueError(f"controller_kl must be a positive number; got {controller_kl!r}")
-        self.controller_kl = float(controller_kl)
+        self.controller_kl = float(check_value(CONTROLLER_KL, "controller_kl", controller_kl))
         size = n_features or 0
         self.register_buffer("selected", torch.arange(size))
         self.register_buffer("mean", torch.zeros(size))

@@ -7,7 +7,8 @@ import math
 import torch
 from torch import Tensor
 
-from rwdr.reducers.base import CONTROLLER_DIMS_RULES, _check_positive_int, _require_finite
+from rwdr.ranges import check_value
+from rwdr.reducers.base import BANDWIDTH, CONTROLLER_DIMS_RULES, LANDMARKS, _require_finite
 from rwdr.reducers.pca import ReturnWeightedPCA
 
 # --------------------------------------------------------------------------------------------
@@ -102,11 +103,8 @@ class KernelRWPCA(ReturnWeightedPCA):
         )
         if dims_rule in CONTROLLER_DIMS_RULES:  # its eigenproblem's rows are landmarks
             raise ValueError(f"dims_rule={dims_rule!r} is for pca and rwpca, not kpca")
-        self.max_landmarks = _check_positive_int("landmarks", landmarks, allow_none=False)
-        if bandwidth is not None and not (
-            isinstance(bandwidth, int | float) and math.isfinite(bandwidth) and bandwidth > 0
-        ):
-            raise ValueError(f"bandwidth must be a positive number or None; got {bandwidth!r}")
+        self.max_landmarks = check_value(LANDMARKS, "landmarks", landmarks)
+        check_value(BANDWIDTH, "bandwidth", bandwidth)
         self.fixed_bandwidth = None if bandwidth is None else float(bandwidth)
         self.seed = int(seed)
         self.fallback_bandwidth = float(fallback_bandwidth)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from rwdr.ranges import check_value
 from rwdr.reducers.base import (
-    WEIGHTINGS,
-    _check_choice,
+    WEIGHTING,
     _EigenReducer,
     column_means,
     row_weighted_covariance,
@@ -110,7 +110,7 @@ class ReturnWeightedPCA(_EigenReducer):
             controller_share=controller_share,
             dims_patience=dims_patience,
         )
-        self.weighting = _check_choice("weighting", weighting, WEIGHTINGS)
+        self.weighting = check_value(WEIGHTING, "weighting", weighting)
 
     @property
     def _fit_needs_float64(self) -> bool:  # D Phi is made in float64 from any float dtype
