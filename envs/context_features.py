@@ -14,6 +14,10 @@ trainer's ``task.standardize`` standardises every column, as before), the nonlin
 built from ``z``, so that they do not depend on the context's units (metres, radians, m/s).
 ``loc``, ``scale`` and the centres come from ``BASIS_SAMPLES`` start contexts drawn with
 ``BASIS_SEED``: the basis is the task's, the same for every run seed and for train and evaluation.
+
+With ``task.context_distractors=K`` the context is the 20 variables and K opponent-state
+distractors (rwdr.envs.tetherball.opponent): the bases take all 20 + K as the context, as they
+would a user's features (quadratic: 20 + K + (20 + K)(21 + K) / 2 columns).
 """
 
 from __future__ import annotations
@@ -57,15 +61,22 @@ class ContextBasis:
         return cls(kind, loc, scale, centres, bandwidth if bandwidth > 0 else 1.0)
 
     @classmethod
-    def for_simulator(cls, kind: str, simulator) -> ContextBasis:
+    def for_simulator(cls, kind: str, simulator, distractors: int = 0) -> ContextBasis:
         """The task's basis: from ``BASIS_SAMPLES`` start contexts of ``simulator``
-        (:meth:`TetherballSimulator.reset_batch` with ``BASIS_SEED``)."""
+        (:meth:`TetherballSimulator.reset_batch` with ``BASIS_SEED``), with ``distractors``
+        opponent variables appended (``task.context_distractors``; their first turn, drawn with
+        ``BASIS_SEED`` on their own stream): the basis treats them as context like any other."""
         if kind not in CONTEXT_FEATURES:
             raise ValueError(f"context features must be one of {CONTEXT_FEATURES}; got {kind!r}")
         if kind == "linear":  # nothing to draw
-            m = simulator.context_dim
+            m = simulator.context_dim + distractors
             return cls(kind, np.zeros(m), np.ones(m))
         contexts, _, _ = simulator.reset_batch(np.random.default_rng(BASIS_SEED), BASIS_SAMPLES)
+        if distractors:
+            from rwdr.envs.tetherball.opponent import OpponentState
+
+            opponent = OpponentState(BASIS_SAMPLES, distractors, BASIS_SEED).values()
+            contexts = np.concatenate([contexts, opponent], axis=1)
         return cls.from_sample(kind, contexts)
 
     @property

@@ -173,6 +173,8 @@ class TetherballTaskConf(TaskConf):
     min_window: int = ranged(POSITIVE_INTEGER, MISSING)
     # the controller's context basis (rwdr.envs.context_features)
     context_features: str = ranged(OneOf(CONTEXT_FEATURES), MISSING)
+    # K opponent-state distractors appended to the context (rwdr.envs.tetherball.opponent)
+    context_distractors: int = ranged(COUNT, MISSING)
     # TetherballParams overrides
     params: dict[str, Any] = ranged(
         Unranged("TetherballParams fields, checked by TetherballParams.from_kwargs"),

@@ -311,6 +311,7 @@ def _tetherball(cfg: DictConfig, device) -> Task:
     from rwdr.envs.context_features import ContextBasis
     from rwdr.envs.tetherball.batched import TetherballBatchEnv  # imports MuJoCo
     from rwdr.envs.tetherball.model import TetherballParams
+    from rwdr.envs.tetherball.opponent import OpponentState
     from rwdr.envs.tetherball.planner import InterceptPlanner, demonstrations
     from rwdr.envs.tetherball.sim import TetherballSimulator
 
@@ -321,17 +322,34 @@ def _tetherball(cfg: DictConfig, device) -> Task:
     simulator = TetherballSimulator(params)
     # the controller's context basis (rwdr.envs.context_features); linear: the context itself
     kind = cfg.get("context_features", "linear")
-    basis = None if kind == "linear" else ContextBasis.for_simulator(kind, simulator)
+    # K opponent-state distractors appended to the context (rwdr.envs.tetherball.opponent)
+    k = int(cfg.get("context_distractors", 0))
+    basis = None if kind == "linear" else ContextBasis.for_simulator(kind, simulator, k)
     features = (lambda s: s) if basis is None else basis  # noqa: E731
+
+    def with_opponent(contexts: np.ndarray, seed: int) -> np.ndarray:
+        """``contexts`` of fresh turns (their first) with their distractors, drawn from
+        ``seed``'s opponent stream (not the ball's)."""
+        if not k:
+            return contexts
+        opponent = OpponentState(contexts.shape[0], k, seed).values()
+        return np.concatenate([contexts, opponent], axis=1)
 
     def make_env(batch: int, seed: int) -> EnvBase:
         return TetherballBatchEnv(
-            batch, params, seed=seed, nthread=cfg.nthread, device=device, features=basis
+            batch,
+            params,
+            seed=seed,
+            nthread=cfg.nthread,
+            device=device,
+            features=basis,
+            distractors=k,
         )
 
     def initial_observations(n: int, seed: int) -> torch.Tensor:
         simulator = TetherballSimulator(params)
         contexts, _, _ = simulator.reset_batch(np.random.default_rng(seed), n)
+        contexts = with_opponent(contexts, seed)
         return torch.as_tensor(features(contexts), dtype=torch.float32, device=device)
 
     def imitation_demonstrations(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -339,12 +357,13 @@ def _tetherball(cfg: DictConfig, device) -> Task:
             InterceptPlanner(params), np.random.default_rng(seed), cfg.demonstrations
         )
         as_tensor = lambda x: torch.as_tensor(x, dtype=torch.float32, device=device)  # noqa: E731
-        return as_tensor(features(demos["contexts"])), as_tensor(demos["weights"])
+        contexts = with_opponent(demos["contexts"], seed)
+        return as_tensor(features(contexts)), as_tensor(demos["weights"])
 
     return Task(
         name="tetherball",
         make_env=make_env,
-        n_features=simulator.context_dim if basis is None else basis.dim,
+        n_features=simulator.context_dim + k if basis is None else basis.dim,
         n_actions=simulator.action_dim,
         episodes=cfg.episodes,
         horizon=1,
@@ -353,9 +372,10 @@ def _tetherball(cfg: DictConfig, device) -> Task:
         exclude_key="unstable",
         initial_observations=initial_observations,
         demonstrations=imitation_demonstrations,
-        start_columns=None if basis is None else basis.blocks["linear"],
+        # a richer basis or distractors: the start reads the 20 real context variables only
+        start_columns=None if basis is None and not k else slice(0, simulator.context_dim),
         render_episode=lambda policy, seed, frames: _tetherball_turn(
-            cfg, device, policy, seed, frames, features
+            cfg, device, policy, seed, frames, lambda s: features(with_opponent(s, seed))
         ),
     )
 

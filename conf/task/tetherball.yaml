@@ -25,6 +25,9 @@ task:
   # the controller's basis: linear (the 20 context variables) | quadratic (+ the 210 products of
   # the standardised context) | rbf (+ 100 Gaussian bumps); rwdr/envs/context_features.py
   context_features: linear
+  # K opponent-state variables appended to the context that move but never enter the turn
+  # (an opponent arm's joints, velocities and paddle; rwdr/envs/tetherball/opponent.py)
+  context_distractors: 0
   params: {}              # TetherballParams overrides, e.g. {n_links: 16}
 
 algo:

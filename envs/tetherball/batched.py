@@ -21,6 +21,7 @@ from torchrl.envs import EnvBase
 
 from rwdr.envs.specs import done_spec, flag_spec, seed_blocks
 from rwdr.envs.tetherball.model import TetherballParams
+from rwdr.envs.tetherball.opponent import OpponentState
 from rwdr.envs.tetherball.sim import TetherballSimulator
 
 FLAGS = ("returned", "hit", "unstable", "pole_hit")
@@ -35,7 +36,10 @@ class TetherballBatchEnv(EnvBase):
         seed: seed of the turns' random stream.
         nthread: threads of ``mujoco.rollout``.
         features: the controller's context basis (``rwdr.envs.context_features.ContextBasis``:
-            contexts [B, 20] -> features [B, dim]); None: the 20 context variables.
+            contexts [B, 20 + K] -> features [B, dim]); None: the context variables.
+        distractors: K opponent-state variables appended to the 20-variable context
+            (:class:`rwdr.envs.tetherball.opponent.OpponentState`, seeded from ``seed`` on a
+            stream of their own: the turns are those of ``distractors=0``); 0: none.
     """
 
     def __init__(
@@ -46,13 +50,23 @@ class TetherballBatchEnv(EnvBase):
         nthread: int = 1,
         device="cpu",
         features=None,
+        distractors: int = 0,
     ):
         super().__init__(batch_size=torch.Size([batch]), device=device)
         self.simulator = TetherballSimulator(params)
         self.nthread = nthread
         self.features = features
+        self.distractors = int(distractors)
+        if self.distractors < 0:
+            raise ValueError(f"distractors must be >= 0, got {distractors}")
         bs, sim = self.batch_size, self.simulator
-        low, high = (torch.as_tensor(b, dtype=torch.float32) for b in sim.context_bounds())
+        bounds = sim.context_bounds()
+        self._opponent = None
+        if self.distractors:
+            self._opponent = OpponentState(batch, self.distractors, seed)
+            self._opponent.turns -= 1  # each reset starts the row's next turn: the first is 0
+            bounds = tuple(np.r_[b, o] for b, o in zip(bounds, self._opponent.bounds()))
+        low, high = (torch.as_tensor(b, dtype=torch.float32) for b in bounds)
         limit = sim.params.max_weight
         if features is None:
             observation = Bounded(low.expand(*bs, -1), high.expand(*bs, -1), device=self.device)
@@ -80,10 +94,16 @@ class TetherballBatchEnv(EnvBase):
         """The turns' generator states (as JSON: checkpoints hold only plain values);
         ``block``: one seed block's."""
         rngs = self._rngs if block is None else [self._rngs[block]]
-        return [json.dumps(rng.bit_generator.state) for rng in rngs]
+        states = [json.dumps(rng.bit_generator.state) for rng in rngs]
+        if self._opponent is not None:  # the distractors' turn counts (rwdr...opponent)
+            states.append(self._opponent.state(block, len(self._rngs)))
+        return states
 
     def set_rng_state(self, states: list[str], block: int | None = None) -> None:
         rngs = self._rngs if block is None else [self._rngs[block]]
+        states = list(states)
+        if self._opponent is not None and len(states) == len(rngs) + 1:
+            self._opponent.set_state(states.pop(), block, len(self._rngs))
         if len(states) != len(rngs):
             raise ValueError(f"rng state has {len(states)} generators, this env {len(rngs)}")
         for rng, state in zip(rngs, states, strict=True):
@@ -97,8 +117,15 @@ class TetherballBatchEnv(EnvBase):
             out[flag] = torch.as_tensor(value, device=self.device).reshape(b, 1)
         return out
 
+    @property
+    def contexts(self) -> np.ndarray:
+        """The turns' contexts [B, 20 + K]: the simulator's 20 variables, then the distractors."""
+        if self._opponent is None:
+            return self._contexts
+        return np.concatenate([self._contexts, self._opponent.values()], axis=1)
+
     def _observation(self) -> torch.Tensor:
-        contexts = self._contexts if self.features is None else self.features(self._contexts)
+        contexts = self.contexts if self.features is None else self.features(self.contexts)
         return torch.as_tensor(contexts, dtype=torch.float32, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -112,6 +139,8 @@ class TetherballBatchEnv(EnvBase):
             if mine.size:
                 contexts, states, _ = self.simulator.reset_batch(rng, mine.size)
                 self._contexts[mine], self._states[mine] = contexts, states
+        if self._opponent is not None:
+            self._opponent.advance(rows)
         zeros = torch.zeros(b, 1, dtype=torch.bool, device=self.device)
         return TensorDict(
             observation=self._observation(),

@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 
 from rwdr.envs.tetherball.model import TetherballParams
+from rwdr.envs.tetherball.opponent import OpponentState, opponent_names
 from rwdr.envs.tetherball.sim import CONTEXT_NAMES, TetherballSimulator
 
 __all__ = ["TetherballEnv"]
@@ -55,6 +56,9 @@ class TetherballEnv(gym.Env):
     where the rope leaves the pole, i.e. the last joint of the rope lying on the pole counted from
     the anchor (the anchor itself when nothing is wound). The paddle's pose follows from the
     joints, on purpose (paper). After the step the observation is the same context.
+    ``context_distractors=K`` appends K opponent-state variables that never enter the turn
+    (:mod:`rwdr.envs.tetherball.opponent`: smooth random processes over the turns, seeded by
+    ``reset(seed=...)`` on a stream apart from the ball's; ``context_names`` names them).
 
     ## Rewards
     Let ``psi(t)`` be the ball's azimuth unwrapped over time (counter-clockwise positive),
@@ -104,7 +108,7 @@ class TetherballEnv(gym.Env):
 
     ## Arguments
     ``TetherballEnv(render_mode=None, width=640, height=480, camera="side", nthread=1,
-    **params)``: ``params`` are fields of :class:`rwdr.envs.tetherball.model.TetherballParams`
+    context_distractors=0, **params)``: ``params`` are fields of :class:`rwdr.envs.tetherball.model.TetherballParams`
     (every constant of the game). ``render_mode="rgb_array"`` renders with MuJoCo's
     ``Renderer`` (set ``MUJOCO_GL=egl`` on a machine without a display): after ``reset`` the start,
     after ``step`` the end of the turn; :meth:`render_turn` gives frames along the turn.
@@ -121,6 +125,7 @@ class TetherballEnv(gym.Env):
         height: int = 480,
         camera: str = "side",
         nthread: int = 1,
+        context_distractors: int = 0,
         **params: Any,
     ) -> None:
         if render_mode not in (None, *self.metadata["render_modes"]):
@@ -131,11 +136,18 @@ class TetherballEnv(gym.Env):
         self.width, self.height, self.camera = int(width), int(height), camera
         self.nthread = int(nthread)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.sim.action_dim,), np.float32)
+        self.context_distractors = int(context_distractors)
+        if self.context_distractors < 0:
+            raise ValueError(f"context_distractors must be >= 0, got {context_distractors}")
         low, high = self.sim.context_bounds()
+        if self.context_distractors:
+            o_low, o_high = OpponentState(1, self.context_distractors, 0).bounds()
+            low, high = np.r_[low, o_low], np.r_[high, o_high]
         self.observation_space = gym.spaces.Box(
             low.astype(np.float32), high.astype(np.float32), dtype=np.float32
         )
-        self.context_names = CONTEXT_NAMES
+        self.context_names = CONTEXT_NAMES + opponent_names(self.context_distractors)
+        self._opponent: OpponentState | None = None
         self._state: np.ndarray | None = None
         self._context: np.ndarray | None = None
         self._done = True
@@ -170,6 +182,12 @@ class TetherballEnv(gym.Env):
                 wind_sign=s.wind_sign,
                 speed_factor=s.speed,
             )
+        if self.context_distractors:  # the opponent's next turn, on its own stream
+            if seed is not None or self._opponent is None:
+                self._opponent = OpponentState(1, self.context_distractors, seed)
+            else:
+                self._opponent.advance()
+            context = np.r_[context, self._opponent.values()[0]]
         self._state, self._context = state, context.astype(np.float32)
         self._done = False
         self._trajectory = None
