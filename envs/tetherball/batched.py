@@ -65,7 +65,8 @@ class TetherballBatchEnv(EnvBase):
         if self.distractors:
             self._opponent = OpponentState(batch, self.distractors, seed)
             self._opponent.turns -= 1  # each reset starts the row's next turn: the first is 0
-            bounds = tuple(np.r_[b, o] for b, o in zip(bounds, self._opponent.bounds()))
+            extra = self._opponent.bounds()
+            bounds = tuple(np.r_[b, o] for b, o in zip(bounds, extra, strict=True))
         low, high = (torch.as_tensor(b, dtype=torch.float32) for b in bounds)
         limit = sim.params.max_weight
         if features is None:

@@ -108,12 +108,13 @@ class TetherballEnv(gym.Env):
 
     ## Arguments
     ``TetherballEnv(render_mode=None, width=640, height=480, camera="side", nthread=1,
-    context_distractors=0, **params)``: ``params`` are fields of :class:`rwdr.envs.tetherball.model.TetherballParams`
-    (every constant of the game). ``render_mode="rgb_array"`` renders with MuJoCo's
-    ``Renderer`` (set ``MUJOCO_GL=egl`` on a machine without a display): after ``reset`` the start,
-    after ``step`` the end of the turn; :meth:`render_turn` gives frames along the turn.
-    Many turns at once: :class:`rwdr.envs.tetherball.sim.TetherballSimulator` (``mujoco.rollout`` on
-    threads), the code path this env calls with a batch of one.
+    context_distractors=0, **params)``: ``params`` are fields of
+    :class:`rwdr.envs.tetherball.model.TetherballParams` (every constant of the game).
+    ``render_mode="rgb_array"`` renders with MuJoCo's ``Renderer`` (set ``MUJOCO_GL=egl`` on a
+    machine without a display): after ``reset`` the start, after ``step`` the end of the turn;
+    :meth:`render_turn` gives frames along the turn. Many turns at once:
+    :class:`rwdr.envs.tetherball.sim.TetherballSimulator` (``mujoco.rollout`` on threads), the
+    code path this env calls with a batch of one.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
