@@ -175,6 +175,9 @@ class TetherballTaskConf(TaskConf):
     context_features: str = ranged(OneOf(CONTEXT_FEATURES), MISSING)
     # K opponent-state distractors appended to the context (rwdr.envs.tetherball.opponent)
     context_distractors: int = ranged(COUNT, MISSING)
+    # N > 0: an N x N grey render of the turn's start from the robot appended to the context
+    # (rwdr.envs.tetherball.vision; needs MuJoCo's offscreen renderer); 0: none
+    context_image: int = ranged(COUNT, MISSING)
     # TetherballParams overrides
     params: dict[str, Any] = ranged(
         Unranged("TetherballParams fields, checked by TetherballParams.from_kwargs"),

@@ -314,6 +314,7 @@ def _tetherball(cfg: DictConfig, device) -> Task:
     from rwdr.envs.tetherball.opponent import OpponentState
     from rwdr.envs.tetherball.planner import InterceptPlanner, demonstrations
     from rwdr.envs.tetherball.sim import TetherballSimulator
+    from rwdr.envs.tetherball.vision import BallView, NoRenderer
 
     try:
         params = TetherballParams.from_kwargs(**OmegaConf.to_container(cfg.params))
@@ -324,16 +325,31 @@ def _tetherball(cfg: DictConfig, device) -> Task:
     kind = cfg.get("context_features", "linear")
     # K opponent-state distractors appended to the context (rwdr.envs.tetherball.opponent)
     k = int(cfg.get("context_distractors", 0))
+    # an N x N render of the turn's start from the robot (rwdr.envs.tetherball.vision)
+    pixels = int(cfg.get("context_image", 0))
+    view = None
+    if pixels:
+        if kind != "linear":
+            raise ConfigError(
+                f"task.context_image={pixels} takes task.context_features=linear only (the "
+                f"{kind} basis of {pixels * pixels} pixels would be far too wide)"
+            )
+        try:
+            view = BallView(simulator.model, pixels)
+        except NoRenderer as error:
+            raise ConfigError(str(error)) from None
     basis = None if kind == "linear" else ContextBasis.for_simulator(kind, simulator, k)
     features = (lambda s: s) if basis is None else basis  # noqa: E731
 
-    def with_opponent(contexts: np.ndarray, seed: int) -> np.ndarray:
+    def with_extras(contexts: np.ndarray, states: np.ndarray, seed: int) -> np.ndarray:
         """``contexts`` of fresh turns (their first) with their distractors, drawn from
-        ``seed``'s opponent stream (not the ball's)."""
-        if not k:
-            return contexts
-        opponent = OpponentState(contexts.shape[0], k, seed).values()
-        return np.concatenate([contexts, opponent], axis=1)
+        ``seed``'s opponent stream (not the ball's), and their images."""
+        parts = [contexts]
+        if k:
+            parts.append(OpponentState(contexts.shape[0], k, seed).values())
+        if view is not None:
+            parts.append(view(states))
+        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
 
     def make_env(batch: int, seed: int) -> EnvBase:
         return TetherballBatchEnv(
@@ -344,12 +360,13 @@ def _tetherball(cfg: DictConfig, device) -> Task:
             device=device,
             features=basis,
             distractors=k,
+            image=pixels,
         )
 
     def initial_observations(n: int, seed: int) -> torch.Tensor:
         simulator = TetherballSimulator(params)
-        contexts, _, _ = simulator.reset_batch(np.random.default_rng(seed), n)
-        contexts = with_opponent(contexts, seed)
+        contexts, states, _ = simulator.reset_batch(np.random.default_rng(seed), n)
+        contexts = with_extras(contexts, states, seed)
         return torch.as_tensor(features(contexts), dtype=torch.float32, device=device)
 
     def imitation_demonstrations(seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -357,13 +374,14 @@ def _tetherball(cfg: DictConfig, device) -> Task:
             InterceptPlanner(params), np.random.default_rng(seed), cfg.demonstrations
         )
         as_tensor = lambda x: torch.as_tensor(x, dtype=torch.float32, device=device)  # noqa: E731
-        contexts = with_opponent(demos["contexts"], seed)
+        contexts = with_extras(demos["contexts"], demos["states"], seed)
         return as_tensor(features(contexts)), as_tensor(demos["weights"])
 
+    plain = basis is None and not k and not pixels
     return Task(
         name="tetherball",
         make_env=make_env,
-        n_features=simulator.context_dim + k if basis is None else basis.dim,
+        n_features=simulator.context_dim + k + pixels**2 if basis is None else basis.dim,
         n_actions=simulator.action_dim,
         episodes=cfg.episodes,
         horizon=1,
@@ -372,16 +390,16 @@ def _tetherball(cfg: DictConfig, device) -> Task:
         exclude_key="unstable",
         initial_observations=initial_observations,
         demonstrations=imitation_demonstrations,
-        # a richer basis or distractors: the start reads the 20 real context variables only
-        start_columns=None if basis is None and not k else slice(0, simulator.context_dim),
+        # a richer basis, distractors or an image: the start reads the 20 real variables only
+        start_columns=None if plain else slice(0, simulator.context_dim),
         render_episode=lambda policy, seed, frames: _tetherball_turn(
-            cfg, device, policy, seed, frames, lambda s: features(with_opponent(s, seed))
+            cfg, device, policy, seed, frames, lambda s, x: features(with_extras(s, x, seed))
         ),
     )
 
 
 def _tetherball_turn(
-    cfg: DictConfig, device, policy, seed: int, frames: int, features=lambda s: s
+    cfg: DictConfig, device, policy, seed: int, frames: int, features=lambda s, states: s
 ) -> np.ndarray:
     """``frames`` evenly spaced pictures of one turn of the noise-free controller, through
     MuJoCo's renderer (needs an OpenGL context: MUJOCO_GL=egl on a headless machine)."""
@@ -394,10 +412,9 @@ def _tetherball_turn(
         render_mode="rgb_array", width=320, height=240, **OmegaConf.to_container(cfg.params)
     )
     try:
-        context, _ = env.reset(seed=seed)
-        observation = torch.as_tensor(
-            features(context[None].astype(np.float64)), dtype=torch.float32, device=device
-        )
+        context, info = env.reset(seed=seed)
+        contexts = features(context[None].astype(np.float64), info["state"][None])
+        observation = torch.as_tensor(contexts, dtype=torch.float32, device=device)
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
             td = policy(TensorDict(observation=observation, batch_size=[1]))
         weights = td.get("action")[0].double().cpu().numpy()

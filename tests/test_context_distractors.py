@@ -2,6 +2,9 @@
 rwdr.envs.tetherball.opponent): shapes, seeding, the turn unchanged, the imitation start on the
 real context, the env checkers."""
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -153,3 +156,117 @@ def test_imitation_start_fits_on_the_real_context():
     torch.testing.assert_close(head.K[:, :20], plain.K, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(head.k, plain.k, rtol=1e-5, atol=1e-6)
     assert rate == plain_rate and plain_rate > 0.5
+
+
+# ------------------------------------------------------------------------ task.context_image
+def _compose(*overrides):
+    from hydra import compose, initialize_config_dir
+
+    from rwdr.config import register_configs
+
+    register_configs()
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+        return compose("config", overrides=["task=tetherball", *overrides])
+
+
+_NO_GL_CHECK = """
+import sys, torch
+from tests.test_context_distractors import _compose
+from rwdr.config import ConfigError
+from rwdr.tasks import make_task
+make_task(_compose().task, torch.device("cpu"))  # the default path never renders
+try:
+    make_task(_compose("task.context_image=4").task, torch.device("cpu"))
+except ConfigError as error:
+    print(error)
+else:
+    print("GL")
+"""
+
+
+def _child(code: str, **env) -> subprocess.CompletedProcess:
+    """``code`` in a fresh Python (MuJoCo's GL backend is chosen once per process, and GLFW
+    aborts the process on a second failed context)."""
+    env = {k: v for k, v in {**os.environ, **env}.items() if v is not None}
+    return subprocess.run(
+        [sys.executable, "-c", code],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+
+
+def test_context_image_without_a_renderer_is_one_config_line(monkeypatch):
+    """MuJoCo's renderer failing (stubbed here: no GL context is touched in the test process):
+    one ConfigError line at the task's making, and MuJoCo is not asked a second time."""
+    import mujoco
+
+    from rwdr.config import ConfigError
+    from rwdr.envs.tetherball import vision
+    from rwdr.tasks import make_task
+
+    calls = []
+
+    def no_gl(*args):
+        calls.append(args)
+        raise mujoco.FatalError("an OpenGL platform library has not been loaded\nmore")
+
+    monkeypatch.setattr(vision.mujoco, "Renderer", no_gl)
+    monkeypatch.setattr(vision, "_FAILED", None)
+    for _ in range(2):
+        with pytest.raises(ConfigError) as raised:
+            make_task(_compose("task.context_image=4").task, torch.device("cpu"))
+        message = str(raised.value)
+        assert "\n" not in message and "MUJOCO_GL=egl" in message, message
+        assert message.startswith("task.context_image needs MuJoCo's offscreen renderer")
+    assert len(calls) == 1
+    with pytest.raises(ConfigError, match="context_features=linear only"):
+        make_task(
+            _compose("task.context_image=4", "task.context_features=quadratic").task,
+            torch.device("cpu"),
+        )
+    make_task(_compose().task, torch.device("cpu"))  # the default path never renders
+    assert len(calls) == 1
+
+
+@pytest.mark.slow
+def test_context_image_without_gl_fails_with_one_clear_line():
+    """~5-13 s (a child process without MUJOCO_GL or a display): the real failure."""
+    done = _child(_NO_GL_CHECK, MUJOCO_GL=None, DISPLAY=None, PYOPENGL_PLATFORM=None)
+    assert done.returncode == 0, done.stderr
+    out = done.stdout.strip()
+    if out == "GL":
+        pytest.skip("an OpenGL context is available without MUJOCO_GL here")
+    assert "\n" not in out and "MUJOCO_GL=egl" in out and "task.context_image" in out, out
+
+
+_IMAGE_CHECK = """
+import numpy as np, torch
+from rwdr.envs.tetherball.batched import TetherballBatchEnv
+from torchrl.envs.utils import check_env_specs
+plain, seen = TetherballBatchEnv(3, seed=5), TetherballBatchEnv(3, seed=5, distractors=2, image=4)
+a, b = plain.reset(), seen.reset()
+assert b["observation"].shape == (3, 20 + 2 + 16), b["observation"].shape
+assert torch.equal(a["observation"], b["observation"][:, :20])
+pixels = b["observation"][:, 22:]
+assert ((pixels >= 0) & (pixels <= 1)).all() and pixels.std() > 0.05
+action = torch.full((3, 24), 100.0)
+ra = plain.step(a.set("action", action))["next", "reward"]
+rb = seen.step(b.set("action", action.clone()))["next", "reward"]
+assert torch.equal(ra, rb)
+check_env_specs(TetherballBatchEnv(2, seed=0, image=4))
+print("ok")
+"""
+
+
+@pytest.mark.slow
+def test_context_image_with_egl():
+    """~5 s (a child process with MUJOCO_GL=egl): shapes, the turn unchanged, the specs."""
+    done = _child(_IMAGE_CHECK, MUJOCO_GL="egl")
+    if done.returncode and "AssertionError" not in done.stderr:
+        pytest.skip(f"no EGL here: {done.stderr.strip().splitlines()[-1]}")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().endswith("ok")

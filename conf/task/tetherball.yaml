@@ -28,6 +28,9 @@ task:
   # K opponent-state variables appended to the context that move but never enter the turn
   # (an opponent arm's joints, velocities and paddle; rwdr/envs/tetherball/opponent.py)
   context_distractors: 0
+  # N > 0: an N x N grey render of the ball seen from the robot appended to the context
+  # (needs MuJoCo's offscreen renderer: MUJOCO_GL=egl on a headless machine)
+  context_image: 0
   params: {}              # TetherballParams overrides, e.g. {n_links: 16}
 
 algo:

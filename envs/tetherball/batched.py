@@ -23,6 +23,7 @@ from rwdr.envs.specs import done_spec, flag_spec, seed_blocks
 from rwdr.envs.tetherball.model import TetherballParams
 from rwdr.envs.tetherball.opponent import OpponentState
 from rwdr.envs.tetherball.sim import TetherballSimulator
+from rwdr.envs.tetherball.vision import BallView
 
 FLAGS = ("returned", "hit", "unstable", "pole_hit")
 
@@ -40,6 +41,9 @@ class TetherballBatchEnv(EnvBase):
         distractors: K opponent-state variables appended to the 20-variable context
             (:class:`rwdr.envs.tetherball.opponent.OpponentState`, seeded from ``seed`` on a
             stream of their own: the turns are those of ``distractors=0``); 0: none.
+        image: N > 0 appends an N x N grey render of the turn's start from the robot
+            (:class:`rwdr.envs.tetherball.vision.BallView`, after the distractors; needs an
+            OpenGL context, else ``NoRenderer``); 0: none.
     """
 
     def __init__(
@@ -51,6 +55,7 @@ class TetherballBatchEnv(EnvBase):
         device="cpu",
         features=None,
         distractors: int = 0,
+        image: int = 0,
     ):
         super().__init__(batch_size=torch.Size([batch]), device=device)
         self.simulator = TetherballSimulator(params)
@@ -67,6 +72,12 @@ class TetherballBatchEnv(EnvBase):
             self._opponent.turns -= 1  # each reset starts the row's next turn: the first is 0
             extra = self._opponent.bounds()
             bounds = tuple(np.r_[b, o] for b, o in zip(bounds, extra, strict=True))
+        self._view = None
+        if image:
+            self._view = BallView(self.simulator.model, image)
+            pixels = self._view.dim
+            bounds = (np.r_[bounds[0], np.zeros(pixels)], np.r_[bounds[1], np.ones(pixels)])
+            self._images = np.zeros((batch, pixels))
         low, high = (torch.as_tensor(b, dtype=torch.float32) for b in bounds)
         limit = sim.params.max_weight
         if features is None:
@@ -120,10 +131,14 @@ class TetherballBatchEnv(EnvBase):
 
     @property
     def contexts(self) -> np.ndarray:
-        """The turns' contexts [B, 20 + K]: the simulator's 20 variables, then the distractors."""
-        if self._opponent is None:
-            return self._contexts
-        return np.concatenate([self._contexts, self._opponent.values()], axis=1)
+        """The turns' contexts [B, 20 + K + N^2]: the simulator's 20 variables, the
+        distractors, the image."""
+        parts = [self._contexts]
+        if self._opponent is not None:
+            parts.append(self._opponent.values())
+        if self._view is not None:
+            parts.append(self._images)
+        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
 
     def _observation(self) -> torch.Tensor:
         contexts = self.contexts if self.features is None else self.features(self.contexts)
@@ -142,6 +157,8 @@ class TetherballBatchEnv(EnvBase):
                 self._contexts[mine], self._states[mine] = contexts, states
         if self._opponent is not None:
             self._opponent.advance(rows)
+        if self._view is not None and rows.size:
+            self._images[rows] = self._view(self._states[rows])
         zeros = torch.zeros(b, 1, dtype=torch.bool, device=self.device)
         return TensorDict(
             observation=self._observation(),
