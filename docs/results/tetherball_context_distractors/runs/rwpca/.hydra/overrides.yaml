@@ -1,0 +1,11 @@
+- task=tetherball_hard
+- task.context_distractors=40
+- +method=rwpca
+- trials=2
+- seed=0
+- iterations=20
+- threads=1
+- task.nthread=1
+- log.progress=false
+- skip_finished=true
+- resume=true
