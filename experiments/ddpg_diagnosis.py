@@ -155,7 +155,9 @@ def run(name: str, iterations: int) -> None:
         torch.set_flush_denormal(True)
     train_env = TransformedEnv(task.make_env(k * rows, list(SEEDS)), InitTracker())
     eval_env = task.make_env(k * EVAL_EPISODES, [s + EVAL_SEED_OFFSET for s in SEEDS])
-    learner = ddpg.make_lockstep_learner(b, SEEDS, task.n_features, train_env.action_spec_unbatched, cpu)
+    learner = ddpg.make_lockstep_learner(
+        b, SEEDS, task.n_features, train_env.action_spec_unbatched, cpu
+    )
     frames = rows * task.horizon
     collector = make_collector(train_env, learner.exploration, k * frames)
     capacity = min(b.buffer_size, iterations * frames)
@@ -217,7 +219,8 @@ def run(name: str, iterations: int) -> None:
                 print(
                     name, seed, iteration, f"eval {row['eval_return']:.1f}",
                     f"sat {row['saturation']:.2f} |z| {row['pretanh']:.2f}",
-                    f"dqda {row['dqda_mean_0']:.3g},{row['dqda_mean_1']:.3g} sign {row['dqda_sign']:.2f}",
+                    f"dqda {row['dqda_mean_0']:.3g},{row['dqda_mean_1']:.3g}",
+                    f"sign {row['dqda_sign']:.2f}",
                     f"q {row['q_pred']:.1f}/{row['mc_return']:.1f} {seconds:.0f}s",
                     flush=True,
                 )  # fmt: skip
@@ -240,19 +243,24 @@ def report() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    runs = {}
+    for name in CANDIDATES:
+        path = OUT / "runs" / f"{name}.csv"
+        if path.exists():
+            runs[name] = list(csv.DictReader(path.open()))
+    # every candidate compared at the last iteration all of them reached
+    at = min(max(int(r["iteration"]) for r in rows) for rows in runs.values())
     lines = [
-        "| candidate | change | iterations | start eval | final eval mean | final eval IQM "
-        "| final saturation | final mean |pre-tanh| | final dQ/da sign agreement | final Q / MC |",
+        f"Every candidate at iteration {at} (the last one all reached); seeds 0-4.",
+        "",
+        "| candidate | change | start eval | eval mean | eval IQM | eval mean per iteration "
+        "| saturation | mean pre-tanh | dQ/da sign agreement | Q / MC return |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    for name, (_, _, what) in CANDIDATES.items():
-        path = OUT / "runs" / f"{name}.csv"
-        if not path.exists():
-            continue
-        rows = list(csv.DictReader(path.open()))
-        last = max(int(r["iteration"]) for r in rows)
-        final = [r for r in rows if int(r["iteration"]) == last]
+    for name, rows in runs.items():
+        what = CANDIDATES[name][2]
+        final = [r for r in rows if int(r["iteration"]) == at]
 
         def col(key, rs=final):
             return [float(r[key]) for r in rs]
@@ -260,16 +268,20 @@ def report() -> None:
         def mean(xs):
             return sum(xs) / len(xs)
 
-        lines.append(
-            f"| {name} | {what} | {last} | {mean(col('start_eval_return')):.0f} "
-            f"| {mean(col('eval_return')):.0f} | {iqm(col('eval_return')):.0f} "
-            f"| {mean(col('saturation')):.2f} | {mean(col('pretanh')):.1f} "
-            f"| {mean(col('dqda_sign')):.2f} | {mean(col('q_pred')):.1f} / {mean(col('mc_return')):.1f} |"
-        )
         its = sorted({int(r["iteration"]) for r in rows})
         start = mean(col("start_eval_return"))
-        ret = [start] + [mean(col("eval_return", [r for r in rows if int(r["iteration"]) == i])) for i in its]
+        ret = [start] + [
+            mean(col("eval_return", [r for r in rows if int(r["iteration"]) == i])) for i in its
+        ]
         sat = [mean(col("saturation", [r for r in rows if int(r["iteration"]) == i])) for i in its]
+        lines.append(
+            f"| {name} | {what} | {start:.0f} "
+            f"| {mean(col('eval_return')):.0f} | {iqm(col('eval_return')):.0f} "
+            f"| {', '.join(f'{x:.0f}' for x in ret[1:])} "
+            f"| {mean(col('saturation')):.2f} | {mean(col('pretanh')):.2f} "
+            f"| {mean(col('dqda_sign')):.2f} "
+            f"| {mean(col('q_pred')):.1f} / {mean(col('mc_return')):.1f} |"
+        )
         axes[0].plot([0, *its], ret, marker=".", label=name)
         axes[1].plot(its, sat, marker=".", label=name)
     axes[0].axhline(-637, color="gray", ls=":", lw=1)
