@@ -14,7 +14,8 @@ states (a fixed 2,000-state subsample of each trial's batch) with the updated ne
 
 * ``saturation``: fraction of (state, action dim) with |unit action| > 0.99 (unit: the box's
   normalised coordinates, tanh's output);
-* ``pretanh``: mean |pre-tanh actor output|;
+* ``pretanh``: mean |pre-tanh actor output|; ``unit_std``: std of the unit action across the
+  states (mean over dims; 0: the same action in every state; not in the runs made before it);
 * ``dqda_mean`` / ``dqda_sign``: the critic's dQ/da (unit coordinates) at the actor's action,
   its mean over states and action dims, and the fraction of (state, dim) whose sign equals the
   sign of that dim's mean over states (1: every state pushes the same way, i.e. to a corner);
@@ -135,6 +136,7 @@ def probe(learner, observation):
         "pretanh": z.abs().mean((1, 2)),
         "unit_mean_0": unit.detach()[..., 0].mean(1),
         "unit_mean_1": unit.detach()[..., 1].mean(1),
+        "unit_std": unit.detach().std(1).mean(-1),  # across states: 0 = one action everywhere
         "dqda_mean_0": dqda[..., 0].mean(1),
         "dqda_mean_1": dqda[..., 1].mean(1),
         "dqda_abs": dqda.abs().mean((1, 2)),
@@ -254,8 +256,9 @@ def report() -> None:
         f"Every candidate at iteration {at} (the last one all reached); seeds 0-4.",
         "",
         "| candidate | change | start eval | eval mean | eval IQM | eval mean per iteration "
-        "| saturation | mean pre-tanh | dQ/da sign agreement | Q / MC return |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| saturation | mean pre-tanh | action std across states "
+        "| dQ/da sign agreement | Q / MC return |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for name, rows in runs.items():
@@ -274,11 +277,13 @@ def report() -> None:
             mean(col("eval_return", [r for r in rows if int(r["iteration"]) == i])) for i in its
         ]
         sat = [mean(col("saturation", [r for r in rows if int(r["iteration"]) == i])) for i in its]
+        std = f"{mean(col('unit_std')):.3f}" if final[0].get("unit_std") else "n/m"
         lines.append(
             f"| {name} | {what} | {start:.0f} "
             f"| {mean(col('eval_return')):.0f} | {iqm(col('eval_return')):.0f} "
             f"| {', '.join(f'{x:.0f}' for x in ret[1:])} "
             f"| {mean(col('saturation')):.2f} | {mean(col('pretanh')):.2f} "
+            f"| {std} "
             f"| {mean(col('dqda_sign')):.2f} "
             f"| {mean(col('q_pred')):.1f} / {mean(col('mc_return')):.1f} |"
         )
