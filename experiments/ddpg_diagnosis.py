@@ -53,6 +53,7 @@ OUT = ROOT / "docs/results/ddpg_diagnosis"
 SEEDS = [0, 1, 2, 3, 4]
 EVAL_EPISODES = 50
 PROBE_STATES = 2000
+COMPARE_AT = 4  # the table's iteration
 PIXEL_SCALE = 20.0  # pixelworld's largest |image code| (coin_value)
 
 
@@ -106,6 +107,8 @@ CANDIDATES = {
     "invert_gradients": ([], patch_invert_gradients, "linear actor output, inverting gradients"),
     "ou_sigma_0.1": (["baseline.ou_sigma=0.1"], None, "OU sigma 0.1 of the half-width"),
     "replay_all": ([], None, "every collected transition into the replay, not first episodes"),
+    # the budget (issue 25 item 2), here only for the probes: 2,500 updates an iteration
+    "ups_0.1": (["baseline.updates_per_step=0.1"], None, "0.1 updates a step instead of 0.03"),
 }
 
 
@@ -250,19 +253,19 @@ def report() -> None:
         path = OUT / "runs" / f"{name}.csv"
         if path.exists():
             runs[name] = list(csv.DictReader(path.open()))
-    # every candidate compared at the last iteration all of them reached
-    at = min(max(int(r["iteration"]) for r in rows) for rows in runs.values())
     lines = [
-        f"Every candidate at iteration {at} (the last one all reached); seeds 0-4.",
+        f"Each candidate at iteration {COMPARE_AT} (or its last, if fewer); seeds 0-4.",
         "",
-        "| candidate | change | start eval | eval mean | eval IQM | eval mean per iteration "
+        "| candidate | change | iteration | start eval | eval mean | eval IQM "
+        "| eval mean per iteration "
         "| saturation | mean pre-tanh | action std across states "
         "| dQ/da sign agreement | Q / MC return |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for name, rows in runs.items():
         what = CANDIDATES[name][2]
+        at = min(COMPARE_AT, max(int(r["iteration"]) for r in rows))
         final = [r for r in rows if int(r["iteration"]) == at]
 
         def col(key, rs=final):
@@ -279,7 +282,7 @@ def report() -> None:
         sat = [mean(col("saturation", [r for r in rows if int(r["iteration"]) == i])) for i in its]
         std = f"{mean(col('unit_std')):.3f}" if final[0].get("unit_std") else "n/m"
         lines.append(
-            f"| {name} | {what} | {start:.0f} "
+            f"| {name} | {what} | {at} | {start:.0f} "
             f"| {mean(col('eval_return')):.0f} | {iqm(col('eval_return')):.0f} "
             f"| {', '.join(f'{x:.0f}' for x in ret[1:])} "
             f"| {mean(col('saturation')):.2f} | {mean(col('pretanh')):.2f} "
