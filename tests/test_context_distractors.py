@@ -17,6 +17,7 @@ from rwdr.envs.context_features import ContextBasis
 from rwdr.envs.tetherball.batched import TetherballBatchEnv
 from rwdr.envs.tetherball.env import TetherballEnv
 from rwdr.envs.tetherball.opponent import OPPONENT_LAYOUT, OpponentState, opponent_names
+from tests.support.tetherball_start import imitation_start
 
 
 def test_shapes_names_and_bounds():
@@ -119,32 +120,12 @@ def test_env_checkers_pass_with_distractors():
 
 
 def _start(k: int, turns: int):
-    """The imitation start of task=tetherball, reducer=none with K distractors (seed 0): its
-    head and its noise-free return rate on ``turns`` fixed turns."""
-    from hydra import compose, initialize_config_dir
-
-    from rwdr.builders import build_learner, seed_everything
-    from rwdr.config import register_configs
-    from rwdr.tasks import make_task
-
-    register_configs()
-    conf = Path(__file__).resolve().parents[1] / "conf"
-    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
-        cfg = compose(
-            "config",
-            overrides=["task=tetherball", "reducer=none", f"task.context_distractors={k}"]
-            + ["task.nthread=1", "seed=0", "task.standardize_samples=500"],
-        )
-    task = make_task(cfg.task, torch.device("cpu"))
-    assert task.n_features == 20 + k
-    seed_everything(cfg.seed)
-    learner = build_learner(cfg, task, fresh=True)
-    env = task.make_env(turns, 4242)
-    observation = env.reset()["observation"]
-    with torch.no_grad():
-        mean = learner.head(learner.reducer(observation))[0]
-    _, info = env.simulator.simulate(env._states, mean.double().numpy())
-    return learner.head, float(np.mean(info["returned"]))
+    """The imitation start with K distractors: its head and its return rate on ``turns``."""
+    head, rate = imitation_start(
+        turns, f"task.context_distractors={k}", "task.standardize_samples=500"
+    )
+    assert head.K.shape[1] == 20 + k
+    return head, rate
 
 
 def test_imitation_start_fits_on_the_real_context():

@@ -7,6 +7,7 @@ import torch
 
 from rwdr.envs.context_features import CONTEXT_FEATURES, RBF_CENTRES, ContextBasis
 from rwdr.reducers import Identity, Standardized
+from tests.support.tetherball_start import imitation_start
 
 
 def start_like(n: int, seed: int) -> np.ndarray:
@@ -90,31 +91,7 @@ def test_batched_env_observes_the_basis():
 
 def _start_return_rate(kind: str, turns: int = 200) -> float:
     """The imitation start's noise-free return rate on ``turns`` fixed turns (seed 0)."""
-    from pathlib import Path
-
-    from hydra import compose, initialize_config_dir
-
-    from rwdr.builders import build_learner, seed_everything
-    from rwdr.config import register_configs
-    from rwdr.tasks import make_task
-
-    register_configs()
-    conf = Path(__file__).resolve().parents[1] / "conf"
-    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
-        cfg = compose(
-            "config",
-            overrides=["task=tetherball", "reducer=none", f"task.context_features={kind}"]
-            + ["task.nthread=1", "seed=0"],
-        )
-    task = make_task(cfg.task, torch.device("cpu"))
-    seed_everything(cfg.seed)
-    learner = build_learner(cfg, task, fresh=True)
-    env = task.make_env(turns, 4242)
-    observation = env.reset()["observation"]
-    with torch.no_grad():
-        mean = learner.head(learner.reducer(observation))[0]
-    _, info = env.simulator.simulate(env._states, mean.double().numpy())
-    return float(np.mean(info["returned"]))
+    return imitation_start(turns, f"task.context_features={kind}")[1]
 
 
 @pytest.mark.slow
