@@ -328,10 +328,12 @@ def test_a_bool_override_of_compact_observations_is_accepted_in_any_case():
 
 
 # -- from the shell: exit status 2, one line, no run outputs ---------------------------------
-SHELL = [
+SHELL = [  # one fresh interpreter each (~5 s): one in the default suite, the rest make test-slow
     (["threads=100000"], "threads"),  # used to fail after metrics.csv was created
-    (["seed=-1"], "seed"),
-    (["baseline=ddpg", "baseline.hidden=[]"], "baseline.hidden"),
+    pytest.param(["seed=-1"], "seed", marks=pytest.mark.slow),
+    pytest.param(
+        ["baseline=ddpg", "baseline.hidden=[]"], "baseline.hidden", marks=pytest.mark.slow
+    ),
 ]
 LEFT_AT_START = {".hydra", ".rwdr.lock", "error.txt"}  # Hydra's, the lock, the reason
 

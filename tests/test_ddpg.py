@@ -6,9 +6,6 @@ trial, on stacked parameters; lockstep runs against single runs)."""
 import csv
 import json
 import math
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -39,6 +36,7 @@ from rwdr.builders import seed_everything
 from rwdr.config import ConfigError, register_configs
 from rwdr.recorder import BASE_COLUMNS
 from rwdr.tasks import make_task
+from tests.support.cli import rwdr_train_in_process
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")
@@ -98,28 +96,18 @@ def one_trial(batch: TensorDict) -> TensorDict:
 
 # -- end to end --------------------------------------------------------------------------------
 def test_tiny_run_writes_metrics_summary_and_tensorboard(tmp_path):
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "rwdr.train",
-            "baseline=ddpg",
-            "task.episodes=4",
-            "task.horizon=30",
-            "iterations=2",
-            "eval.every=1",
-            "eval.episodes=6",
-            "baseline.updates_per_step=0.5",
-            "log.progress=false",
-            f"hydra.run.dir={tmp_path}",
-        ],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        env={**os.environ, "RL_LOGGING_LEVEL": "WARNING", "OMP_NUM_THREADS": "1"},
-        timeout=300,
+    code, stderr = rwdr_train_in_process(
+        "baseline=ddpg",
+        "task.episodes=4",
+        "task.horizon=30",
+        "iterations=2",
+        "eval.every=1",
+        "eval.episodes=6",
+        "baseline.updates_per_step=0.5",
+        "log.progress=false",
+        f"hydra.run.dir={tmp_path}",
     )
-    assert result.returncode == 0, result.stderr[-3000:]
+    assert code == 0, stderr[-3000:]
 
     with open(tmp_path / "metrics.csv") as file:
         start, *rows = list(csv.DictReader(file))
@@ -375,6 +363,7 @@ def test_discounted_returns_to_go_by_hand():
 
 
 # -- learning ----------------------------------------------------------------------------------
+@pytest.mark.slow  # a learning run
 def test_learns_a_contextual_bandit():
     """One-step episodes, r = -|a - clip(K s)|^2 (terminated): with the paper's learning rates,
     1000 updates cut the critic's TD error on held-out pairs and the actor's regret by > 5x."""

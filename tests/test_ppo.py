@@ -171,6 +171,7 @@ def test_a_short_lqr_run_writes_its_rows_and_summary(whole):
     assert (whole / "checkpoint.pt").exists()
 
 
+@pytest.mark.slow  # the killed run's fresh-interpreter resume equals the in-process one already
 def test_the_same_seed_in_a_fresh_interpreter_gives_identical_metrics(whole, tmp_path):
     """A fresh interpreter (~8 s of start-up), 2 iterations: the in-process run's first rows."""
     rwdr_train(*LQR, "iterations=2", f"hydra.run.dir={tmp_path}")

@@ -240,6 +240,7 @@ def test_nan_reward_stops_the_run_with_one_line_and_keeps_the_last_good_checkpoi
     assert not (tmp_path / "summary.json").exists()
 
 
+@pytest.mark.slow  # 4 fresh interpreters; test_sweep's SIGKILLed job covers failing alone
 def test_a_failing_sweep_job_leaves_the_others_finished_and_is_reported(tmp_path):
     result = rwdr_train(
         "-m",
@@ -352,8 +353,9 @@ def test_bad_invocation_fails_with_one_line_naming_it(tmp_path, overrides, names
     assert not (tmp_path / "metrics.csv").exists()
 
 
-SHELL_CASES = [  # an unknown key (Hydra's error), a range check (ours), an unwritable folder
-    case
+SHELL_CASES = [  # an unknown key (Hydra's error), a range check (ours), an unwritable folder;
+    # one fresh interpreter each (~5 s): the unknown key by default, the rest in make test-slow
+    case if case[0][0] == "algo.foo=1" else pytest.param(*case, marks=pytest.mark.slow)
     for case in CATALOGUE
     if case[0][0] in ("algo.foo=1", "algo.epsilon=0") or "/dev/null" in case[1]
 ]
@@ -381,6 +383,7 @@ def test_corrupt_checkpoint_is_one_line(tmp_path):
     assert (tmp_path / CHECKPOINT).read_bytes() == b"not a checkpoint at all"
 
 
+@pytest.mark.slow  # a fresh interpreter for Hydra's own switch
 def test_full_hydra_error_is_available(tmp_path):
     result = rwdr_train(
         "algo.foo=1", f"hydra.run.dir={tmp_path}", check=False, env={"HYDRA_FULL_ERROR": "1"}
@@ -429,7 +432,11 @@ def test_a_second_writer_is_refused_and_a_killed_holder_does_not_block_a_resume(
         pass
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+@pytest.mark.parametrize(  # SIGINT (Ctrl-C) by default; SIGTERM's path is the same handler
+    "signum",
+    [pytest.param(signal.SIGTERM, marks=pytest.mark.slow), signal.SIGINT],
+    ids=["SIGTERM", "SIGINT"],
+)
 def test_a_signal_stops_the_run_with_one_line_and_it_resumes(tmp_path, signum):
     process = start_run(*LQR, "iterations=400", f"hydra.run.dir={tmp_path}", stderr=subprocess.PIPE)
     wait_for(tmp_path / CHECKPOINT)

@@ -317,6 +317,7 @@ def test_errors_are_one_line_with_exit_status_2(tmp_path, capsys):
     assert err.count("\n") == 1 and "no runs" in err
 
 
+@pytest.mark.slow  # python -m rwdr.report; main() in-process is tested above
 def test_cli_subprocess(sweep, tmp_path):
     out = tmp_path / "cli"
     cmd = [sys.executable, "-m", "rwdr.report", str(sweep), "--out", str(out)]

@@ -52,7 +52,10 @@ def sweep(tmp_path_factory):
     folder = tmp_path_factory.mktemp("sweep")
     layout = [f"hydra.sweep.dir={folder}", "hydra.sweep.subdir=${algo.name}-${reducer.name}"]
     others = ",".join(r for r in REDUCERS if r != "pre_pca")
-    rwdr_train("-m", f"reducer={others}", f"algo={','.join(ALGOS)}", *TINY_PIXELWORLD, *layout)
+    code, stderr = rwdr_train_in_process(
+        "-m", f"reducer={others}", f"algo={','.join(ALGOS)}", *TINY_PIXELWORLD, *layout
+    )
+    assert code == 0, stderr[-2000:]
     code, stderr = rwdr_train_in_process(
         "-m",
         "reducer=pre_pca",
@@ -163,7 +166,7 @@ def test_tensorboard_has_scalars_hparams_and_component_images(sweep):
 
 
 def test_gymnasium_task_runs(tmp_path):
-    rwdr_train(
+    code, stderr = rwdr_train_in_process(
         "task=gym",
         "task.id=Pendulum-v1",
         "task.horizon=20",
@@ -175,6 +178,7 @@ def test_gymnasium_task_runs(tmp_path):
         "log.progress=false",
         f"hydra.run.dir={tmp_path}",
     )
+    assert code == 0, stderr[-2000:]
     rows = read_metrics(tmp_path)
     assert len(rows) == 2 and int(rows[-1]["env_steps"]) == 120
     assert "eval_delivery_rate" not in rows[0]
