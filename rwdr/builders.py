@@ -7,11 +7,13 @@ from __future__ import annotations
 import functools
 import random
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.trainers import OptimizationStepper, Trainer
 from tqdm.auto import tqdm
@@ -21,7 +23,7 @@ from rwdr.contextual import ContextualRefitStepper, EpisodeWindow
 from rwdr.evaluate import evaluate
 from rwdr.hooks import IterationLog
 from rwdr.objectives import DualSolverOptions
-from rwdr.policies import LinearGaussianHead, LinearGaussianPolicy, make_policy
+from rwdr.policies import LinearGaussianHead, make_policy
 from rwdr.recorder import TensorBoard
 from rwdr.reducers import Identity, Standardized, make_reducer
 from rwdr.refit import NonFiniteBatchError, RefitStepper, episode_mask
@@ -243,12 +245,22 @@ def algorithm_options(cfg: DictConfig) -> dict:
 
 @dataclass
 class Learner:
-    """What Algorithm 1 refits, as one run (or one trial in lockstep) holds it."""
+    """What a run (or one trial in lockstep) learns: Algorithm 1's reducer, controller head,
+    policy and refit stepper, or a baseline's policy and optimisation step (no reducer and no
+    head: ``n_features`` are its dims)."""
 
-    reducer: torch.nn.Module
-    head: LinearGaussianHead
-    policy: LinearGaussianPolicy
-    stepper: RefitStepper
+    reducer: torch.nn.Module | None
+    head: LinearGaussianHead | None
+    policy: TensorDictModuleBase
+    stepper: OptimizationStepper
+    n_features: int | None = None
+    label: str | None = None  # the progress bar's, after the task (default: reducer/algo)
+    columns: tuple[str, ...] = ()  # its metrics.csv columns after the common ones
+    summary: Callable[[IterationLog], dict] | None = None  # its summary.json entries
+
+    @property
+    def dims(self) -> int:
+        return self.reducer.n_components if self.reducer is not None else self.n_features
 
 
 def build_learner(cfg: DictConfig, task: Task, fresh: bool) -> Learner:
@@ -320,7 +332,6 @@ def make_iteration_hooks(
     run_dir,
     envs: dict,
     outputs: tuple,
-    progress=None,
     random_state=None,
 ) -> tuple[IterationLog, Checkpointer]:
     """A run's :class:`IterationLog` (evaluating the learner's policy on ``envs["eval"]``)
@@ -339,22 +350,22 @@ def make_iteration_hooks(
         ),
         recorder=metrics,
         config=cfg,
-        progress=progress,
         tensorboard=tensorboard,
-        components=make_components_drawer(
-            task, learner.reducer, tensorboard, cfg.log.components_shown
-        ),
+        components=None
+        if learner.reducer is None
+        else make_components_drawer(task, learner.reducer, tensorboard, cfg.log.components_shown),
         episode=make_episode_drawer(cfg, task, learner.policy, tensorboard),
     )
+    modules = {
+        "reducer": learner.reducer,
+        "head": learner.head,
+        "stepper": learner.stepper,
+        "log": log,
+    }
     checkpointer = Checkpointer(
         run_dir,
         cfg,
-        modules={
-            "reducer": learner.reducer,
-            "head": learner.head,
-            "stepper": learner.stepper,
-            "log": log,
-        },
+        modules={name: module for name, module in modules.items() if module is not None},
         envs=envs,
         log=log,
         random=random_state,

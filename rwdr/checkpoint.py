@@ -442,8 +442,8 @@ class Checkpointer(TrainerHookBase):
             raise ValueError("the restored controller gives NaN or infinite actions")
 
     def register(self, trainer, name: str = "checkpointer") -> None:
-        """At ``post_steps_log``; use :func:`rwdr.hooks.register_hooks`, which puts it after
-        the iteration's log."""
+        """At ``post_steps_log``, for a Trainer of its own; the run loop calls it from its
+        iteration instead, after the row (rwdr.lockstep.LockstepIteration)."""
         trainer.register_op("post_steps_log", self)
 
     def state_dict(self) -> dict:

@@ -1,8 +1,7 @@
-"""What runs after each refit, as TorchRL trainer hooks.
-
-:class:`IterationLog` (at ``post_steps_log``): evaluation when due, the metrics.csv row,
-TensorBoard, the progress bar and the convergence stop. :func:`register_hooks` registers it and
-the checkpointer in the one order that makes a resume exact.
+"""What runs after each refit: :class:`IterationLog` (evaluation when due, the metrics.csv row,
+TensorBoard and the convergence stop), called by the iteration
+(:class:`rwdr.lockstep.LockstepIteration`) before the checkpoint, and :func:`run_summary`, the
+summary.json of each trial of the run loop.
 """
 
 from __future__ import annotations
@@ -19,12 +18,13 @@ from rwdr.evaluate import evaluation_columns
 from rwdr.recorder import namespaced_scalars
 
 if TYPE_CHECKING:
+    from rwdr.builders import Learner
     from rwdr.checkpoint import Checkpointer
     from rwdr.refit import RefitStepper
 
 
 class IterationLog(TrainerHookBase):
-    """After each refit: evaluate when due, write the row, update the bar, stop on convergence."""
+    """After each refit: evaluate when due, write the row, stop on convergence."""
 
     def __init__(
         self,
@@ -32,7 +32,6 @@ class IterationLog(TrainerHookBase):
         evaluator,
         recorder,
         config,
-        progress=None,
         tensorboard=None,
         components=None,
         episode=None,
@@ -41,7 +40,6 @@ class IterationLog(TrainerHookBase):
         self.evaluator = evaluator  # () -> dict of eval metrics
         self.recorder = recorder  # MetricsCSV
         self.config = config
-        self.progress = progress
         self.tensorboard = tensorboard
         self.components = components  # (step) -> None, draws the reducer's components
         self.episode = episode  # (step) -> None, draws an evaluation episode
@@ -84,11 +82,6 @@ class IterationLog(TrainerHookBase):
         self.last_row = row
         if self.tensorboard is not None:
             self._log_tensorboard(row, evaluated)
-        if self.progress is not None:
-            self.progress.update(1)
-            self.progress.set_postfix(
-                ret=f"{row['train_return']:.1f}", dims=row["dims"], kl=f"{kl:.3g}", refresh=False
-            )
         if converged:
             self.converged = True
             trainer.request_stop(f"controller KL {kl:.3g} < {self.config.kl_stop}")
@@ -145,14 +138,15 @@ class IterationLog(TrainerHookBase):
             setattr(self, key, value)
 
 
-def run_summary(log: IterationLog, dims, success_keys, wall_seconds: float) -> dict:
-    """summary.json's numbers of a finished REPS/RWR run (the config is added on writing)."""
+def run_summary(log: IterationLog, learner: Learner, success_keys, wall_seconds: float) -> dict:
+    """summary.json's numbers of a finished run (the config is added on writing), with the
+    learner's own entries after the common ones (PPO's updates)."""
     history = log.eval_history
-    return {
+    summary = {
         "start_eval_return": log.start_row.get("eval_return"),
         "final_eval_return": history[-1] if history else None,
         "best_eval_return": max(history) if history else None,
-        "dims": dims,
+        "dims": learner.dims,
         "iterations": log.iteration,
         "env_steps": log.env_steps,
         "converged": log.converged,
@@ -160,14 +154,9 @@ def run_summary(log: IterationLog, dims, success_keys, wall_seconds: float) -> d
         "wall_seconds": wall_seconds,
         **{f"final_eval_{k}": log.last_row.get(f"eval_{k}") for k in success_keys},
     }
-
-
-def register_hooks(trainer: Trainer, log: IterationLog, checkpointer: Checkpointer) -> None:
-    """The iteration's log, then its checkpoint, both at ``post_steps_log``: the checkpoint
-    must hold the iteration whose metrics.csv row was just written, or a resume would write
-    that row twice (or lose it)."""
-    log.register(trainer)
-    checkpointer.register(trainer)
+    if learner.summary is not None:
+        summary.update(learner.summary(log))
+    return summary
 
 
 def restore_or_evaluate_start(

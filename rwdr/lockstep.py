@@ -1,13 +1,14 @@
-"""Trials in lockstep: ``trials=K`` runs seeds S .. S+K-1 of one config in one process
-(docs/method.md, "Trials in lockstep").
+"""Trials in lockstep: ``trials=K`` runs seeds S .. S+K-1 of one config in one process, and a
+single run is its K = 1 case (docs/method.md, "Trials in lockstep").
 
 Each trial is the single run of its seed: its own reducer, controller, REPS module, refit
-stepper, iteration log, checkpoint and output folder (``<run dir>/seed=<s>/``), built from the
-config with ``seed=s``. What the trials share is the simulation: one env of K x episodes rows,
-block k seeded as the env of seed s_k alone (:func:`rwdr.envs.specs.seed_blocks`), sampled by
-one Collector through :class:`LockstepPolicy` (one batched [K, m, a] matmul a step, each
-trial's noise from its own generator). The refits and the evaluations loop over the trials,
-each refit inside its trial's own random streams (:class:`TrialRandom`).
+stepper, iteration log, checkpoint and output folder (``<run dir>/seed=<s>/``; a single run's is
+the job's), built from the config with ``seed=s``. What the trials share is the simulation: one
+env of K x episodes rows, block k seeded as the env of seed s_k alone
+(:func:`rwdr.envs.specs.seed_blocks`), sampled by one Collector through :class:`LockstepPolicy`
+(one batched [K, m, a] matmul a step, each trial's noise from its own generator). The
+iteration (:class:`LockstepIteration`) loops over the trials, each refit inside its trial's
+own random streams (:class:`TrialRandom`; a lone trial's are the process's own).
 """
 
 from __future__ import annotations
@@ -16,8 +17,7 @@ import contextlib
 import json
 import math
 import sys
-import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -26,55 +26,26 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModuleBase
 from tensordict.nn.probabilistic import interaction_type
 from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
-from tqdm.auto import tqdm
 
-from rwdr.builders import (
-    EVAL_SEED_OFFSET,
-    Learner,
-    build_learner,
-    make_collector,
-    make_iteration_hooks,
-    make_trainer,
-    seed_everything,
-)
+from rwdr.builders import Learner
 from rwdr.checkpoint import (
     PREVIOUS,
     CheckpointError,
     check_finished_run,
     check_same_run,
     global_rng_state,
-    last_checkpoint_note,
     latest_checkpoint,
     load_checkpoint,
     set_global_rng_state,
 )
 from rwdr.config import ConfigError
 from rwdr.errors import ERROR_FILE
-from rwdr.hooks import run_summary
 from rwdr.policies import LinearGaussianPolicy
-from rwdr.recorder import open_run_outputs, write_summary
 from rwdr.refit import NonFiniteBatchError
-from rwdr.runfolder import accept_run, finished_disagreement, last_metrics_row, replace_file
+from rwdr.runfolder import finished_disagreement, last_metrics_row
 from rwdr.runlock import RunFolderBusy, RunFolderLock
 
 TRIAL_FOLDER = "seed={seed}"
-
-
-def trial_seeds(cfg: DictConfig) -> list[int]:
-    return [cfg.seed + k for k in range(cfg.trials)]
-
-
-def trial_config(cfg: DictConfig, seed: int) -> DictConfig:
-    """The config of the trial of ``seed``: the single run's (``trials`` is kept as a record;
-    it does not change what a trial computes, so a checkpoint of either resumes in the other)."""
-    trial = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
-    trial.seed = seed
-    trial.log.progress = False  # one bar for the K trials
-    return trial
-
-
-def trial_folder(run_dir: Path, seed: int) -> Path:
-    return run_dir / TRIAL_FOLDER.format(seed=seed)
 
 
 class TrialsFailed(RuntimeError):
@@ -227,6 +198,23 @@ class EnvBlock:
         return getattr(self.env, name)
 
 
+class ProcessRandom:
+    """A lone trial's random streams (a single run): the process's global ones, used in place,
+    in :class:`TrialRandom`'s interface (its noise is drawn from the global stream)."""
+
+    generator = None
+
+    def state(self) -> dict:
+        return global_rng_state()
+
+    def set_state(self, state: dict) -> None:
+        set_global_rng_state(state)
+
+    @contextlib.contextmanager
+    def active(self):
+        yield
+
+
 @dataclass
 class Trial:
     """One seed's run inside the lockstep: the single run's objects and its folder."""
@@ -235,22 +223,12 @@ class Trial:
     config: DictConfig
     folder: Path
     learner: Learner  # reducer, head, policy, refit stepper
-    random: TrialRandom
+    random: TrialRandom | ProcessRandom
     log: object = None  # IterationLog
     checkpointer: object = None
     outputs: tuple = ()  # (metrics, tensorboard)
     failure: str | None = None  # why it stopped early (error.txt)
     stopped: bool = False  # converged or failed: no more refits, rows or checkpoints
-    summary: dict = field(default_factory=dict)
-    finished: bool = False  # resumed already finished, with its summary.json: left as it is
-
-    @property
-    def reducer(self):
-        return self.learner.reducer
-
-    @property
-    def head(self):
-        return self.learner.head
 
     @property
     def policy(self) -> LinearGaussianPolicy:
@@ -276,59 +254,80 @@ def trial_blocks(batch: TensorDictBase, trials: int) -> TensorDictBase:
     return batch.reshape(trials, batch.shape[0] // trials, *batch.shape[1:])
 
 
-class LockstepStepper(OptimizationStepper):
-    """Each live trial's refit on its block, inside its own random streams. A trial whose
-    batch is not finite stops (``on_failure``); the others go on."""
+def lockstep_policy(trials: list[Trial]):
+    """What the Collector samples: a lone trial's own policy, else :class:`LockstepPolicy`."""
+    if len(trials) == 1:
+        return trials[0].policy
+    return LockstepPolicy([t.policy for t in trials], [t.random.generator for t in trials])
 
-    def __init__(self, trials: list[Trial], on_failure, policy: LockstepPolicy):
+
+class LockstepIteration(OptimizationStepper):
+    """One iteration of Algorithm 1 (docs/method.md) for every live trial, as the TorchRL
+    Trainer's optimisation step, after the Collector sampled the batch (step 1).
+
+    A trial whose batch is not finite stops (``on_failure``: its error.txt) while the others go
+    on; a single run's stops the run.
+    """
+
+    def __init__(self, trials: list[Trial], on_failure, policy):
         self.trials = trials
         self.on_failure = on_failure  # (trial, message) -> None
         self.policy = policy
 
     def step(self, trainer: Trainer, batch: TensorDictBase) -> TensorDictBase:
-        blocks = trial_blocks(batch, len(self.trials))
-        kls = []
-        for trial, block in zip(self.trials, blocks, strict=True):
+        results = []
+        for trial, block in zip(self.trials, trial_blocks(batch, len(self.trials)), strict=True):
             if trial.stopped:
                 continue
-            with trial.random.active():
-                try:
-                    result = trial.stepper.step(trainer, block)
-                except NonFiniteBatchError as error:
-                    self.on_failure(trial, str(error))
-                    continue
-            kls.append(result.get("kl"))
-        self.policy.refresh()  # the next batch samples the refitted controllers
-        kl = torch.stack(kls).nanmean() if kls else torch.tensor(math.nan)
-        return TensorDict(kl=kl)
+            try:
+                with trial.random.active():  # steps 2-6, rwdr.refit: the REPS/RWR weights,
+                    # the reducer on the weighted samples, the controller refit on the reduced
+                    # features, projected into the trust region
+                    results.append(trial.stepper.step(trainer, block))
+            except NonFiniteBatchError as error:
+                if len(self.trials) == 1:
+                    raise
+                self.on_failure(trial, str(error))
+                continue
+            trial.log(block)  # step 7 and the row: evaluation when due, metrics.csv, the stop
+            trial.checkpointer()  # after the row: a resume writes each row once
+        if isinstance(self.policy, LockstepPolicy):
+            self.policy.refresh()  # the next batch samples the refitted controllers
+        if len(self.trials) == 1:
+            return results[0]
+        kls = [result.get("kl") for result in results]
+        return TensorDict(kl=torch.stack(kls).nanmean() if kls else torch.tensor(math.nan))
 
 
 class LockstepLog(TrainerHookBase):
-    """After each refit, at ``post_steps_log``: each live trial's row, then its checkpoint
-    (the single run's order), one progress bar; the run stops when every trial has."""
+    """After each iteration, at ``post_steps_log``: the job's progress bar; the run stops when
+    every trial has."""
 
     def __init__(self, trials: list[Trial], progress):
         self.trials = trials
         self.progress = progress
 
     def __call__(self, batch: TensorDictBase | None = None):
-        blocks = trial_blocks(batch, len(self.trials))
-        for trial, block in zip(self.trials, blocks, strict=True):
-            if trial.stopped:
-                continue
-            trial.log(block)
-            trial.checkpointer()
-        live = [t for t in self.trials if t.failure is None]
         if self.progress is not None:
             self.progress.update(1)
-            returns = [t.log.last_row.get("train_return", math.nan) for t in live]
-            mean = sum(returns) / len(returns) if returns else math.nan
-            failed = len(self.trials) - len(live)
-            self.progress.set_postfix(
-                ret=f"{mean:.1f}", **({"failed": failed} if failed else {}), refresh=False
-            )
+            self.progress.set_postfix(**self._postfix(), refresh=False)
         if all(t.stopped for t in self.trials):
             self._trainer.request_stop("every trial stopped")
+
+    def _postfix(self) -> dict:
+        if len(self.trials) == 1:
+            row = self.trials[0].log.last_row
+            kl = row.get("kl", math.nan)
+            return dict(
+                ret=f"{row.get('train_return', math.nan):.1f}",
+                dims=row.get("dims"),
+                kl=f"{kl if kl is not None else math.nan:.3g}",
+            )
+        live = [t for t in self.trials if t.failure is None]
+        returns = [t.log.last_row.get("train_return", math.nan) for t in live]
+        mean = sum(returns) / len(returns) if returns else math.nan
+        failed = len(self.trials) - len(live)
+        return dict(ret=f"{mean:.1f}", **({"failed": failed} if failed else {}))
 
     def register(self, trainer: Trainer, name: str = "lockstep_log"):
         self._trainer = trainer
@@ -341,8 +340,64 @@ class LockstepLog(TrainerHookBase):
         pass
 
 
-# ------------------------------------------------------------------------------ the run
-def resume_points(trials: list[tuple[int, DictConfig, Path]]) -> dict[int, dict | None]:
+# ------------------------------------------------------------------------------ the job's trials
+def trial_seeds(cfg: DictConfig) -> list[int]:
+    return [cfg.seed + k for k in range(cfg.trials)]
+
+
+def trial_folder(run_dir: Path, seed: int, trials: int = 2) -> Path:
+    """A trial's folder: the job's own for a single run, ``<run dir>/seed=<s>/`` in lockstep."""
+    return run_dir if trials == 1 else run_dir / TRIAL_FOLDER.format(seed=seed)
+
+
+def trial_config(cfg: DictConfig, seed: int) -> DictConfig:
+    """The config of the trial of ``seed``: the single run's, resolved (``trials`` is kept as
+    a record; it does not change what a trial computes, so a checkpoint of either resumes in
+    the other)."""
+    trial = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+    trial.seed = seed
+    return trial
+
+
+def lockstep_seed(seeds: list[int]) -> int | list[int]:
+    """An env's seed for these trials: one trial's seed as is (every task's env takes it), K
+    seeds as the list of K row blocks (rwdr.envs.specs.seed_blocks)."""
+    return seeds[0] if len(seeds) == 1 else list(seeds)
+
+
+def open_trials(cfg: DictConfig, run_dir: Path, held: contextlib.ExitStack) -> list[TrialFolder]:
+    """The job's trials that are to run, their folders held for the job (``held``); a trial
+    finished under ``skip_finished`` is left out. A single run's folder is the job's, which
+    its caller holds (rwdr.job, rwdr.api)."""
+    seeds = trial_seeds(cfg)
+    pending = []
+    for seed in seeds:
+        config, folder = trial_config(cfg, seed), trial_folder(run_dir, seed, len(seeds))
+        if len(seeds) > 1:
+            try:
+                held.enter_context(RunFolderLock(folder))
+            except RunFolderBusy as error:  # a single run of this seed writes there
+                raise ConfigError(str(error)) from None
+        if cfg.skip_finished and (folder / "summary.json").exists():
+            check_finished_run(folder / "summary.json", config)
+            print(f"rwdr: {folder} is finished (summary.json exists): skipped", file=sys.stderr)
+            continue
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / ERROR_FILE).unlink(missing_ok=True)
+        pending.append(TrialFolder(seed, config, folder))
+    return pending
+
+
+@dataclass
+class TrialFolder:
+    """A trial to run: its seed, its config (the single run's) and its output folder."""
+
+    seed: int
+    config: DictConfig
+    folder: Path
+
+
+def resume_points(trials: list[TrialFolder], resume: bool) -> dict[int, dict | None]:
     """Each trial's checkpoint to continue from, all of one iteration (``resume=true``).
 
     The trials checkpoint one after the other after each iteration, so a kill leaves some at
@@ -350,178 +405,46 @@ def resume_points(trials: list[tuple[int, DictConfig, Path]]) -> dict[int, dict 
     run continues after the latest iteration every trial has.
     """
     latest = {}
-    for seed, _, folder in trials:
-        path = latest_checkpoint(folder)
-        latest[seed] = (path, load_checkpoint(path)) if path is not None else None
-    if all(v is None for v in latest.values()):
-        return dict.fromkeys(latest)
-    common = min(v[1]["iteration"] if v is not None else 0 for v in latest.values())
+    for trial in trials if resume else ():
+        path = latest_checkpoint(trial.folder)
+        latest[trial.seed] = (path, load_checkpoint(path)) if path is not None else None
+    common = min((v[1]["iteration"] if v is not None else 0 for v in latest.values()), default=0)
+    where = trials[0].folder if len(trials) == 1 else trials[0].folder.parent
+    if common == 0:
+        if resume:
+            print(f"rwdr: no checkpoint in {where}: starting from iteration 1", file=sys.stderr)
+        return {trial.seed: None for trial in trials}
     points = {}
-    for seed, config, folder in trials:
-        if common == 0:
-            points[seed] = None
-            continue
-        path, state = latest[seed]
+    for trial in trials:
+        path, state = latest[trial.seed]
         if state["iteration"] != common:
-            path = folder / PREVIOUS
+            path = trial.folder / PREVIOUS
             state = load_checkpoint(path) if path.exists() else None
             if state is None or state["iteration"] != common:
                 raise CheckpointError(
-                    f"{folder} has no checkpoint of iteration {common}, where the other trials "
-                    "stand: resume=false starts these trials over"
+                    f"{trial.folder} has no checkpoint of iteration {common}, where the other "
+                    "trials stand: resume=false starts these trials over"
                 )
-        check_same_run(path, state["config"], config)
-        points[seed] = state
+        check_same_run(path, state["config"], trial.config)
+        points[trial.seed] = state
+    print(f"rwdr: resuming {where} after iteration {common}", file=sys.stderr)
     return points
 
 
-def _finished_summary(folder: Path, iteration: int) -> dict | None:
-    """The trial's summary.json where it is the finished run of ``iteration``, else None."""
+def finished_summary(folder: Path, checkpoint: dict | None, config: DictConfig) -> dict | None:
+    """The summary of the finished run that ``resume=true`` found in ``folder`` (its checkpoint
+    at or past ``iterations``, or converged, with a summary.json that agrees with metrics.csv),
+    which is left as it is; None where the run goes on."""
+    if checkpoint is None or not (folder / "summary.json").is_file():
+        return None
     try:
         summary = json.loads((folder / "summary.json").read_text())
     except (OSError, ValueError):
         return None
     if finished_disagreement(summary, last_metrics_row(folder / "metrics.csv")) is not None:
         return None
-    return summary if summary["iterations"] == iteration else None
-
-
-def run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str]) -> dict:
-    """``cfg.trials`` trials in lockstep; each writes its folder as a single run writes its
-    own, holding it (``rwdr.runlock``) as a single run does. Finished trials are skipped with
-    ``skip_finished``; a trial that fails is marked in its folder (error.txt) while the others
-    go on, and :class:`TrialsFailed` names it at the end. Returns the job's overview: the
-    trials' summaries by seed."""
-    with contextlib.ExitStack() as held:
-
-        def hold(folder: Path) -> None:
-            try:
-                held.enter_context(RunFolderLock(folder))
-            except RunFolderBusy as error:  # a single run of this seed writes there
-                raise ConfigError(str(error)) from None
-
-        return _run_trials(cfg, run_dir, task, overrides, hold)
-
-
-def _run_trials(cfg: DictConfig, run_dir: Path, task, overrides: list[str], hold) -> dict:
-    start = time.perf_counter()
-    device = torch.device(cfg.device)
-    pending = []
-    for seed in trial_seeds(cfg):
-        config, folder = trial_config(cfg, seed), trial_folder(run_dir, seed)
-        hold(folder)
-        if cfg.skip_finished and (folder / "summary.json").exists():
-            check_finished_run(folder / "summary.json", config)
-            print(f"rwdr: {folder} is finished (summary.json exists): skipped", file=sys.stderr)
-            continue
-        folder.mkdir(parents=True, exist_ok=True)
-        (folder / ERROR_FILE).unlink(missing_ok=True)
-        pending.append((seed, config, folder))
-    if not pending:
-        return {"trials": {}, "wall_seconds": time.perf_counter() - start}
-    if cfg.baseline.name == "ddpg":
-        from rwdr.baselines.ddpg import run_ddpg_trials
-
-        summaries = run_ddpg_trials(cfg, task, [(seed, folder) for seed, _, folder in pending])
-        return {
-            "trials": dict(zip([s for s, _, _ in pending], summaries, strict=True)),
-            "wall_seconds": time.perf_counter() - start,
-        }
-
-    checkpoints = resume_points(pending) if cfg.resume else {s: None for s, _, _ in pending}
-    trials = []
-    for seed, config, folder in pending:  # each trial set up as the single run of its seed
-        seed_everything(seed)
-        learner = build_learner(config, task, fresh=checkpoints[seed] is None)
-        random = TrialRandom(device)
-        trials.append(Trial(seed, config, folder, learner, random))
-    seeds = [t.seed for t in trials]
-    count = len(trials)
-    train_env = task.make_env(count * task.episodes, seeds)
-    # Evaluation trial by trial, each on its own env as in its single run: 1000 pixelworld rows
-    # a step stay in the cache, K x 1000 would not (docs/method.md, "Trials in lockstep").
-    eval_envs = [task.make_env(cfg.eval.episodes, s + EVAL_SEED_OFFSET) for s in seeds]
-    policy = LockstepPolicy([t.policy for t in trials], [t.random.generator for t in trials])
-    collector = make_collector(train_env, policy, count * task.episodes * task.horizon)
-    any_checkpoint = next((c for c in checkpoints.values() if c is not None), None)
-    done = any_checkpoint["iteration"] if any_checkpoint is not None else 0
-
-    def fail(trial: Trial, message: str) -> None:
-        trial.failure = f"{message}; {last_checkpoint_note(trial.folder)}"
-        trial.stopped = True
-        replace_file(trial.folder / ERROR_FILE, trial.failure + "\n")
-        print(f"rwdr: trial seed={trial.seed} stopped: {trial.failure}", file=sys.stderr)
-
-    stepper = LockstepStepper(trials, fail, policy)
-    trainer = make_trainer(collector, stepper, trials[0].stepper.algorithm, cfg.iterations - done)
-    for index, trial in enumerate(trials):
-        checkpoint = checkpoints[trial.seed]
-        metrics, tensorboard, bar = open_run_outputs(
-            trial.folder,
-            trial.config,
-            list(task.success_keys),
-            "",
-            resumed_at=checkpoint["modules"]["log"] if checkpoint else None,
-            overrides=overrides,
-        )
-        bar.close()
-        trial.outputs = (metrics, tensorboard)
-        trial.log, trial.checkpointer = make_iteration_hooks(
-            trial.config,
-            task,
-            trial.learner,
-            trial.folder,
-            {"train": EnvBlock(train_env, index), "eval": eval_envs[index]},
-            trial.outputs,
-            random_state=trial.random,
-        )
-        trial.log._trainer = TrialStop(trial)
-        trial.log.time_share = 1 / count
-    accept_run(run_dir)  # the job writes its trials' outputs: its Hydra record is installed
-    progress = tqdm(
-        total=cfg.iterations,
-        initial=done,
-        desc=f"{task.name} {cfg.reducer.name}/{cfg.algo.name} x {count} trials",
-        unit="it",
-        disable=not cfg.log.progress,
-        file=sys.stderr,
-    )
-    LockstepLog(trials, progress).register(trainer)
-    try:
-        for trial in trials:
-            checkpoint = checkpoints[trial.seed]
-            if checkpoint is not None:  # after the collector's first reset, as a single run
-                trial.checkpointer.restore(checkpoint)
-                trial.stopped = trial.log.converged or trial.log.iteration >= cfg.iterations
-                summary = _finished_summary(trial.folder, trial.log.iteration)
-                if trial.stopped and summary is not None:
-                    trial.finished, trial.summary = True, summary
-        policy.refresh()  # the restored controllers
-        if done == 0 and cfg.eval.at_start:
-            for trial in trials:
-                trial.log.evaluate_start(trial.reducer.n_components)
-        if not all(t.stopped for t in trials):
-            trainer.train()
-    finally:
-        progress.close()
-        for trial in trials:
-            trial.outputs[0].close()
-
-    wall = time.perf_counter() - start
-    for trial in trials:
-        metrics, tensorboard = trial.outputs
-        if trial.failure is None and not trial.finished:
-            share = wall / count  # the trial's share of the job's wall time, as DDPG's trials
-            trial.summary = run_summary(
-                trial.log, trial.reducer.n_components, task.success_keys, share
-            )
-            write_summary(trial.folder / "summary.json", trial.summary, trial.config)
-        if tensorboard is not None:
-            tensorboard.close()
-    failed = [t for t in trials if t.failure is not None]
-    if failed:
-        names = "; ".join(f"seed={t.seed}: {t.failure}" for t in failed)
-        raise TrialsFailed(
-            f"{len(failed)} of {count} trials failed ({names}); the other trials finished"
-        )
-    return {"trials": {t.seed: t.summary for t in trials}, "wall_seconds": wall}
+    if summary["iterations"] != checkpoint["iteration"]:
+        return None
+    if checkpoint["iteration"] < config.iterations and not summary.get("converged"):
+        return None
+    return summary

@@ -276,18 +276,15 @@ def open_run_outputs(
     run_dir: Path,
     config: DictConfig,
     success_names: list[str],
-    description: str,
     extra_columns=(),
     resumed_at: dict | None = None,
     overrides: list[str] = (),
 ):
-    """metrics.csv, TensorBoard (when ``log.tensorboard``) and the progress bar of one run.
+    """metrics.csv and TensorBoard (when ``log.tensorboard``) of one run: (metrics, tensorboard).
 
     ``resumed_at`` (``{"iteration": k, "env_steps": n}`` of the checkpoint) continues the
     outputs of an earlier attempt: metrics rows past k and TensorBoard events past n are dropped.
     """
-    from tqdm.auto import tqdm
-
     resumed_at = resumed_at or {}
     if not resumed_at:  # a fresh start: an earlier run's summary and checkpoints go first
         with writing(run_dir / "summary.json"):
@@ -307,15 +304,21 @@ def open_run_outputs(
             hparams=run_hparams(config, list(overrides)),
             metrics=[*RESULT_TAGS, *(f"eval/{name}" for name in success_names)],
         )
-    progress = tqdm(
+    return metrics, tensorboard
+
+
+def progress_bar(config: DictConfig, description: str, done: int = 0):
+    """The job's progress bar on stderr, one tick an iteration (off with ``log.progress``)."""
+    from tqdm.auto import tqdm
+
+    return tqdm(
         total=config.iterations,
-        initial=resumed_at.get("iteration", 0),
+        initial=done,
         desc=description,
         unit="it",
         disable=not config.log.progress,
         file=sys.stderr,
     )
-    return metrics, tensorboard, progress
 
 
 class TensorBoard:

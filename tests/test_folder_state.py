@@ -249,12 +249,12 @@ def test_a_signal_before_the_job_holds_its_folder_is_one_line_and_drops_hydras_s
     tmp_path, monkeypatch
 ):
     """SIGINT just after Hydra made the folder and staged its record (.hydra.staged/)."""
-    import rwdr.train
+    import rwdr.job
 
     def interrupted(run_dir):
-        raise rwdr.train.Interrupted(signal.SIGINT)
+        raise rwdr.job.Interrupted(signal.SIGINT)
 
-    monkeypatch.setattr(rwdr.train, "check_job_folder", interrupted)
+    monkeypatch.setattr(rwdr.job, "check_job_folder", interrupted)
     code, stderr = rwdr_train_in_process(*LQR, f"hydra.run.dir={tmp_path}")
     assert code == 130 and "interrupted by SIGINT while starting" in one_error_line(stderr)
     assert not (tmp_path / ".hydra.staged").exists()

@@ -1,6 +1,7 @@
 """End to end: the Hydra entry point, its outputs, its errors, and a learning test on the LQR."""
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -286,21 +287,40 @@ def test_lqr_yaml_carries_every_constant_with_the_env_default():
         assert task[name] == default, name
 
 
-def test_hooks_register_the_log_before_the_checkpoint():
-    """A checkpoint must hold the iteration whose metrics.csv row was just written."""
-    from torchrl.trainers import Trainer
+@pytest.mark.parametrize("trials", [1, 2])
+def test_the_iteration_writes_each_row_before_its_checkpoint(trials):
+    """A checkpoint must hold the iteration whose metrics.csv row was just written: each trial
+    refits, writes its row, then checkpoints (a single run, K = 1, as trials in lockstep)."""
+    from tensordict import TensorDict
 
-    from rwdr.checkpoint import Checkpointer
-    from rwdr.hooks import IterationLog, register_hooks
+    from rwdr.builders import Learner
+    from rwdr.lockstep import LockstepIteration, ProcessRandom, Trial
 
     order = []
-    trainer = Trainer.__new__(Trainer)
-    trainer.register_op = lambda dest, op, **kwargs: order.append((dest, type(op)))
-    trainer.register_module = lambda name, module: None
-    log = IterationLog.__new__(IterationLog)
-    checkpointer = Checkpointer.__new__(Checkpointer)
-    register_hooks(trainer, log, checkpointer)
-    assert order == [("post_steps_log", IterationLog), ("post_steps_log", Checkpointer)]
+
+    class Refit:
+        def __init__(self, seed):
+            self.seed = seed
+
+        def step(self, trainer, batch):
+            order.append(("refit", self.seed))
+            return TensorDict(kl=torch.tensor(0.0))
+
+    def trial(seed):
+        return Trial(
+            seed,
+            None,
+            Path("."),
+            Learner(None, None, None, Refit(seed)),
+            ProcessRandom(),
+            log=lambda batch: order.append(("row", seed)),
+            checkpointer=lambda: order.append(("checkpoint", seed)),
+        )
+
+    LockstepIteration([trial(s) for s in range(trials)], None, None).step(
+        None, TensorDict({}, batch_size=[2 * trials, 3])
+    )
+    assert order == [(step, s) for s in range(trials) for step in ("refit", "row", "checkpoint")]
 
 
 def test_gym_horizon_defaults_to_the_envs_limit_and_says_when_it_truncates(capsys):

@@ -69,7 +69,7 @@ from rwdr.baselines import TRANSITION_KEYS
 from rwdr.builders import EVAL_SEED_OFFSET, make_collector, seed_everything
 from rwdr.config import ConfigError, command_line_overrides
 from rwdr.evaluate import evaluate_trials, evaluation_columns
-from rwdr.recorder import namespaced_scalars, open_run_outputs, write_summary
+from rwdr.recorder import namespaced_scalars, open_run_outputs, progress_bar, write_summary
 from rwdr.refit import episode_batch, first_episode_mask
 from rwdr.tasks import Task
 
@@ -657,10 +657,8 @@ def lockstep_ddpg_trials(cfg: DictConfig, task: Task, trials: list[tuple[int, Pa
         run_dir.mkdir(parents=True, exist_ok=True)
         config = trial_config(cfg, seed)
         name = f"{task.name} ddpg" if n_trials == 1 else f"{task.name} ddpg seed={seed}"
-        files = open_run_outputs(
-            run_dir, config, success_names, name, DDPG_COLUMNS, overrides=overrides
-        )
-        outputs.append(TrialOutputs(seed, run_dir, config, *files))
+        files = open_run_outputs(run_dir, config, success_names, DDPG_COLUMNS, overrides=overrides)
+        outputs.append(TrialOutputs(seed, run_dir, config, *files, progress_bar(config, name)))
 
     def evaluate_actors() -> list[dict]:
         evaluations = evaluate_trials(

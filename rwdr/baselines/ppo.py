@@ -20,16 +20,13 @@ Each iteration is one batch of the same Collector (:func:`rwdr.builders.make_col
 steps as REPS (``task.episodes`` x ``task.horizon`` frames), then ``epochs`` passes over all of
 its frames in a fresh random order, in minibatches of ``minibatch_size`` (the last one of a
 pass holds the remainder), the advantages recomputed before each pass with the current critic
-(as TorchRL's ppo_mujoco.py). The run is REPS's: :class:`PPOStepper` is the TorchRL Trainer's
-optimisation step, and the iteration log, evaluation, metrics.csv, checkpoints (actor, critic,
-Adam and every random state) and summary.json are rwdr's own (:func:`run_ppo`).
+(as TorchRL's ppo_mujoco.py). The run is REPS's loop (rwdr.train.run_trials, K = 1):
+:class:`PPOStepper` is the refit of its iteration, and the iteration log, evaluation,
+metrics.csv, checkpoints (actor, critic, Adam and every random state) and summary.json are
+rwdr's own (:func:`build_ppo_learner`).
 """
 
 from __future__ import annotations
-
-import functools
-import time
-from pathlib import Path
 
 import torch
 from omegaconf import DictConfig
@@ -44,11 +41,7 @@ from torchrl.objectives.value import GAE
 from torchrl.trainers import OptimizationStepper, Trainer
 
 from rwdr.baselines import TRANSITION_KEYS
-from rwdr.builders import EVAL_SEED_OFFSET, make_collector, make_episode_drawer, make_trainer
-from rwdr.checkpoint import Checkpointer
-from rwdr.evaluate import evaluate
-from rwdr.hooks import IterationLog, register_hooks, restore_or_evaluate_start, run_summary
-from rwdr.recorder import open_run_outputs, write_summary
+from rwdr.builders import Learner
 from rwdr.refit import check_finite_batch, episode_batch
 from rwdr.tasks import Task
 
@@ -228,54 +221,25 @@ def make_stepper(cfg: DictConfig, task: Task, action_spec: Bounded) -> PPOSteppe
     return PPOStepper(cfg.baseline, task, actor, critic)
 
 
-def run_ppo(cfg: DictConfig, task: Task, run_dir: Path, checkpoint, overrides: list[str]) -> dict:
-    """One PPO run into ``run_dir``, continuing ``checkpoint`` (rwdr.train.resume_point) when
-    given; its summary. The REPS run's loop (rwdr.train.run) with :class:`PPOStepper` as the
-    Trainer's step: the same iteration log, evaluation, checkpoints and outputs."""
-    start = time.perf_counter()
-    train_env = task.make_env(task.episodes, cfg.seed)
-    eval_env = task.make_env(cfg.eval.episodes, cfg.seed + EVAL_SEED_OFFSET)
-    stepper = make_stepper(cfg, task, train_env.action_spec_unbatched)
-    collector = make_collector(train_env, stepper.actor, task.episodes * task.horizon)
-    done = checkpoint["iteration"] if checkpoint is not None else 0
-    trainer = make_trainer(collector, stepper, stepper.loss, cfg.iterations - done)
-    metrics, tensorboard, progress = open_run_outputs(
-        run_dir,
-        cfg,
-        list(task.success_keys),
-        f"{task.name} ppo",
-        extra_columns=PPO_COLUMNS,
-        resumed_at=checkpoint["modules"]["log"] if checkpoint else None,
-        overrides=overrides,
+def build_ppo_learner(cfg: DictConfig, task: Task) -> Learner:
+    """PPO as the run loop's learner (rwdr.train.run_trials): the actor samples, the
+    :class:`PPOStepper` is the iteration's optimisation step, and the summary adds the Adam
+    steps taken and the last batch's return."""
+    stepper = make_stepper(cfg, task, task.make_env(1, cfg.seed).action_spec_unbatched)
+
+    def summary(log) -> dict:
+        return {
+            "updates": stepper.updates_total,
+            "final_train_return": log.last_row.get("train_return"),
+        }
+
+    return Learner(
+        reducer=None,
+        head=None,
+        policy=stepper.actor,
+        stepper=stepper,
+        n_features=task.n_features,
+        label="ppo",
+        columns=PPO_COLUMNS,
+        summary=summary,
     )
-    log = IterationLog(
-        stepper,
-        evaluator=functools.partial(
-            evaluate, eval_env, stepper.actor, task.horizon, task.success_keys, task.exclude_key
-        ),
-        recorder=metrics,
-        config=cfg,
-        progress=progress,
-        tensorboard=tensorboard,
-        episode=make_episode_drawer(cfg, task, stepper.actor, tensorboard),
-    )
-    envs = {"train": train_env, "eval": eval_env}
-    modules = {"stepper": stepper, "log": log}
-    checkpointer = Checkpointer(run_dir, cfg, modules=modules, envs=envs, log=log)
-    register_hooks(trainer, log, checkpointer)
-    try:
-        restore_or_evaluate_start(
-            checkpointer, checkpoint, log, task.name, cfg.eval.at_start, task.n_features
-        )
-        if log.iteration < cfg.iterations:
-            trainer.train()
-    finally:
-        progress.close()
-        metrics.close()
-    summary = run_summary(log, task.n_features, task.success_keys, time.perf_counter() - start)
-    summary["updates"] = stepper.updates_total
-    summary["final_train_return"] = log.last_row.get("train_return")
-    if tensorboard is not None:
-        tensorboard.close()
-    write_summary(run_dir / "summary.json", summary, cfg)
-    return summary
