@@ -138,22 +138,40 @@ class IterationLog(TrainerHookBase):
             setattr(self, key, value)
 
 
-def run_summary(log: IterationLog, learner: Learner, success_keys, wall_seconds: float) -> dict:
-    """summary.json's numbers of a finished run (the config is added on writing), with the
-    learner's own entries after the common ones (PPO's updates)."""
-    history = log.eval_history
-    summary = {
-        "start_eval_return": log.start_row.get("eval_return"),
-        "final_eval_return": history[-1] if history else None,
-        "best_eval_return": max(history) if history else None,
-        "dims": learner.dims,
-        "iterations": log.iteration,
-        "env_steps": log.env_steps,
-        "converged": log.converged,
-        "skipped": log.stepper.skipped_total,
-        "wall_seconds": wall_seconds,
-        **{f"final_eval_{k}": log.last_row.get(f"eval_{k}") for k in success_keys},
+def summary_entries(
+    start_row: dict,
+    eval_history: list[float],
+    last_row: dict,
+    success_keys,
+    **totals,
+) -> dict:
+    """summary.json's common numbers of a finished run, every run loop's (the config is added
+    on writing): the start, final and best evaluations, then ``totals`` (dims, iterations,
+    env_steps, converged, skipped, wall_seconds) and the final success rates."""
+    return {
+        "start_eval_return": start_row.get("eval_return"),
+        "final_eval_return": eval_history[-1] if eval_history else None,
+        "best_eval_return": max(eval_history) if eval_history else None,
+        **totals,
+        **{f"final_eval_{k}": last_row.get(f"eval_{k}") for k in success_keys},
     }
+
+
+def run_summary(log: IterationLog, learner: Learner, success_keys, wall_seconds: float) -> dict:
+    """A trial's summary.json numbers, with the learner's own entries after the common ones
+    (PPO's updates)."""
+    summary = summary_entries(
+        log.start_row,
+        log.eval_history,
+        log.last_row,
+        success_keys,
+        dims=learner.dims,
+        iterations=log.iteration,
+        env_steps=log.env_steps,
+        converged=log.converged,
+        skipped=log.stepper.skipped_total,
+        wall_seconds=wall_seconds,
+    )
     if learner.summary is not None:
         summary.update(learner.summary(log))
     return summary

@@ -300,34 +300,19 @@ class LockstepIteration(OptimizationStepper):
 
 
 class LockstepLog(TrainerHookBase):
-    """After each iteration, at ``post_steps_log``: the job's progress bar; the run stops when
-    every trial has."""
+    """After each iteration, at ``post_steps_log``: the job's progress bar (the run loop's
+    ``postfix``); the run stops when every trial has."""
 
-    def __init__(self, trials: list[Trial], progress):
-        self.trials = trials
+    def __init__(self, lockstep, progress):
+        self.lockstep = lockstep  # rwdr.train.Refits or rwdr.baselines.ddpg.DDPGLockstep
         self.progress = progress
 
     def __call__(self, batch: TensorDictBase | None = None):
         if self.progress is not None:
             self.progress.update(1)
-            self.progress.set_postfix(**self._postfix(), refresh=False)
-        if all(t.stopped for t in self.trials):
+            self.progress.set_postfix(**self.lockstep.postfix(), refresh=False)
+        if all(t.stopped for t in self.lockstep.trials):
             self._trainer.request_stop("every trial stopped")
-
-    def _postfix(self) -> dict:
-        if len(self.trials) == 1:
-            row = self.trials[0].log.last_row
-            kl = row.get("kl", math.nan)
-            return dict(
-                ret=f"{row.get('train_return', math.nan):.1f}",
-                dims=row.get("dims"),
-                kl=f"{kl if kl is not None else math.nan:.3g}",
-            )
-        live = [t for t in self.trials if t.failure is None]
-        returns = [t.log.last_row.get("train_return", math.nan) for t in live]
-        mean = sum(returns) / len(returns) if returns else math.nan
-        failed = len(self.trials) - len(live)
-        return dict(ret=f"{mean:.1f}", **({"failed": failed} if failed else {}))
 
     def register(self, trainer: Trainer, name: str = "lockstep_log"):
         self._trainer = trainer

@@ -13,6 +13,7 @@ DDPG in its own lockstep (:mod:`rwdr.baselines.ddpg`). Outputs go to the run's H
 from __future__ import annotations
 
 import contextlib
+import math
 import sys
 import threading
 import time
@@ -50,6 +51,7 @@ from rwdr.lockstep import (
     EnvBlock,
     LockstepIteration,
     LockstepLog,
+    LockstepPolicy,
     ProcessRandom,
     Trial,
     TrialFolder,
@@ -95,31 +97,10 @@ def run(
     task = make_task(cfg.task, torch.device(cfg.device))
     with contextlib.ExitStack() as held:
         pending = open_trials(cfg, run_dir, held)
-        if not pending:
-            summaries = {}
-        elif cfg.baseline.name == "ddpg":
-            from rwdr.baselines.ddpg import run_ddpg_trials
-
-            if cfg.resume:  # its replay buffer (up to 1e6 frames) is not checkpointed
-                print("rwdr: baseline=ddpg does not resume: starting over", file=sys.stderr)
-            runs = [(trial.seed, trial.folder) for trial in pending]
-            summaries = dict(
-                zip([s for s, _ in runs], run_ddpg_trials(cfg, task, runs), strict=True)
-            )
-        else:
-            summaries = run_trials(cfg, run_dir, task, pending, overrides, on_learner, start)
+        summaries = run_trials(cfg, run_dir, task, pending, overrides, on_learner, start)
     if cfg.trials == 1:
         return summaries[cfg.seed]
     return {"trials": summaries, "wall_seconds": time.perf_counter() - start}
-
-
-def build_trial_learner(config: DictConfig, task: Task, fresh: bool) -> Learner:
-    """A trial's learner: REPS/RWR's (:func:`rwdr.builders.build_learner`) or PPO's."""
-    if config.baseline.name == "ppo":
-        from rwdr.baselines.ppo import build_ppo_learner
-
-        return build_ppo_learner(config, task)
-    return build_learner(config, task, fresh=fresh)
 
 
 def run_trials(
@@ -132,116 +113,187 @@ def run_trials(
     start: float | None = None,
 ) -> dict[int, dict]:
     """The one run loop: ``pending`` trials in lockstep (K = 1: a single run), each writing its
-    folder as a single run does; their summaries by seed. A trial resumed already finished is
-    left as it is; a trial that fails is marked in its folder (error.txt) while the others go
-    on, and :class:`TrialsFailed` names it at the end."""
+    folder as a single run does; their summaries by seed. REPS, RWR and PPO trials are
+    :class:`Refits`, DDPG's :class:`rwdr.baselines.ddpg.DDPGLockstep`. A trial resumed already
+    finished is left as it is; a trial that fails is marked in its folder (error.txt) while the
+    others go on, and :class:`TrialsFailed` names it at the end."""
     start = time.perf_counter() if start is None else start
-    checkpoints = resume_points(pending, cfg.resume)
     summaries = {}
-    for trial in pending:
-        summary = finished_summary(trial.folder, checkpoints[trial.seed], trial.config)
-        if summary is not None:
-            iteration = checkpoints[trial.seed]["iteration"]
-            print(f"rwdr: {trial.folder} is finished (iteration {iteration}): nothing to do")
-            summaries[trial.seed] = summary
-    pending = [trial for trial in pending if trial.seed not in summaries]
     if not pending:
-        settle_hydra_files(run_dir, keep_if_none=False)  # the finished run's record stays
         return summaries
+    if cfg.baseline.name == "ddpg":
+        from rwdr.baselines.ddpg import DDPGLockstep
 
-    count = len(pending)
-    trials = []
-    for folder in pending:  # each trial set up as the single run of its seed
-        seed_everything(folder.seed)
-        learner = build_trial_learner(folder.config, task, checkpoints[folder.seed] is None)
-        if on_learner is not None:
-            on_learner(learner)
-        random = ProcessRandom() if count == 1 else TrialRandom(cfg.device)
-        trials.append(Trial(folder.seed, folder.config, folder.folder, learner, random))
-    seeds = [t.seed for t in trials]
-    train_env = task.make_env(count * task.episodes, lockstep_seed(seeds))
-    # Evaluation trial by trial, each on its own env as in its single run: 1000 pixelworld rows
-    # a step stay in the cache, K x 1000 would not (docs/method.md, "Trials in lockstep").
-    eval_envs = [task.make_env(cfg.eval.episodes, s + EVAL_SEED_OFFSET) for s in seeds]
-    policy = lockstep_policy(trials)
-    collector = make_collector(train_env, policy, count * task.episodes * task.horizon)
-    checkpoint = checkpoints[seeds[0]]
-    done = checkpoint["iteration"] if checkpoint is not None else 0
+        if cfg.resume:  # its replay buffer (up to 1e6 frames) is not checkpointed
+            print("rwdr: baseline=ddpg does not resume: starting over", file=sys.stderr)
+        lockstep = DDPGLockstep(cfg, task, pending, overrides)
+    else:
+        checkpoints = resume_points(pending, cfg.resume)
+        for trial in pending:
+            summary = finished_summary(trial.folder, checkpoints[trial.seed], trial.config)
+            if summary is not None:
+                done = checkpoints[trial.seed]["iteration"]
+                print(f"rwdr: {trial.folder} is finished (iteration {done}): nothing to do")
+                summaries[trial.seed] = summary
+        pending = [trial for trial in pending if trial.seed not in summaries]
+        if not pending:
+            settle_hydra_files(run_dir, keep_if_none=False)  # the finished run's record stays
+            return summaries
+        lockstep = Refits(cfg, task, pending, checkpoints, overrides, on_learner)
 
-    def fail(trial: Trial, message: str) -> None:
+    collector = make_collector(lockstep.train_env, lockstep.policy, lockstep.frames)
+    trainer = make_trainer(
+        collector, lockstep.iteration, lockstep.loss, cfg.iterations - lockstep.done
+    )
+    progress = progress_bar(cfg, lockstep.label, lockstep.done)
+    LockstepLog(lockstep, progress).register(trainer)
+    try:
+        with lockstep.running():
+            lockstep.start()  # after the collector's first reset
+            accept_run(run_dir)  # the job writes its trials' outputs: its Hydra record
+            if not all(t.stopped for t in lockstep.trials):
+                trainer.train()
+    finally:
+        progress.close()
+        collector.shutdown(raise_on_error=False)  # the Trainer shuts it after training
+        lockstep.close()
+    outcomes = lockstep.summaries(time.perf_counter() - start)
+    for trial in lockstep.trials:
+        if trial.seed in outcomes:
+            summaries[trial.seed] = outcomes[trial.seed]
+            write_summary(trial.folder / "summary.json", outcomes[trial.seed], trial.config)
+    failed = [t for t in lockstep.trials if t.failure is not None]
+    if failed:
+        names = "; ".join(f"seed={t.seed}: {t.failure}" for t in failed)
+        raise TrialsFailed(
+            f"{len(failed)} of {len(lockstep.trials)} trials failed ({names}); the other "
+            "trials finished"
+        )
+    return summaries
+
+
+def build_trial_learner(config: DictConfig, task: Task, fresh: bool) -> Learner:
+    """A trial's learner: REPS/RWR's (:func:`rwdr.builders.build_learner`) or PPO's."""
+    if config.baseline.name == "ppo":
+        from rwdr.baselines.ppo import build_ppo_learner
+
+        return build_ppo_learner(config, task)
+    return build_learner(config, task, fresh=fresh)
+
+
+class Refits:
+    """REPS, RWR or PPO trials in lockstep as the run loop (:func:`run_trials`) takes them:
+    each trial the single run of its seed (its learner, iteration log, checkpointer and
+    outputs), one env of K row blocks, one :class:`rwdr.lockstep.LockstepIteration`."""
+
+    def __init__(
+        self, cfg, task: Task, pending: list[TrialFolder], checkpoints, overrides, on_learner=None
+    ):
+        self.cfg, self.task, self.checkpoints = cfg, task, checkpoints
+        count = len(pending)
+        self.trials = []
+        for folder in pending:  # each trial set up as the single run of its seed
+            seed_everything(folder.seed)
+            learner = build_trial_learner(folder.config, task, checkpoints[folder.seed] is None)
+            if on_learner is not None:
+                on_learner(learner)
+            random = ProcessRandom() if count == 1 else TrialRandom(cfg.device)
+            self.trials.append(Trial(folder.seed, folder.config, folder.folder, learner, random))
+        seeds = [t.seed for t in self.trials]
+        self.train_env = task.make_env(count * task.episodes, lockstep_seed(seeds))
+        # Evaluation trial by trial, each on its own env as in its single run: 1000 pixelworld
+        # rows a step stay in the cache, K x 1000 would not (docs/method.md, "Trials in
+        # lockstep").
+        eval_envs = [task.make_env(cfg.eval.episodes, s + EVAL_SEED_OFFSET) for s in seeds]
+        self.policy = lockstep_policy(self.trials)
+        self.frames = count * task.episodes * task.horizon
+        checkpoint = checkpoints[seeds[0]]
+        self.done = checkpoint["iteration"] if checkpoint is not None else 0
+        self.iteration = LockstepIteration(self.trials, self.fail, self.policy)
+        self.loss = self.trials[0].stepper.algorithm
+        for index, trial in enumerate(self.trials):
+            checkpoint = checkpoints[trial.seed]
+            trial.outputs = open_run_outputs(
+                trial.folder,
+                trial.config,
+                list(task.success_keys),
+                extra_columns=trial.learner.columns,
+                resumed_at=checkpoint["modules"]["log"] if checkpoint else None,
+                overrides=overrides,
+            )
+            envs = {
+                "train": EnvBlock(self.train_env, index) if count > 1 else self.train_env,
+                "eval": eval_envs[index],
+            }
+            trial.log, trial.checkpointer = make_iteration_hooks(
+                trial.config,
+                task,
+                trial.learner,
+                trial.folder,
+                envs,
+                trial.outputs,
+                random_state=trial.random,
+            )
+            trial.log._trainer = TrialStop(trial)
+            trial.log.time_share = 1 / count
+        label = self.trials[0].learner.label or f"{cfg.reducer.name}/{cfg.algo.name}"
+        self.label = f"{task.name} {label}" + (f" x {count} trials" if count > 1 else "")
+
+    def fail(self, trial: Trial, message: str) -> None:
         trial.failure = f"{message}; {last_checkpoint_note(trial.folder)}"
         trial.stopped = True
         replace_file(trial.folder / ERROR_FILE, trial.failure + "\n")
         print(f"rwdr: trial seed={trial.seed} stopped: {trial.failure}", file=sys.stderr)
 
-    iteration = LockstepIteration(trials, fail, policy)
-    loss = trials[0].stepper.algorithm
-    trainer = make_trainer(collector, iteration, loss, cfg.iterations - done)
-    for index, trial in enumerate(trials):
-        checkpoint = checkpoints[trial.seed]
-        trial.outputs = open_run_outputs(
-            trial.folder,
-            trial.config,
-            list(task.success_keys),
-            extra_columns=trial.learner.columns,
-            resumed_at=checkpoint["modules"]["log"] if checkpoint else None,
-            overrides=overrides,
-        )
-        trial.log, trial.checkpointer = make_iteration_hooks(
-            trial.config,
-            task,
-            trial.learner,
-            trial.folder,
-            {
-                "train": EnvBlock(train_env, index) if count > 1 else train_env,
-                "eval": eval_envs[index],
-            },
-            trial.outputs,
-            random_state=trial.random,
-        )
-        trial.log._trainer = TrialStop(trial)
-        trial.log.time_share = 1 / count
-    label = trials[0].learner.label or f"{cfg.reducer.name}/{cfg.algo.name}"
-    label = f"{task.name} {label}" + (f" x {count} trials" if count > 1 else "")
-    progress = progress_bar(cfg, label, done)
-    LockstepLog(trials, progress).register(trainer)
-    try:
-        for trial in trials:  # after the collector's first reset, as a single run
+    def running(self):
+        return contextlib.nullcontext()
+
+    def start(self) -> None:
+        """Each trial's checkpoint restored, or its start controller evaluated (row 0)."""
+        for trial in self.trials:
             restore_or_evaluate_start(
                 trial.checkpointer,
-                checkpoints[trial.seed],
+                self.checkpoints[trial.seed],
                 trial.log,
-                task.name,
-                cfg.eval.at_start,
+                self.task.name,
+                self.cfg.eval.at_start,
                 trial.learner.dims,
             )
-            trial.stopped = trial.log.converged or trial.log.iteration >= cfg.iterations
-        if count > 1:
-            policy.refresh()  # the restored controllers
-        accept_run(run_dir)  # the job writes its trials' outputs: its Hydra record is installed
-        if not all(t.stopped for t in trials):
-            trainer.train()
-    finally:
-        progress.close()
-        for trial in trials:
+            trial.stopped = trial.log.converged or trial.log.iteration >= self.cfg.iterations
+        if isinstance(self.policy, LockstepPolicy):
+            self.policy.refresh()  # the restored controllers
+
+    def postfix(self) -> dict:
+        if len(self.trials) == 1:
+            row = self.trials[0].log.last_row
+            kl = row.get("kl")
+            kl = math.nan if kl is None else kl
+            return dict(
+                ret=f"{row.get('train_return', math.nan):.1f}", dims=row.get("dims"), kl=f"{kl:.3g}"
+            )
+        live = [t for t in self.trials if t.failure is None]
+        returns = [t.log.last_row.get("train_return", math.nan) for t in live]
+        mean = sum(returns) / len(returns) if returns else math.nan
+        failed = len(self.trials) - len(live)
+        return dict(ret=f"{mean:.1f}", **({"failed": failed} if failed else {}))
+
+    def close(self) -> None:
+        for trial in self.trials:
             trial.outputs[0].close()
 
-    wall = time.perf_counter() - start
-    for trial in trials:
-        metrics, tensorboard = trial.outputs
-        if trial.failure is None:
-            share = wall / count  # the trial's share of the job's wall time, as DDPG's trials
-            summaries[trial.seed] = run_summary(trial.log, trial.learner, task.success_keys, share)
-            write_summary(trial.folder / "summary.json", summaries[trial.seed], trial.config)
-        if tensorboard is not None:
-            tensorboard.close()
-    failed = [t for t in trials if t.failure is not None]
-    if failed:
-        names = "; ".join(f"seed={t.seed}: {t.failure}" for t in failed)
-        raise TrialsFailed(
-            f"{len(failed)} of {count} trials failed ({names}); the other trials finished"
-        )
-    return summaries
+    def summaries(self, wall: float) -> dict[int, dict]:
+        """The finished trials' summary.json numbers (a failed trial has none); each trial's
+        ``wall_seconds`` is its share of the job's, as DDPG's trials."""
+        summaries = {}
+        for trial in self.trials:
+            metrics, tensorboard = trial.outputs
+            if trial.failure is None:
+                summaries[trial.seed] = run_summary(
+                    trial.log, trial.learner, self.task.success_keys, wall / len(self.trials)
+                )
+            if tensorboard is not None:
+                tensorboard.close()
+        return summaries
 
 
 # an absolute path: the same folder whether this module runs as __main__ or is imported
