@@ -304,7 +304,7 @@ class LockstepLog(TrainerHookBase):
     ``postfix``); the run stops when every trial has."""
 
     def __init__(self, lockstep, progress):
-        self.lockstep = lockstep  # rwdr.train.Refits or rwdr.baselines.ddpg.DDPGLockstep
+        self.lockstep = lockstep  # rwdr.train.Refits or rwdr.baselines.ddpg_lockstep.DDPGLockstep
         self.progress = progress
 
     def __call__(self, batch: TensorDictBase | None = None):
@@ -353,7 +353,7 @@ def lockstep_seed(seeds: list[int]) -> int | list[int]:
 def open_trials(cfg: DictConfig, run_dir: Path, held: contextlib.ExitStack) -> list[TrialFolder]:
     """The job's trials that are to run, their folders held for the job (``held``); a trial
     finished under ``skip_finished`` is left out. A single run's folder is the job's, which
-    its caller holds (rwdr.job, rwdr.api)."""
+    its caller holds and skips (:func:`rwdr.job.run_in_folder`, rwdr.api)."""
     seeds = trial_seeds(cfg)
     pending = []
     for seed in seeds:
@@ -363,7 +363,7 @@ def open_trials(cfg: DictConfig, run_dir: Path, held: contextlib.ExitStack) -> l
                 held.enter_context(RunFolderLock(folder))
             except RunFolderBusy as error:  # a single run of this seed writes there
                 raise ConfigError(str(error)) from None
-        if cfg.skip_finished and (folder / "summary.json").exists():
+        if len(seeds) > 1 and cfg.skip_finished and (folder / "summary.json").exists():
             check_finished_run(folder / "summary.json", config)
             print(f"rwdr: {folder} is finished (summary.json exists): skipped", file=sys.stderr)
             continue

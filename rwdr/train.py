@@ -114,15 +114,15 @@ def run_trials(
 ) -> dict[int, dict]:
     """The one run loop: ``pending`` trials in lockstep (K = 1: a single run), each writing its
     folder as a single run does; their summaries by seed. REPS, RWR and PPO trials are
-    :class:`Refits`, DDPG's :class:`rwdr.baselines.ddpg.DDPGLockstep`. A trial resumed already
-    finished is left as it is; a trial that fails is marked in its folder (error.txt) while the
-    others go on, and :class:`TrialsFailed` names it at the end."""
+    :class:`Refits`, DDPG's :class:`rwdr.baselines.ddpg_lockstep.DDPGLockstep`. A trial
+    resumed already finished is left as it is; a trial that fails is marked in its folder
+    (error.txt) while the others go on, and :class:`TrialsFailed` names it at the end."""
     start = time.perf_counter() if start is None else start
     summaries = {}
     if not pending:
         return summaries
     if cfg.baseline.name == "ddpg":
-        from rwdr.baselines.ddpg import DDPGLockstep
+        from rwdr.baselines.ddpg_lockstep import DDPGLockstep
 
         if cfg.resume:  # its replay buffer (up to 1e6 frames) is not checkpointed
             print("rwdr: baseline=ddpg does not resume: starting over", file=sys.stderr)
