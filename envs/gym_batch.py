@@ -49,6 +49,11 @@ def row_seeds(seed: int | Sequence[int] | None, batch: int) -> list[int | None]:
     return seeds
 
 
+# what step_mdp leaves out of the next root, and the entries it takes from the step's "next"
+_NOT_CARRIED = frozenset({"next", "action", "reward", "_reset", "done", "terminated", "truncated"})
+_FROM_NEXT = ("observation", "step_count", "done", "terminated", "truncated")
+
+
 class GymBatchEnv(EnvBase):
     """``batch`` Gymnasium envs from ``make_env`` stepped as one TorchRL env of batch [B].
 
@@ -98,6 +103,7 @@ class GymBatchEnv(EnvBase):
         self._terminated = np.zeros(batch, dtype=bool)
         self._truncated = np.zeros(batch, dtype=bool)
         self._pending_seeds: list[int | None] = [None] * batch
+        self._on_cpu = self.device == torch.device("cpu")
         self._set_seed(seed)
 
     # ------------------------------------------------------------------ seeding and state
@@ -135,24 +141,31 @@ class GymBatchEnv(EnvBase):
             self._pending_seeds[i] = state["pending_seed"]
 
     # ------------------------------------------------------------------ reset and step
-    def _output(self, reward: np.ndarray | None = None) -> TensorDict:
+    def _entries(self) -> dict[str, torch.Tensor]:
+        """The rows' state as new tensors (never views of the state arrays, which the next
+        step overwrites), each with its spec's shape and dtype, on the env's device."""
         b = self.batch_size[0]
-        terminated = torch.from_numpy(self._terminated.copy()).reshape(b, 1)
-        truncated = torch.from_numpy(self._truncated.copy()).reshape(b, 1)
+        terminated = torch.from_numpy(self._terminated.reshape(b, 1).copy())
+        truncated = torch.from_numpy(self._truncated.reshape(b, 1).copy())
         entries = {
             "observation": torch.from_numpy(self._observation.copy()),
-            "step_count": torch.from_numpy(self._steps.copy()).reshape(b, 1),
+            "step_count": torch.from_numpy(self._steps.reshape(b, 1).copy()),
             "done": terminated | truncated,
             "terminated": terminated,
             "truncated": truncated,
         }
+        if self._on_cpu:
+            return entries
+        return {key: value.to(self.device) for key, value in entries.items()}
+
+    def _output(self, reward: np.ndarray | None = None) -> TensorDict:
+        entries = self._entries()
         if reward is not None:
-            entries["reward"] = torch.from_numpy(reward).reshape(b, 1)
-        if self.device != torch.device("cpu"):
-            entries = {key: value.to(self.device) for key, value in entries.items()}
-        # Unchecked: every entry above has its spec's shape and dtype. On the env's device,
-        # which the Collector's carrier then has: a carrier without one is cast entry by entry
-        # to the storing device at every step.
+            reward = torch.from_numpy(reward).reshape(self.batch_size[0], 1)
+            entries["reward"] = reward if self._on_cpu else reward.to(self.device)
+        # Unchecked: every entry has its spec's shape and dtype. On the env's device, which
+        # the Collector's carrier then has: a carrier without one is cast entry by entry to
+        # the storing device at every step.
         return TensorDict._new_unsafe(entries, batch_size=self.batch_size, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDict:
@@ -166,13 +179,34 @@ class GymBatchEnv(EnvBase):
     def _step_and_maybe_reset(
         self, tensordict: TensorDictBase
     ) -> tuple[TensorDictBase, TensorDictBase]:
-        """``EnvBase``'s step, step_mdp and reset of ended rows, without its generic checks:
-        ``_step`` already returns every key with its spec's shape and dtype. A tensordict that
-        asks for more (a partial ``_step`` mask, preset ``next`` entries) takes EnvBase's way."""
-        if "_step" in tensordict.keys() or "next" in tensordict.keys():
+        """``EnvBase``'s step, ``step_mdp`` and reset of ended rows, without their generic
+        machinery (a Collector step's largest cost after the env's own, docs/benchmarks.md
+        item 9): ``_step`` already returns every key with its spec's shape and dtype, and the
+        next root is built here as ``step_mdp`` builds it, the root's other entries (the
+        policy's) kept and the step's ``next`` entries, reward aside, on top. Rows that ended
+        are reset first, and the next root then holds new tensors, so that the stored ``next``
+        entries stay as they were. A tensordict that asks for more (a partial ``_step`` mask,
+        preset ``next`` entries, nested or non-tensor entries) takes EnvBase's way."""
+        keys = tensordict.keys()
+        if "_step" in keys or "next" in keys or type(tensordict) is not TensorDict:
             return super()._step_and_maybe_reset(tensordict)
-        tensordict.set("next", self._step(tensordict))
-        return tensordict, self.maybe_reset(self._step_mdp(tensordict))
+        root = {}
+        for key, value in tensordict.items():
+            if key not in _NOT_CARRIED:
+                if not isinstance(value, torch.Tensor):
+                    return super()._step_and_maybe_reset(tensordict)
+                root[key] = value
+        step = self._output(self._step_rows(tensordict.get("action")))
+        tensordict.set("next", step)
+        ended = self._terminated | self._truncated
+        if ended.any():
+            self._reset_rows(np.flatnonzero(ended))
+            root.update(self._entries())
+        else:
+            root.update((key, step.get(key)) for key in _FROM_NEXT)
+        return tensordict, TensorDict._new_unsafe(
+            root, batch_size=self.batch_size, device=self.device
+        )
 
     def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
         """``EnvBase.maybe_reset``'s result without its generic machinery (about 1 ms per
@@ -194,17 +228,22 @@ class GymBatchEnv(EnvBase):
             self._terminated[i] = self._truncated[i] = False
 
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
-        action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
-        action = np.clip(action, self._low, self._high)  # NaN stays NaN: the env decides
+        return self._output(self._step_rows(tensordict.get("action")))
+
+    def _step_rows(self, action: torch.Tensor) -> np.ndarray:
+        """Steps every row that has not ended with its clipped action; the rewards [B]."""
+        action = action.detach().cpu().numpy().astype(np.float64)
+        # np.clip's values, without its dispatch; NaN stays NaN: the env decides
+        np.minimum(np.maximum(action, self._low, out=action), self._high, out=action)
         reward = np.zeros(self.batch_size[0], dtype=np.float32)
-        ended = self._terminated | self._truncated
-        for i in np.flatnonzero(~ended):
-            observation, r, terminated, truncated, _ = self._envs[i].step(action[i])
-            self._observation[i] = observation
-            reward[i] = float(r)
-            self._terminated[i], self._truncated[i] = bool(terminated), bool(truncated)
-            self._steps[i] += 1
-        return self._output(reward)
+        alive = np.flatnonzero(~(self._terminated | self._truncated))
+        envs, observations = self._envs, self._observation
+        terminated, truncated = self._terminated, self._truncated
+        for i in alive.tolist():
+            observations[i], reward[i], end, cut, _ = envs[i].step(action[i])
+            terminated[i], truncated[i] = bool(end), bool(cut)
+        self._steps[alive] += 1
+        return reward
 
     def close(self, *, raise_if_closed: bool = True):
         for env in self._envs:

@@ -4,6 +4,7 @@ with its pretraining, the imitation start and the algorithm's options)."""
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import random
 import sys
@@ -60,6 +61,18 @@ def make_trust_region(cfg: DictConfig) -> TrustRegion | None:
     return TrustRegion(p.kl_bound, p.max_entropy_drop, p.projection_ridge)
 
 
+class RolloutCollector(Collector):
+    """TorchRL's Collector, whose rollout holds the policy fixed while it runs: a policy with
+    a ``fixed()`` context (:class:`LinearGaussianPolicy`) then reads its controller once per
+    batch, not once per step. Nothing refits the policy during a rollout (the refit runs
+    between batches), so the batches are the Collector's own, entry for entry."""
+
+    def rollout(self):
+        fixed = getattr(self._wrapped_policy, "fixed", None)
+        with fixed() if callable(fixed) else contextlib.nullcontext():
+            return super().rollout()
+
+
 def make_collector(env, policy, frames_per_batch: int) -> Collector:
     """The Collector of one batch per iteration; each row starts a fresh episode every batch.
 
@@ -71,7 +84,7 @@ def make_collector(env, policy, frames_per_batch: int) -> Collector:
     batch): every consumer here (the refit, DDPG's replay buffer) copies the samples it keeps
     before the next batch overwrites the buffer.
     """
-    return Collector(
+    return RolloutCollector(
         env,
         policy,
         frames_per_batch=frames_per_batch,

@@ -20,11 +20,13 @@ to its action space (docs/method.md, "Controller").
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
+from collections.abc import Iterator
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModuleBase
 from tensordict.nn.probabilistic import interaction_type
 from torch import nn
@@ -420,6 +422,17 @@ def controller_kl(
 
 
 # --------------------------------------------------------------------------------------- policy
+def _owned_tensors(module: nn.Module, out: list) -> None:
+    """Every buffer and parameter of ``module`` and its submodules (None entries too), appended
+    to ``out``: what ``buffers()`` and ``parameters()`` hold, read from the modules' dicts,
+    which costs a tenth of their named walk (read at every step of a Collector)."""
+    out.extend(module._buffers.values())
+    out.extend(module._parameters.values())
+    for child in module._modules.values():
+        if child is not None:
+            _owned_tensors(child, out)
+
+
 class LinearGaussianPolicy(TensorDictModuleBase):
     """observation -> ``reducer`` -> ``head`` -> (loc, scale) -> action, in one TensorDict module.
 
@@ -444,6 +457,9 @@ class LinearGaussianPolicy(TensorDictModuleBase):
       spent ~0.15 s of ~1 s in the projection and its float32 cast of the components). The
       result equals ``head(reducer(phi))`` up to float rounding. Other reducers (kernel rwPCA)
       take the two modules in turn. ``get_dist`` always does.
+    * Inside :meth:`fixed` (a Collector's rollout: nothing refits the controller mid-batch) the
+      map and the scale row are read once, not checked against the buffers at every step, and
+      the outputs are written without TensorDict's checks: same values, bit for bit.
     """
 
     def __init__(
@@ -465,13 +481,29 @@ class LinearGaussianPolicy(TensorDictModuleBase):
         if return_log_prob:
             self.out_keys.append(self.log_prob_key)
         self._mean_map_cache: tuple | None = None
+        # (M, c, scale row or L) while fixed (see fixed()); None: checked at every call
+        self._fixed: tuple | None = None
+
+    @contextlib.contextmanager
+    def fixed(self) -> Iterator[None]:
+        """Within, the controller and the reducer are taken as fixed: the composed mean map and
+        the scale are read once on entry, not checked against the buffers at every call (a
+        quarter of the call's cost at B = 10). For a rollout that nothing refits during
+        (``rwdr.builders.RolloutCollector``); refitting inside is not seen until it ends."""
+        mapping = self._mean_map()
+        previous = self._fixed
+        if mapping is not None:
+            tril = self.head.scale_tril
+            self._fixed = (*mapping, tril.diagonal() if self.head.is_diagonal else tril)
+        try:
+            yield
+        finally:
+            self._fixed = previous
 
     def _mean_map_inputs(self) -> tuple[tuple[torch.Tensor, ...], tuple]:
         reducer = self.reducer
-        if reducer._modules:  # nested: walk it (slower)
-            owned = (*reducer.buffers(), *reducer.parameters())
-        else:  # the reducers here are flat; their dicts are cheap to read every step
-            owned = (*reducer._buffers.values(), *reducer._parameters.values())
+        owned: list = []
+        _owned_tensors(reducer, owned)
         tensors = (*(t for t in owned if t is not None), self.head.k, self.head.K)
         try:
             versions = tuple(t._version for t in tensors)
@@ -504,6 +536,19 @@ class LinearGaussianPolicy(TensorDictModuleBase):
         return mapping
 
     def _loc_and_scale(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        fixed = self._fixed
+        if (
+            fixed is not None
+            and observation.ndim == 2
+            and observation.shape[-1] == fixed[0].shape[0]
+            and observation.is_floating_point()
+        ):
+            M, c, scale = fixed
+            loc = torch.addmm(c, observation.to(M.dtype), M)
+            # head.scale_for's expand and copy, of the scale read on entry
+            if scale.ndim == 1:
+                return loc, scale.expand_as(loc).clone()
+            return loc, scale.expand(*loc.shape, scale.shape[-1]).clone()
         mapping = self._mean_map()
         if (
             mapping is None
@@ -531,21 +576,28 @@ class LinearGaussianPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         loc, scale = self._loc_and_scale(tensordict.get(self.observation_key))
         random = interaction_type() in (None, InteractionType.RANDOM)
+        diagonal = self.head.is_diagonal
         dist = None
         if not random:
             action = loc  # the mean of either distribution
-        elif self.head.is_diagonal:
+        elif diagonal:
             # Normal.rsample's own draw, without building the distribution every step
             action = loc + torch.empty_like(loc).normal_() * scale
         else:
             dist = self._distribution(loc, scale)
             action = dist.rsample()
-        tensordict.set("loc", loc)
-        tensordict.set(self.head.scale_key, scale)
-        tensordict.set(self.action_key, action)
+        outputs = [("loc", loc), ("scale" if diagonal else "scale_tril", scale)]
+        outputs.append((self.action_key, action))
         if self.log_prob_key is not None:
             dist = dist or self._distribution(loc, scale)
-            tensordict.set(self.log_prob_key, dist.log_prob(action))
+            outputs.append((self.log_prob_key, dist.log_prob(action)))
+        if self._fixed is not None and type(tensordict) is TensorDict:
+            # unchecked: each output has the observation's leading dims, device and no names
+            for key, value in outputs:
+                tensordict._set_str(key, value, validated=True, inplace=False, non_blocking=False)
+        else:
+            for key, value in outputs:
+                tensordict.set(key, value)
         return tensordict
 
 

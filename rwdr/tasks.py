@@ -198,6 +198,8 @@ class _UserEnv(gym.Wrapper):
     def __init__(self, env: gym.Env, part: str):
         super().__init__(env)
         self._part = part
+        # read once: a Wrapper's observation_space walks down the wrapper chain at each read
+        self._shape = tuple(env.observation_space.shape)
 
     def _relay(self, doing: str, call, *args, **kwargs):
         try:
@@ -220,7 +222,16 @@ class _UserEnv(gym.Wrapper):
         observation, reward, terminated, truncated, info = self._relay(
             "its step", self.env.step, action
         )
-        self._check_observation(observation, "step")
+        # the common case, checked at a fraction of the general checks' cost (they run at
+        # every row's every step): an array of the space's shape and a float that float32 holds
+        if (
+            type(observation) is not np.ndarray
+            or observation.shape != self._shape
+            or observation.dtype.kind not in "biuf"
+        ):
+            self._check_observation(observation, "step")
+        if type(reward) in (float, np.float64, np.float32) and -FLOAT32_MAX <= reward <= FLOAT32_MAX:
+            return observation, float(reward), terminated, truncated, info
         return observation, self._checked_reward(reward), terminated, truncated, info
 
     def _checked_reward(self, reward) -> float:
@@ -242,10 +253,10 @@ class _UserEnv(gym.Wrapper):
 
     def _check_observation(self, observation, doing: str) -> None:
         shape = np.shape(observation)
-        if shape != self.observation_space.shape:
+        if shape != self._shape:
             problem = (
                 f"it returned an observation of shape {shape}; its observation_space has "
-                f"shape {self.observation_space.shape}"
+                f"shape {self._shape}"
             )
             raise UserPartError(self._part, f"its {doing}", ValueError(problem))
         kind = np.asarray(observation).dtype
