@@ -190,6 +190,9 @@ def check_env_kwargs(env_id: str, kwargs: dict) -> None:
         )
 
 
+_PLAIN_FLOATS = (float, np.float64, np.float32)  # rewards that need no conversion check
+
+
 class _UserEnv(gym.Wrapper):
     """A Gymnasium env whose reset, step and close raise :class:`UserPartError` naming the
     env's ``task.id`` instead of whatever the env's own code raised (same values, same
@@ -230,7 +233,7 @@ class _UserEnv(gym.Wrapper):
             or observation.dtype.kind not in "biuf"
         ):
             self._check_observation(observation, "step")
-        if type(reward) in (float, np.float64, np.float32) and -FLOAT32_MAX <= reward <= FLOAT32_MAX:
+        if type(reward) in _PLAIN_FLOATS and -FLOAT32_MAX <= reward <= FLOAT32_MAX:
             return observation, float(reward), terminated, truncated, info
         return observation, self._checked_reward(reward), terminated, truncated, info
 
