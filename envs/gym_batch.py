@@ -197,7 +197,7 @@ class GymBatchEnv(EnvBase):
                     return super()._step_and_maybe_reset(tensordict)
                 root[key] = value
         step = self._output(self._step_rows(tensordict.get("action")))
-        tensordict.set("next", step)
+        tensordict._set_str("next", step, validated=True, inplace=False, non_blocking=False)
         ended = self._terminated | self._truncated
         if ended.any():
             self._reset_rows(np.flatnonzero(ended))

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import gc
 import random
 import sys
 from dataclasses import dataclass
@@ -14,6 +15,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.collectors import Collector
+from torchrl.envs.utils import set_exploration_type
 from torchrl.trainers import OptimizationStepper, Trainer
 from tqdm.auto import tqdm
 
@@ -61,19 +63,97 @@ def make_trust_region(cfg: DictConfig) -> TrustRegion | None:
     return TrustRegion(p.kl_bound, p.max_entropy_drop, p.projection_ridge)
 
 
+@contextlib.contextmanager
+def _cyclic_gc_paused():
+    """Python's cyclic garbage collector paused (restored on exit): a rollout's steps allocate
+    thousands of short-lived tensors and tensordicts, all freed by reference counting, and the
+    collector's periodic scans of them cost ~5% of a collected step (docs/benchmarks.md item 9)."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
 class RolloutCollector(Collector):
-    """TorchRL's Collector, whose rollout holds the policy fixed while it runs: a policy with
-    a ``fixed()`` context (:class:`LinearGaussianPolicy`) then reads its controller once per
-    batch, not once per step. Nothing refits the policy during a rollout (the refit runs
-    between batches), so the batches are the Collector's own, entry for entry."""
+    """TorchRL's Collector, with its rollout's per-step cost cut (docs/benchmarks.md, item 9).
+
+    * The policy is held fixed while a rollout runs: a policy with a ``fixed()`` context
+      (:class:`LinearGaussianPolicy`) reads its controller once per batch, not once per step.
+      Nothing refits the policy during a rollout (the refit runs between batches).
+    * Python's cyclic garbage collector is paused during the rollout.
+    * When the collector is configured as rwdr builds it (no device casts, trajectory ids,
+      replay buffer, random frames, interruptor, compiled policy or compacted observations;
+      storage on the CPU), the rollout is TorchRL's loop without the branches those options
+      take: policy, ``step_and_maybe_reset``, keep the step; then the same stack into the same
+      buffer. Otherwise it is TorchRL's own. The batches are the same, entry for entry
+      (``tests/test_gym.py``).
+    """
 
     def rollout(self):
         fixed = getattr(self._wrapped_policy, "fixed", None)
-        with fixed() if callable(fixed) else contextlib.nullcontext():
+        with fixed() if callable(fixed) else contextlib.nullcontext(), _cyclic_gc_paused():
+            if self._takes_no_option():
+                return self._plain_rollout()
             return super().rollout()
 
+    def _takes_no_option(self) -> bool:
+        """Whether every option the plain rollout leaves out is off."""
+        storing = self.storing_device
+        return (
+            self._use_buffers
+            and self.replay_buffer is None
+            and not self.track_traj_ids
+            and self.interruptor is None
+            and not self._cast_to_policy_device
+            and not self._cast_to_env_device
+            and not self.compiled_policy
+            and not self.cudagraphed_policy
+            and not self._compact_next_keys
+            and not self._carrier_has_no_device
+            and not self._should_use_random_frames()
+            and storing is not None
+            and storing.type == "cpu"
+        )
 
-def make_collector(env, policy, frames_per_batch: int) -> Collector:
+    @torch.no_grad()
+    def _plain_rollout(self):
+        """``Collector.rollout`` with every option of :meth:`_takes_no_option` off."""
+        if self.pre_collect_hook is not None:
+            self.pre_collect_hook()
+        if self.reset_at_each_iter:
+            self._carrier.update(self.env.reset())
+        policy, step = self._wrapped_policy, self.env.step_and_maybe_reset
+        storing = self.storing_device
+        steps = []
+        carrier = self._carrier
+        with set_exploration_type(self.exploration_type):
+            for _ in range(self.frames_per_batch):
+                policy_output = policy(carrier)
+                if policy_output is not carrier:
+                    carrier.update(policy_output, keys_to_update=self._policy_output_keys)
+                env_output, next_carrier = step(carrier)
+                if env_output is not carrier:
+                    carrier.set("next", env_output.get("next"))
+                # Collector.rollout's .to(storing_device), which returns the carrier itself
+                # when it is there already
+                steps.append(carrier if carrier.device == storing else carrier.to(storing))
+                carrier = next_carrier
+        self._carrier = carrier
+        out = self._final_rollout
+        try:
+            result = torch.stack(steps, out.ndim - 1, out=out)
+        except RuntimeError:  # as Collector.rollout: a locked buffer
+            with out.unlock_():
+                result = torch.stack(steps, out.ndim - 1, out=out)
+        return self._maybe_set_truncated(result)
+
+
+def make_collector(
+    env, policy, frames_per_batch: int, collector_class: type[Collector] = RolloutCollector
+) -> Collector:
     """The Collector of one batch per iteration; each row starts a fresh episode every batch.
 
     The refit keeps the batch's complete episodes (or each row's first: ``task.refit_episodes``),
@@ -82,9 +162,10 @@ def make_collector(env, policy, frames_per_batch: int) -> Collector:
     device on every step (``.to(cpu)`` of ~20 entries, even on the CPU). ``return_same_td``
     yields the Collector's own buffer instead of a clone of it (one 60 MB copy per pixelworld
     batch): every consumer here (the refit, DDPG's replay buffer) copies the samples it keeps
-    before the next batch overwrites the buffer.
+    before the next batch overwrites the buffer. ``collector_class``: TorchRL's ``Collector``
+    gives the same batches as the default :class:`RolloutCollector`, more slowly.
     """
-    return RolloutCollector(
+    return collector_class(
         env,
         policy,
         frames_per_batch=frames_per_batch,

@@ -10,11 +10,11 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 import tests.support.countdown  # noqa: F401  (registers rwdr_tests/Countdown-v0)
-from rwdr.builders import make_collector
+from rwdr.builders import RolloutCollector, make_collector
 from rwdr.envs.gym_batch import GymBatchEnv
 from rwdr.evaluate import evaluate
 from rwdr.policies import LinearGaussianHead, make_policy
-from rwdr.reducers import Identity
+from rwdr.reducers import Identity, Standardized
 from rwdr.refit import episode_batch
 from tests.support.cli import read_metrics, rwdr_train_in_process
 from tests.test_reliability import error_lines, metrics_without_wall_time
@@ -62,21 +62,43 @@ def test_ended_rows_are_absorbing_until_reset():
     assert again["observation"][0, 1] == 0 and again["observation"][1, 1] == lengths[1]
 
 
-def test_collected_batches_equal_torchrl_s_generic_step_and_reset():
-    """GymBatchEnv steps and resets ended rows without EnvBase's generic checks (speed,
-    docs/benchmarks.md): the Collector's batches, of rows ending at different steps, must be
-    the ones EnvBase's own step_and_maybe_reset and maybe_reset give, entry for entry."""
+def linear_policy(n_features: int = 3, n_actions: int = 2):
+    """A controller whose mean reads every feature, through an affine reducer, with log-probs."""
+    generator = torch.Generator().manual_seed(5)
+    head = LinearGaussianHead(n_features, n_actions, init_std=0.3)
+    head.K.copy_(torch.randn(n_actions, n_features, generator=generator))
+    head.k.copy_(torch.randn(n_actions, generator=generator))
+    reducer = Standardized(Identity(n_features), torch.full((n_features,), 2.0), torch.ones(3))
+    return make_policy(reducer, head, return_log_prob=True)
+
+
+def test_collected_batches_equal_torchrl_s_collector_and_generic_step_and_reset():
+    """rwdr's collection cuts TorchRL's per-step cost (docs/benchmarks.md, item 9):
+    RolloutCollector's plain loop with the policy fixed for a batch, and GymBatchEnv's own
+    step, next root and reset of ended rows. Its batches, of rows ending at different steps,
+    must be those of TorchRL's own Collector over EnvBase's generic step_and_maybe_reset and
+    maybe_reset, entry for entry; also after the controller changes between batches (a
+    refit), which the fixed policy must see."""
+    from torchrl.collectors import Collector
     from torchrl.envs import EnvBase
 
     batches = []
     for generic in (False, True):
         env = countdown_env(4, seed=3)
+        policy = linear_policy()
         if generic:
             env._step_and_maybe_reset = lambda td, env=env: EnvBase._step_and_maybe_reset(env, td)
             env.maybe_reset = lambda td, env=env: EnvBase.maybe_reset(env, td)
         torch.manual_seed(0)
-        collector = make_collector(env, zero_policy(), 4 * 20)
-        batches.append([batch.clone() for batch, _ in zip(collector, range(2), strict=False)])
+        collector = make_collector(env, policy, 4 * 20, Collector if generic else RolloutCollector)
+        assert type(collector) is (Collector if generic else RolloutCollector)
+        found = []
+        for batch, index in zip(collector, range(3), strict=False):
+            found.append(batch.clone())
+            if index == 1:  # a refit in place between batches
+                policy.head.K.mul_(-0.5)
+                policy.head.scale_tril.mul_(2.0)
+        batches.append(found)
         collector.shutdown()
     for ours, generic in zip(*batches, strict=True):
         assert int(ours["next", "done"].sum()) > 8  # many partial resets
@@ -84,6 +106,7 @@ def test_collected_batches_equal_torchrl_s_generic_step_and_reset():
         for key in generic.keys(True, True):
             assert torch.equal(ours[key], generic[key]), key
         assert ours.device == generic.device == torch.device("cpu")
+    assert not torch.equal(batches[0][2]["scale"], batches[0][1]["scale"])  # the refit shows
 
 
 def test_actions_reach_the_env_clipped_and_the_batch_keeps_the_sample():

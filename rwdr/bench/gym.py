@@ -68,27 +68,62 @@ def _gymnasium_steps(actions: np.ndarray, horizon: int, seed: int) -> float:
     return seconds
 
 
-def _side_by_side(cfg, horizon: int, repeats: int):
-    """(ours, collect, refit, theirs) seconds of ``repeats`` seeds, and the samples refitted."""
-    ours, collect, refit, theirs, samples = [], [], [], [], 0
+def _replayed(cfg, actions: np.ndarray, seed: int, tensordicts: bool) -> float:
+    """Seconds a fresh ``GymBatchEnv`` of the run's seed takes to step ``actions`` with no
+    policy and no Collector: through ``step_and_maybe_reset`` (its TensorDicts), or, with
+    ``tensordicts`` false, its rows alone (the Gymnasium envs and their numpy bookkeeping)."""
+    from rwdr.tasks import make_task
+
+    task = make_task(cfg.task, torch.device("cpu"))
+    env = task.make_env(actions.shape[0], seed)
+    td = env.reset()
+    td = env.reset()  # as the Collector: built with a reset, and reset at each batch
+    steps = torch.from_numpy(actions).unbind(1)
+    start = time.perf_counter()
+    if tensordicts:
+        for action in steps:
+            td.set("action", action)
+            _, td = env.step_and_maybe_reset(td)
+    else:
+        for action in steps:
+            env._step_rows(action)
+            ended = env._terminated | env._truncated
+            if ended.any():
+                env._reset_rows(np.flatnonzero(ended))
+    seconds = time.perf_counter() - start
+    env.close()
+    return seconds
+
+
+def _side_by_side(cfg, horizon: int, repeats: int, breakdown: bool = False):
+    """Seconds of ``repeats`` seeds, run in turn: ours (collect + refit), collect, refit,
+    theirs, and with ``breakdown`` the rows alone and the env's TensorDict steps; the samples
+    refitted."""
+    times: dict[str, list[float]] = {
+        key: [] for key in ("ours", "collect", "refit", "theirs", "rows", "env")
+    }
+    samples = 0
     for repeat in range(repeats):
         c, r, actions, samples = _first_iteration(cfg, repeat)
-        collect.append(c)
-        refit.append(r)
-        ours.append(c + r)
-        theirs.append(_gymnasium_steps(actions, horizon, repeat))
-    return ours, collect, refit, theirs, samples
+        times["collect"].append(c)
+        times["refit"].append(r)
+        times["ours"].append(c + r)
+        times["theirs"].append(_gymnasium_steps(actions, horizon, repeat))
+        if breakdown:
+            times["rows"].append(_replayed(cfg, actions, repeat, tensordicts=False))
+            times["env"].append(_replayed(cfg, actions, repeat, tensordicts=True))
+    return times, samples
 
 
 def item_gym(sizes: Sizes, repeats: int) -> Section:
-    ours, collect, refit, theirs, samples = _side_by_side(
-        gym_config(sizes), sizes.gym_horizon, repeats
-    )
+    times, samples = _side_by_side(gym_config(sizes), sizes.gym_horizon, repeats, breakdown=True)
+    ours, theirs = times["ours"], times["theirs"]
     ratio = median(ours) / median(theirs)
     more_rows = []
     for rows in sizes.gym_more_rows:
         cfg = gym_config(dataclasses.replace(sizes, gym_episodes=rows))
-        o, _, _, t, _ = _side_by_side(cfg, sizes.gym_horizon, repeats)
+        more, _ = _side_by_side(cfg, sizes.gym_horizon, repeats)
+        o, t = more["ours"], more["theirs"]
         more_rows.append(
             [
                 f"  the same with {rows} episodes (rows), s",
@@ -107,28 +142,59 @@ def item_gym(sizes: Sizes, repeats: int) -> Section:
             f"<= {TARGET}x",
             yes_no(ratio <= TARGET),
         ],
-        ["  of which collection (TorchRL Collector, GymBatchEnv), s", f"{median(collect):.3g}"]
+        [
+            "  of which collection (rwdr's Collector, GymBatchEnv), s",
+            f"{median(times['collect']):.3g}",
+        ]
         + [""] * 4,
-        ["  of which the refit (dual, reducer, controller), s", f"{median(refit):.3g}"] + [""] * 4,
+        ["  of which the refit (dual, reducer, controller), s", f"{median(times['refit']):.3g}"]
+        + [""] * 4,
         *more_rows,
+    ]
+    # where a step goes: the same actions replayed, layer by layer (medians, per step)
+    steps = sizes.gym_horizon
+    per_step = {key: median(values) / steps * 1e6 for key, values in times.items()}
+    layers = [
+        ["Gymnasium's SyncVectorEnv stepping the actions (the baseline)", per_step["theirs"]],
+        ["GymBatchEnv's rows alone (the envs, rwdr's checks, numpy bookkeeping)", per_step["rows"]],
+        ["GymBatchEnv.step_and_maybe_reset (its TensorDicts added)", per_step["env"]],
+        ["the Collector's batch (the policy and the storing added)", per_step["collect"]],
+        ["the iteration (the refit added)", per_step["ours"]],
+    ]
+    breakdown = [
+        [
+            name,
+            f"{us:.0f}",
+            f"{us - previous:+.0f}" if index else "",
+            f"{us / per_step['theirs']:.2f}x",
+        ]
+        for index, ((name, us), previous) in enumerate(
+            zip(layers, [0.0] + [us for _, us in layers[:-1]], strict=True)
+        )
     ]
     body = [
         f"{GYM_ENV}, {sizes.gym_episodes} episodes x {sizes.gym_horizon} steps, the start "
         "controller's first iteration, no evaluation, built as `python -m rwdr.train task=gym` "
         "builds it. Baseline: Gymnasium's `SyncVectorEnv` (autoreset `SAME_STEP`) stepping the "
         "same actions, clipped. The start controller's episodes last a few steps, so rows "
-        "end and are reset at most collector steps; `GymBatchEnv` steps and resets them "
-        "without `EnvBase`'s generic checks (the batches are TorchRL's own, entry for entry: "
-        "`tests/test_gym.py`). What the ratio still measures is a cost per Collector step, "
-        "not per row: the policy's TensorDict call, `step_mdp` and the Collector's storing, "
-        "about as long as Gymnasium's stepping of 10 MuJoCo rows, so the ratio falls as rows "
-        f'are added (docs/method.md, "Gymnasium tasks"). Medians of {repeats} seeds.',
+        "end and are reset at most collector steps. `GymBatchEnv` steps its rows, builds the "
+        "next root and resets ended rows without `EnvBase`'s generic machinery, and rwdr's "
+        "Collector (`RolloutCollector`) holds the policy fixed for a batch and runs TorchRL's "
+        "loop without the options rwdr leaves off; its batches are TorchRL's own Collector's, "
+        "entry for entry (`tests/test_gym.py`). What the ratio still measures is a cost per "
+        "collected step, not per row, so the ratio falls as rows are added (docs/method.md, "
+        f'"Gymnasium tasks"). Medians of {repeats} seeds, each side run in turn.',
         "",
         *table(["item", "measured", "baseline", "ratio", "target", "met?"], rows),
+        "",
+        f"Where a step goes ({sizes.gym_episodes} rows; microseconds per step, medians of the "
+        "same seeds; each layer replays the collected actions on a fresh env of the same seed):",
+        "",
+        *table(["layer", "us per step", "added", "vs baseline"], breakdown),
     ]
     return Section(
         "9. A Gymnasium iteration vs Gymnasium's vector env",
         body,
         f"{ratio:.2f}x Gymnasium's stepping ({'met' if ratio <= TARGET else 'not met'})",
-        {"ratio": ratio},
+        {"ratio": ratio, "per_step_us": per_step},
     )
