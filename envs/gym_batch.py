@@ -99,9 +99,10 @@ class GymBatchEnv(EnvBase):
         self.reward_spec = Unbounded(shape=(*bs, 1), device=self.device)
         self.done_spec = done_spec(bs, self.device)
         self._observation = np.zeros((batch, m), dtype=np.float32)
-        self._steps = np.zeros(batch, dtype=np.int64)
-        self._terminated = np.zeros(batch, dtype=bool)
-        self._truncated = np.zeros(batch, dtype=bool)
+        # [B, 1], the entries' shapes: a step's tensors are plain copies of them
+        self._steps = np.zeros((batch, 1), dtype=np.int64)
+        self._terminated = np.zeros((batch, 1), dtype=bool)
+        self._truncated = np.zeros((batch, 1), dtype=bool)
         self._pending_seeds: list[int | None] = [None] * batch
         self._on_cpu = self.device == torch.device("cpu")
         self._set_seed(seed)
@@ -144,15 +145,12 @@ class GymBatchEnv(EnvBase):
     def _entries(self) -> dict[str, torch.Tensor]:
         """The rows' state as new tensors (never views of the state arrays, which the next
         step overwrites), each with its spec's shape and dtype, on the env's device."""
-        b = self.batch_size[0]
-        terminated = torch.from_numpy(self._terminated.reshape(b, 1).copy())
-        truncated = torch.from_numpy(self._truncated.reshape(b, 1).copy())
         entries = {
             "observation": torch.from_numpy(self._observation.copy()),
-            "step_count": torch.from_numpy(self._steps.reshape(b, 1).copy()),
-            "done": terminated | truncated,
-            "terminated": terminated,
-            "truncated": truncated,
+            "step_count": torch.from_numpy(self._steps.copy()),
+            "done": torch.from_numpy(self._terminated | self._truncated),
+            "terminated": torch.from_numpy(self._terminated.copy()),
+            "truncated": torch.from_numpy(self._truncated.copy()),
         }
         if self._on_cpu:
             return entries
@@ -161,7 +159,7 @@ class GymBatchEnv(EnvBase):
     def _output(self, reward: np.ndarray | None = None) -> TensorDict:
         entries = self._entries()
         if reward is not None:
-            reward = torch.from_numpy(reward).reshape(self.batch_size[0], 1)
+            reward = torch.from_numpy(reward)
             entries["reward"] = reward if self._on_cpu else reward.to(self.device)
         # Unchecked: every entry has its spec's shape and dtype. On the env's device, which
         # the Collector's carrier then has: a carrier without one is cast entry by entry to
@@ -231,11 +229,11 @@ class GymBatchEnv(EnvBase):
         return self._output(self._step_rows(tensordict.get("action")))
 
     def _step_rows(self, action: torch.Tensor) -> np.ndarray:
-        """Steps every row that has not ended with its clipped action; the rewards [B]."""
+        """Steps every row that has not ended with its clipped action; the rewards [B, 1]."""
         action = action.detach().cpu().numpy().astype(np.float64)
         # np.clip's values, without its dispatch; NaN stays NaN: the env decides
         np.minimum(np.maximum(action, self._low, out=action), self._high, out=action)
-        reward = np.zeros(self.batch_size[0], dtype=np.float32)
+        reward = np.zeros((self.batch_size[0], 1), dtype=np.float32)
         alive = np.flatnonzero(~(self._terminated | self._truncated))
         envs, observations = self._envs, self._observation
         terminated, truncated = self._terminated, self._truncated

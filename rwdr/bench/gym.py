@@ -12,6 +12,9 @@ from rwdr.bench.common import Section, Sizes, median, run_config, spread, table,
 
 GYM_ENV = "InvertedPendulum-v5"  # ends its episodes early: the collector resets rows often
 TARGET = 1.5
+# Both sides run on one thread, so the CPU time of this process is the work each does; on a
+# shared machine its wall time also counts how long the other jobs held the cores.
+CLOCK = time.process_time
 
 
 def gym_config(sizes: Sizes):
@@ -23,9 +26,10 @@ def gym_config(sizes: Sizes):
     )
 
 
-def _first_iteration(cfg, seed: int) -> tuple[float, float, np.ndarray, int]:
-    """(collect seconds, refit seconds, the actions taken [B, T, a], samples refitted) of a
-    fresh run's first iteration, through the objects ``python -m rwdr.train`` builds."""
+def _first_iteration(cfg, seed: int) -> tuple[float, float, float, np.ndarray, int]:
+    """(collect CPU seconds, refit CPU seconds, their wall seconds, the actions taken [B, T, a],
+    samples refitted) of a fresh run's first iteration, through the objects
+    ``python -m rwdr.train`` builds."""
     from rwdr.builders import build_learner, make_collector, seed_everything
     from rwdr.tasks import make_task
 
@@ -35,21 +39,21 @@ def _first_iteration(cfg, seed: int) -> tuple[float, float, np.ndarray, int]:
     env = task.make_env(task.episodes, seed)
     collector = make_collector(env, learner.policy, task.episodes * task.horizon)
     try:
-        start = time.perf_counter()
+        start, wall = CLOCK(), time.perf_counter()
         batch = next(iter(collector))
-        collected = time.perf_counter()
+        collected = CLOCK()
         with torch.no_grad():
             learner.stepper._refit(batch)
-        refitted = time.perf_counter()
+        refitted, wall = CLOCK(), time.perf_counter() - wall
         actions = batch.get("action").numpy().copy()
     finally:
         collector.shutdown()
-    return collected - start, refitted - collected, actions, learner.stepper.last["samples"]
+    return collected - start, refitted - collected, wall, actions, learner.stepper.last["samples"]
 
 
-def _gymnasium_steps(actions: np.ndarray, horizon: int, seed: int) -> float:
-    """Seconds Gymnasium's SyncVectorEnv takes to step ``actions`` (clipped to the box, rows
-    reset by Gymnasium itself as they end)."""
+def _gymnasium_steps(actions: np.ndarray, horizon: int, seed: int) -> tuple[float, float]:
+    """(CPU, wall) seconds Gymnasium's SyncVectorEnv takes to step ``actions`` (clipped to the
+    box, rows reset by Gymnasium itself as they end)."""
     import gymnasium as gym
 
     rows = actions.shape[0]
@@ -60,16 +64,16 @@ def _gymnasium_steps(actions: np.ndarray, horizon: int, seed: int) -> float:
     low, high = vector.single_action_space.low, vector.single_action_space.high
     clipped = np.clip(actions, low, high)
     vector.reset(seed=seed)
-    start = time.perf_counter()
+    start, wall = CLOCK(), time.perf_counter()
     for t in range(actions.shape[1]):
         vector.step(clipped[:, t])
-    seconds = time.perf_counter() - start
+    seconds, wall = CLOCK() - start, time.perf_counter() - wall
     vector.close()
-    return seconds
+    return seconds, wall
 
 
 def _replayed(cfg, actions: np.ndarray, seed: int, tensordicts: bool) -> float:
-    """Seconds a fresh ``GymBatchEnv`` of the run's seed takes to step ``actions`` with no
+    """CPU seconds a fresh ``GymBatchEnv`` of the run's seed takes to step ``actions`` with no
     policy and no Collector: through ``step_and_maybe_reset`` (its TensorDicts), or, with
     ``tensordicts`` false, its rows alone (the Gymnasium envs and their numpy bookkeeping)."""
     from rwdr.tasks import make_task
@@ -79,7 +83,7 @@ def _replayed(cfg, actions: np.ndarray, seed: int, tensordicts: bool) -> float:
     td = env.reset()
     td = env.reset()  # as the Collector: built with a reset, and reset at each batch
     steps = torch.from_numpy(actions).unbind(1)
-    start = time.perf_counter()
+    start = CLOCK()
     if tensordicts:
         for action in steps:
             td.set("action", action)
@@ -90,29 +94,43 @@ def _replayed(cfg, actions: np.ndarray, seed: int, tensordicts: bool) -> float:
             ended = env._terminated | env._truncated
             if ended.any():
                 env._reset_rows(np.flatnonzero(ended))
-    seconds = time.perf_counter() - start
+    seconds = CLOCK() - start
     env.close()
     return seconds
 
 
 def _side_by_side(cfg, horizon: int, repeats: int, breakdown: bool = False):
-    """Seconds of ``repeats`` seeds, run in turn: ours (collect + refit), collect, refit,
-    theirs, and with ``breakdown`` the rows alone and the env's TensorDict steps; the samples
-    refitted."""
-    times: dict[str, list[float]] = {
-        key: [] for key in ("ours", "collect", "refit", "theirs", "rows", "env")
-    }
+    """CPU seconds of ``repeats`` seeds, run in turn: ours (collect + refit), collect, refit,
+    theirs, and with ``breakdown`` the rows alone and the env's TensorDict steps; the wall
+    seconds of ours and theirs; the samples refitted."""
+    keys = ("ours", "collect", "refit", "theirs", "rows", "env", "ours_wall", "theirs_wall")
+    times: dict[str, list[float]] = {key: [] for key in keys}
     samples = 0
     for repeat in range(repeats):
-        c, r, actions, samples = _first_iteration(cfg, repeat)
+        c, r, wall, actions, samples = _first_iteration(cfg, repeat)
         times["collect"].append(c)
         times["refit"].append(r)
         times["ours"].append(c + r)
-        times["theirs"].append(_gymnasium_steps(actions, horizon, repeat))
+        times["ours_wall"].append(wall)
+        theirs, theirs_wall = _gymnasium_steps(actions, horizon, repeat)
+        times["theirs"].append(theirs)
+        times["theirs_wall"].append(theirs_wall)
         if breakdown:
             times["rows"].append(_replayed(cfg, actions, repeat, tensordicts=False))
             times["env"].append(_replayed(cfg, actions, repeat, tensordicts=True))
     return times, samples
+
+
+def _compared(times: dict[str, list[float]], ours: str, theirs: str) -> list[str]:
+    """Cells: ours and theirs as median (spread), and the ratio of the medians with the
+    spread of the repeats' own ratios (each pair run in turn)."""
+    o, t = times[ours], times[theirs]
+    pairs = [a / b for a, b in zip(o, t, strict=True)]
+    return [
+        f"{median(o):.3g} ({spread(o)})",
+        f"{median(t):.3g} ({spread(t)})",
+        f"{median(o) / median(t):.2f}x (pairs {min(pairs):.2f}-{max(pairs):.2f})",
+    ]
 
 
 def item_gym(sizes: Sizes, repeats: int) -> Section:
@@ -123,32 +141,32 @@ def item_gym(sizes: Sizes, repeats: int) -> Section:
     for rows in sizes.gym_more_rows:
         cfg = gym_config(dataclasses.replace(sizes, gym_episodes=rows))
         more, _ = _side_by_side(cfg, sizes.gym_horizon, repeats)
-        o, t = more["ours"], more["theirs"]
         more_rows.append(
-            [
-                f"  the same with {rows} episodes (rows), s",
-                f"{median(o):.3g} ({spread(o)})",
-                f"{median(t):.3g} ({spread(t)})",
-                f"{median(o) / median(t):.2f}x",
-            ]
+            [f"  the same with {rows} episodes (rows), CPU s", *_compared(more, "ours", "theirs")]
             + [""] * 2
         )
     rows = [
         [
-            f"one iteration (collect + refit), s; {samples} samples refitted",
-            f"{median(ours):.3g} ({spread(ours)})",
-            f"{median(theirs):.3g} ({spread(theirs)})",
-            f"{ratio:.2f}x",
+            f"one iteration (collect + refit), CPU s; {samples} samples refitted",
+            *_compared(times, "ours", "theirs"),
             f"<= {TARGET}x",
             yes_no(ratio <= TARGET),
         ],
         [
-            "  of which collection (rwdr's Collector, GymBatchEnv), s",
+            "  of which collection (rwdr's Collector, GymBatchEnv), CPU s",
             f"{median(times['collect']):.3g}",
         ]
         + [""] * 4,
-        ["  of which the refit (dual, reducer, controller), s", f"{median(times['refit']):.3g}"]
+        [
+            "  of which the refit (dual, reducer, controller), CPU s",
+            f"{median(times['refit']):.3g}",
+        ]
         + [""] * 4,
+        [
+            "  the iteration in wall-clock s (counts the other jobs on the cores too)",
+            *_compared(times, "ours_wall", "theirs_wall"),
+        ]
+        + [""] * 2,
         *more_rows,
     ]
     # where a step goes: the same actions replayed, layer by layer (medians, per step)
@@ -183,12 +201,15 @@ def item_gym(sizes: Sizes, repeats: int) -> Section:
         "loop without the options rwdr leaves off; its batches are TorchRL's own Collector's, "
         "entry for entry (`tests/test_gym.py`). What the ratio still measures is a cost per "
         "collected step, not per row, so the ratio falls as rows are added (docs/method.md, "
-        f'"Gymnasium tasks"). Medians of {repeats} seeds, each side run in turn.',
+        f'"Gymnasium tasks"). Medians of {repeats} seeds, each side run in turn; times are '
+        "this process's CPU seconds (both sides run on one thread; on a shared machine wall "
+        "time also counts the other jobs), the wall-clock ratio is given beside.",
         "",
         *table(["item", "measured", "baseline", "ratio", "target", "met?"], rows),
         "",
-        f"Where a step goes ({sizes.gym_episodes} rows; microseconds per step, medians of the "
-        "same seeds; each layer replays the collected actions on a fresh env of the same seed):",
+        f"Where a step goes ({sizes.gym_episodes} rows; CPU microseconds per step, medians of "
+        "the same seeds; each layer replays the collected actions on a fresh env of the same "
+        "seed, the Collector's and the iteration's rows are the timings above):",
         "",
         *table(["layer", "us per step", "added", "vs baseline"], breakdown),
     ]
