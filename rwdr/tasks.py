@@ -218,7 +218,8 @@ class _UserEnv(gym.Wrapper):
 
     def reset(self, **kwargs):
         observation, info = self._relay("its reset", self.env.reset, **kwargs)
-        self._check_observation(observation, "reset")
+        if not self._plain_observation(observation):
+            self._check_observation(observation, "reset")
         return observation, info
 
     def step(self, action):
@@ -227,15 +228,20 @@ class _UserEnv(gym.Wrapper):
         )
         # the common case, checked at a fraction of the general checks' cost (they run at
         # every row's every step): an array of the space's shape and a float that float32 holds
-        if (
-            type(observation) is not np.ndarray
-            or observation.shape != self._shape
-            or observation.dtype.kind not in "biuf"
-        ):
+        if not self._plain_observation(observation):
             self._check_observation(observation, "step")
         if type(reward) in _PLAIN_FLOATS and -FLOAT32_MAX <= reward <= FLOAT32_MAX:
             return observation, float(reward), terminated, truncated, info
         return observation, self._checked_reward(reward), terminated, truncated, info
+
+    def _plain_observation(self, observation) -> bool:
+        """Whether ``observation`` is a numeric array of the space's shape (what the general
+        check :meth:`_check_observation` passes), told without its conversions."""
+        return (
+            type(observation) is np.ndarray
+            and observation.shape == self._shape
+            and observation.dtype.kind in "biuf"
+        )
 
     def _checked_reward(self, reward) -> float:
         """The reward as the float the batch holds (float32): a number, and one that float32
