@@ -13,7 +13,7 @@ writes the tables to ``docs/benchmarks.md``:
 8. trials in lockstep: collection and one iteration per trial at K = 1, 5, 10, 20, and the
    measured wall time of the full Fig. 4 sweep;
 9. one task=gym iteration on InvertedPendulum-v5 against Gymnasium's SyncVectorEnv stepping
-   the same actions.
+   the same actions (CPU time, wall beside), and where a step's time goes, layer by layer.
 
 The machine is shared and noisy: each comparison runs both sides in turn, ``--repeats`` times,
 and reports the medians and their ratio. ``--quick`` shrinks every size (a smoke run whose
