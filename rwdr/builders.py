@@ -100,7 +100,14 @@ class RolloutCollector(Collector):
             return super().rollout()
 
     def _takes_no_option(self) -> bool:
-        """Whether every option the plain rollout leaves out is off."""
+        """Whether every option the plain rollout leaves out is off (read from TorchRL 0.14's
+        attributes; a TorchRL without one of them gets its own rollout)."""
+        try:
+            return self._options_off()
+        except AttributeError:
+            return False
+
+    def _options_off(self) -> bool:
         storing = self.storing_device
         return (
             self._use_buffers

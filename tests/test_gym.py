@@ -92,6 +92,7 @@ def test_collected_batches_equal_torchrl_s_collector_and_generic_step_and_reset(
         torch.manual_seed(0)
         collector = make_collector(env, policy, 4 * 20, Collector if generic else RolloutCollector)
         assert type(collector) is (Collector if generic else RolloutCollector)
+        assert generic or collector._takes_no_option()  # the plain loop is what is compared
         found = []
         for batch, index in zip(collector, range(3), strict=False):
             found.append(batch.clone())
