@@ -190,6 +190,9 @@ def check_env_kwargs(env_id: str, kwargs: dict) -> None:
         )
 
 
+_PLAIN_FLOATS = (float, np.float64, np.float32)  # rewards that need no conversion check
+
+
 class _UserEnv(gym.Wrapper):
     """A Gymnasium env whose reset, step and close raise :class:`UserPartError` naming the
     env's ``task.id`` instead of whatever the env's own code raised (same values, same
@@ -198,6 +201,8 @@ class _UserEnv(gym.Wrapper):
     def __init__(self, env: gym.Env, part: str):
         super().__init__(env)
         self._part = part
+        # read once: a Wrapper's observation_space walks down the wrapper chain at each read
+        self._shape = tuple(env.observation_space.shape)
 
     def _relay(self, doing: str, call, *args, **kwargs):
         try:
@@ -213,15 +218,30 @@ class _UserEnv(gym.Wrapper):
 
     def reset(self, **kwargs):
         observation, info = self._relay("its reset", self.env.reset, **kwargs)
-        self._check_observation(observation, "reset")
+        if not self._plain_observation(observation):
+            self._check_observation(observation, "reset")
         return observation, info
 
     def step(self, action):
         observation, reward, terminated, truncated, info = self._relay(
             "its step", self.env.step, action
         )
-        self._check_observation(observation, "step")
+        # the common case, checked at a fraction of the general checks' cost (they run at
+        # every row's every step): an array of the space's shape and a float that float32 holds
+        if not self._plain_observation(observation):
+            self._check_observation(observation, "step")
+        if type(reward) in _PLAIN_FLOATS and -FLOAT32_MAX <= reward <= FLOAT32_MAX:
+            return observation, float(reward), terminated, truncated, info
         return observation, self._checked_reward(reward), terminated, truncated, info
+
+    def _plain_observation(self, observation) -> bool:
+        """Whether ``observation`` is a numeric array of the space's shape (what the general
+        check :meth:`_check_observation` passes), told without its conversions."""
+        return (
+            type(observation) is np.ndarray
+            and observation.shape == self._shape
+            and observation.dtype.kind in "biuf"
+        )
 
     def _checked_reward(self, reward) -> float:
         """The reward as the float the batch holds (float32): a number, and one that float32
@@ -242,10 +262,10 @@ class _UserEnv(gym.Wrapper):
 
     def _check_observation(self, observation, doing: str) -> None:
         shape = np.shape(observation)
-        if shape != self.observation_space.shape:
+        if shape != self._shape:
             problem = (
                 f"it returned an observation of shape {shape}; its observation_space has "
-                f"shape {self.observation_space.shape}"
+                f"shape {self._shape}"
             )
             raise UserPartError(self._part, f"its {doing}", ValueError(problem))
         kind = np.asarray(observation).dtype
