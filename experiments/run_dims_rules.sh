@@ -4,7 +4,9 @@
 #   .venv/bin/python experiments/dims_rules_table.py
 # Usage: bash experiments/run_dims_rules.sh TASK ITERATIONS TRIALS RULE [RULE...]
 # RULE: threshold | controller | monotone | share | union | hysteresis | gradual, optionally
-# with a parameter: share@0.9 (reducer.controller_share), hysteresis@5 (reducer.dims_patience).
+# with a parameter: share@0.9 (reducer.controller_share), hysteresis@5 (reducer.dims_patience);
+# a controller rule with +full keeps every direction while the controller reads nothing
+# (reducer.full_until_controller=true): union+full@0.95.
 # Extra Hydra overrides in $EXTRA (e.g. EXTRA="eval.every=5"); more seeds of a task into
 # <task>+<SUFFIX>/ (the table merges them): SUFFIX=5 EXTRA="seed=5" ... TRIALS=15.
 set -eu
@@ -13,7 +15,12 @@ shift 3
 PY=${PY:-.venv/bin/python}
 for SPEC in "$@"; do
   RULE=${SPEC%@*}
-  ARGS=(reducer.dims_rule="$RULE")
+  ARGS=()
+  if [[ $RULE == *+full ]]; then
+    RULE=${RULE%+full}
+    ARGS+=(reducer.full_until_controller=true)
+  fi
+  ARGS+=(reducer.dims_rule="$RULE")
   if [[ $SPEC == *@* ]]; then
     VALUE=${SPEC#*@}
     case $RULE in

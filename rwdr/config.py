@@ -232,6 +232,8 @@ class ReducerConf:
     controller_share: float = ranged(CONTROLLER_SHARE, MISSING)
     # hysteresis: refits in a row asking for fewer dims before n falls
     dims_patience: int = ranged(DIMS_PATIENCE, MISSING)
+    # controller rules: keep every direction while the old controller reads no feature
+    full_until_controller: bool = ranged(BOOL, MISSING)
     # rwpca: rows (the paper's Cov(D Phi)) | cov
     weighting: str = ranged(WEIGHTING, MISSING)
     max_components: int | None = ranged(MAX_COMPONENTS, MISSING)

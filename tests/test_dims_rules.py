@@ -261,3 +261,49 @@ def test_union_refit_lets_in_what_the_new_refit_reads_when_the_start_controller_
     carried = float((basis.T @ x_axis).norm())  # |projection of x's axis onto the kept span|
     assert reducer.n_components == (6 if keeps else 5)
     assert (carried > 0.99) if keeps else (carried < 0.1), carried
+
+
+def refit_one_step(reducer, head, seeds) -> None:
+    """RefitStepper's refit (REPS, the trust region off) on one one-step batch per seed."""
+    from rwdr.objectives import REPS
+    from rwdr.refit import RefitStepper
+
+    stepper = RefitStepper(REPS(epsilon=1.0), reducer, head, 1, {}, use_time_features=False)
+    for seed in seeds:
+        stepper._refit(one_step_batch(seed=seed))
+
+
+@pytest.mark.parametrize("full", [False, True])
+def test_full_until_controller_keeps_what_the_start_controller_cannot_protect(full):
+    """The failure of ``union`` on InvertedPendulum-v5 with distractors, in small: the start
+    controller reads nothing (K = 0), so at the first refit ``union`` is the threshold rule
+    and drops x, which the reward reads; every later refit's controller cannot read x either.
+    ``full_until_controller`` keeps all 6 directions at that refit; the controller then reads
+    x, and from the second refit on ``union`` carries the direction it reads. Oracle: the
+    reward's optimum, u = -5 x."""
+    from rwdr.policies import LinearGaussianHead
+
+    reducer = ReturnWeightedPCA(6, dims_rule="union", full_until_controller=full)
+    head = LinearGaussianHead(6, 1)
+    refit_one_step(reducer, head, [0])
+    assert reducer.n_components == (6 if full else 5)
+    refit_one_step(reducer, head, [1, 2])
+    assert reducer.n_components == (6 if full else 5)  # full: the threshold's 5 + x's direction
+    x_axis = torch.zeros(6, dtype=torch.float64)
+    x_axis[0] = 1.0
+    carried = float((reducer.components.double().T @ x_axis).norm())
+    batch = one_step_batch(seed=3).squeeze(1)
+    x, features = batch["observation"][:, :1], batch["observation"]
+    error = (head(reducer(features))[0] + 5 * x).pow(2).mean().item()
+    floor = (5 * x).pow(2).mean().item()  # a controller blind to x: the best is u = 0
+    if full:
+        assert carried > 0.99 and error < 0.2 * floor, (carried, error, floor)
+    else:
+        assert carried < 0.1 and error > 0.9 * floor, (carried, error, floor)
+
+
+def test_controller_reads_nothing_only_when_its_means_are_constant():
+    means = torch.full((100, 2), 3.0, dtype=torch.float64)
+    assert reducers.controller_reads_nothing(means)
+    means[0, 1] += 1e-3
+    assert not reducers.controller_reads_nothing(means)

@@ -19,6 +19,9 @@ STANDARDIZE_MIN_STD = 1e-9
 # to the largest diagonal entry) in controller_union_directions: near-constant pixels would
 # otherwise turn round-off into large weights in the directions it adds
 CONTROLLER_UNION_RIDGE = 1e-9
+# full_until_controller: a controller whose whitened means vary by less than this (mean squared
+# deviation over the batch, in units of its Sigma) reads no feature; the K = 0 start gives 0
+IDLE_CONTROLLER_TOLERANCE = 1e-12
 DIMS_RULES = (
     "threshold",
     "monotone",
@@ -344,6 +347,15 @@ def controller_union_directions(
     return fix_signs(orthonormal)
 
 
+def controller_reads_nothing(controller_means: Tensor) -> bool:
+    """Whether the controller's whitened means [N, a] are constant over the batch (within
+    ``IDLE_CONTROLLER_TOLERANCE``): it reads no feature, so a controller rule has nothing to
+    protect (``full_until_controller``, docs/method.md "Dimension rules")."""
+    targets = controller_means.to(torch.float64)
+    spread = (targets - targets.mean(0)).pow(2).sum(-1).mean()
+    return bool(spread <= IDLE_CONTROLLER_TOLERANCE)
+
+
 # --------------------------------------------------------------------------------------------
 # Base classes.
 # --------------------------------------------------------------------------------------------
@@ -450,8 +462,11 @@ class _EigenReducer(_Reducer):
         controller_kl: float = 0.1,
         controller_share: float = 0.95,
         dims_patience: int = 3,
+        full_until_controller: bool = False,
     ):
         super().__init__()
+        # controller rules: keep every direction while the old controller reads no feature
+        self.full_until_controller = bool(full_until_controller)
         self.controller_kl = float(check_value(CONTROLLER_KL, "controller_kl", controller_kl))
         self.controller_share = float(
             check_value(CONTROLLER_SHARE, "controller_share", controller_share)
@@ -528,7 +543,13 @@ class _EigenReducer(_Reducer):
         lift_state = lift_state or {}
         eigenvalues, eigenvectors = sorted_eigh(covariance)
         floor = 1
-        if controller_means is not None and self.dims_rule == "controller":
+        if (
+            controller_means is not None
+            and self.full_until_controller
+            and controller_reads_nothing(controller_means)
+        ):  # nothing to protect yet, and the variance ranks distractors first: no reduction
+            floor = eigenvalues.shape[0]
+        elif controller_means is not None and self.dims_rule == "controller":
             floor = controller_dims(rows, eigenvectors, controller_means, self.controller_kl)
         elif controller_means is not None and self.dims_rule == "share":
             floor = controller_share_dims(

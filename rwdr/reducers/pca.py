@@ -72,6 +72,9 @@ class ReturnWeightedPCA(_EigenReducer):
         controller_share: the share of the controller's whitened mean variance over the batch
             that ``"share"`` and ``"union"`` keep.
         dims_patience: ``"hysteresis"``'s refits in a row.
+        full_until_controller: with a rule that reads the controller, keep every direction
+            while the controller's means are constant over the batch (it reads no feature,
+            as the K = 0 start): the first refit does not reduce.
         max_components: upper bound on n (``None`` = m).
         eigenvalue_tolerance: eigenvalues below this fraction of the largest count as zero
             when ``explained_variance == 1``.
@@ -99,6 +102,7 @@ class ReturnWeightedPCA(_EigenReducer):
         controller_kl: float = 0.1,
         controller_share: float = 0.95,
         dims_patience: int = 3,
+        full_until_controller: bool = False,
     ):
         super().__init__(
             n_features,
@@ -109,6 +113,7 @@ class ReturnWeightedPCA(_EigenReducer):
             controller_kl=controller_kl,
             controller_share=controller_share,
             dims_patience=dims_patience,
+            full_until_controller=full_until_controller,
         )
         self.weighting = check_value(WEIGHTING, "weighting", weighting)
 
