@@ -1,4 +1,4 @@
-"""One table of the dimension-rule runs under outputs/dims_rules/.
+"""One table of the dimension-rule runs under docs/results/dims_rules/runs/ (or another root).
 
 Reads ``<root>/<rule>/<task>[+<suffix>]/seed=<s>/metrics.csv`` (and ``summary.json``) as written by
 ``experiments/run_dims_rules.sh`` and prints, per task and rule, over the seeds:
@@ -14,6 +14,10 @@ Reads ``<root>/<rule>/<task>[+<suffix>]/seed=<s>/metrics.csv`` (and ``summary.js
 - pixelworld: final noise-free delivery rate (mean, min); tetherball: start and final
   noise-free success rate.
 
+Then, for pixelworld, the mean noise-free delivery over the seeds at each evaluation and the
+mean log det Sigma at the last, with the Fig. 4 run of ``threshold`` (the default, same 20 seeds
+and protocol, ``FIG4_THRESHOLD``) as the first row.
+
     .venv/bin/python experiments/dims_rules_table.py [ROOT] [--out FILE]
 """
 
@@ -27,7 +31,19 @@ import math
 from pathlib import Path
 
 EVAL_SEED_OFFSET = 1_000_003  # rwdr.builders.EVAL_SEED_OFFSET
-RULE_ORDER = ["threshold", "controller", "monotone", "hysteresis", "gradual", "share", "union"]
+FIG4_THRESHOLD = Path("docs/results/fig4_lockstep/runs/rwpca/seeds=0-19")
+DELIVERY_AT = (10, 20, 30, 40, 45, 50)  # the pixelworld evaluations shown
+RULE_ORDER = [
+    "threshold",
+    "controller",
+    "monotone",
+    "hysteresis",
+    "gradual",
+    "share",
+    "union",
+    "union_refit",
+    "union+full",
+]
 
 
 def number(value: str) -> float:
@@ -154,12 +170,53 @@ def table(root: Path) -> str:
     return "\n".join(lines)
 
 
+def delivery_rows(folders: list[Path]) -> dict[int, list[float]]:
+    """iteration -> the noise-free delivery rates of ``folders``' trials there; key 0 holds
+    their log det Sigma at the last iteration."""
+    rates: dict[int, list[float]] = {}
+    for folder in folders:
+        rows = list(csv.DictReader((folder / "metrics.csv").open()))
+        for row in rows:
+            if row["eval_delivery_rate"] != "" and int(row["iteration"]) in DELIVERY_AT:
+                rates.setdefault(int(row["iteration"]), []).append(
+                    number(row["eval_delivery_rate"])
+                )
+        rates.setdefault(0, []).append(number(rows[-1]["log_det_sigma"]))
+    return rates
+
+
+def delivery_table(root: Path) -> str:
+    """Pixelworld: mean noise-free delivery by evaluation, the Fig. 4 threshold run first."""
+    groups = {"threshold (Fig. 4)": sorted(FIG4_THRESHOLD.glob("seed=*"))}
+    for folder in sorted(root.glob("*/pixelworld*/seed=*")):
+        if (folder / "summary.json").exists():
+            groups.setdefault(folder.parent.parent.name, []).append(folder)
+    header = " | ".join(str(i) for i in DELIVERY_AT)
+    lines = [
+        "### pixelworld: mean noise-free delivery by evaluation",
+        "",
+        f"| rule | seeds | {header} | log det Sigma at {DELIVERY_AT[-1]} |",
+        "|---|---:|" + "---:|" * (len(DELIVERY_AT) + 1),
+    ]
+    for rule, folders in groups.items():
+        if not folders:
+            continue
+        rates = delivery_rows(folders)
+        means = [
+            fmt(sum(rates.get(i, [])) / len(rates[i]), 3) if rates.get(i) else "-"
+            for i in (*DELIVERY_AT, 0)
+        ]
+        means[-1] = fmt(sum(rates[0]) / len(rates[0]), 1)
+        lines.append(f"| {rule} | {len(folders)} | " + " | ".join(means) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("root", nargs="?", default="outputs/dims_rules")
+    parser.add_argument("root", nargs="?", default="docs/results/dims_rules/runs")
     parser.add_argument("--out", help="also write the table to this file")
     args = parser.parse_args()
-    text = table(Path(args.root))
+    text = table(Path(args.root)) + "\n" + delivery_table(Path(args.root))
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n")

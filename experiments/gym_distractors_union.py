@@ -16,6 +16,7 @@ noise-free returns with docs/results/gym_benchmark/distractors/<env>/final_score
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import subprocess
 import sys
@@ -33,6 +34,8 @@ SPEC = yaml.safe_load((HERE / "gym_benchmark.yaml").read_text())
 OUT = ROOT / "docs" / "results" / "gym_distractors_union"
 RUNS = OUT / "runs"
 BENCHMARK = ROOT / "docs" / "results" / "gym_benchmark" / "distractors"
+BENCHMARK_RUNS = ROOT / "docs" / "results" / "gym_benchmark" / "runs" / "distractors"
+AFTER = 10  # the fall is measured on the batches after this iteration (issue 22, item 4)
 UNION = ["reducer=rwpca", "reducer.dims_rule=union", "reducer.controller_share=0.95"]
 RULES = {  # name -> overrides; the table's columns in this order
     "union": UNION,
@@ -77,6 +80,26 @@ def rule_scores(rule: str, env: str) -> dict[int, float]:
     return scores
 
 
+def worst_fall(folders: list[Path]) -> float:
+    """The largest fall of a batch's training return after iteration ``AFTER`` below the best
+    batch before it, as a fraction of the run's gain (its best batch over its first; 1: a fall
+    as large as all it gained), the worst of the trials in ``folders``."""
+    falls = []
+    for folder in folders:
+        with open(folder / "metrics.csv") as f:
+            train = [float(r["train_return"]) for r in csv.DictReader(f) if r["iteration"] != "0"]
+        gain = max(train) - train[0]
+        if gain > 0:
+            falls += [(max(train[:i]) - train[i]) / gain for i in range(AFTER, len(train))]
+    return max(falls, default=float("nan"))
+
+
+def trial_folders(method: str, env: str) -> list[Path]:
+    """The finished trials of a benchmark method (none, rwpca) or of one of ``RULES``."""
+    root = RUNS / method / env if method in RULES else BENCHMARK_RUNS / env / method / "seeds=0-4"
+    return sorted(summary.parent for summary in root.glob("seed=*/summary.json"))
+
+
 def report() -> str:
     from rwdr.report.metrics import iqm, probability_of_improvement
 
@@ -113,6 +136,20 @@ def report() -> str:
                 at_least,
             ]
         lines.append("| " + " | ".join(cells) + " |")
+    methods = {"none": "none", "rwpca (threshold)": "rwpca"} | {f"rwpca ({r})": r for r in rules}
+    lines += [
+        "",
+        f"Worst fall: the largest fall of a training batch's return after iteration {AFTER} "
+        "below the best batch before it, as a fraction of the run's gain (its best batch over "
+        "its first; 1 = a fall as large as all it gained), worst of the 5 seeds. Batches are "
+        "10 noisy episodes, so where a run gains little this is mostly noise.",
+        "",
+        "| env | " + " | ".join(methods) + " |",
+        "|---|" + "---|" * len(methods),
+    ]
+    for env in SPEC["envs"]:
+        falls = [worst_fall(trial_folders(method, env)) for method in methods.values()]
+        lines.append(f"| {env} | " + " | ".join(f"{fall:.2f}" for fall in falls) + " |")
     text = "\n".join(lines) + "\n"
     (OUT / "table.md").write_text(text)
     return text

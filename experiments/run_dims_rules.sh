@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The dimension rules of rwPCA on one task, each into
-# outputs/dims_rules/<rule>/<task>/seed=<s>/ (trials in lockstep). Table:
-#   .venv/bin/python experiments/dims_rules_table.py
+# $ROOT/<rule>/<task>/seed=<s>/ (trials in lockstep; ROOT defaults to outputs/dims_rules, the
+# committed runs are in docs/results/dims_rules/runs). Table:
+#   .venv/bin/python experiments/dims_rules_table.py $ROOT
 # Usage: bash experiments/run_dims_rules.sh TASK ITERATIONS TRIALS RULE [RULE...]
 # RULE: threshold | controller | monotone | share | union | hysteresis | gradual, optionally
 # with a parameter: share@0.9 (reducer.controller_share), hysteresis@5 (reducer.dims_patience);
@@ -29,9 +30,9 @@ for SPEC in "$@"; do
       *) echo "no parameter for $RULE" >&2; exit 2 ;;
     esac
   fi
-  DIR=outputs/dims_rules/$SPEC/$TASK${SUFFIX:+"+$SUFFIX"}
+  DIR=${ROOT:-outputs/dims_rules}/$SPEC/$TASK${SUFFIX:+"+$SUFFIX"}
   echo "== $SPEC $TASK -> $DIR"
   "$PY" -m rwdr.train task="$TASK" reducer=rwpca "${ARGS[@]}" iterations="$ITERS" \
-    trials="$TRIALS" threads=1 log.progress=false log.tensorboard=false ${EXTRA:-} \
+    trials="$TRIALS" threads=1 resume=true skip_finished=true log.progress=false log.tensorboard=false ${EXTRA:-} \
     hydra.run.dir="$DIR"
 done

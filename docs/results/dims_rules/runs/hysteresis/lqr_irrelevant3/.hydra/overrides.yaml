@@ -1,0 +1,8 @@
+- task=lqr_irrelevant3
+- reducer=rwpca
+- reducer.dims_rule=hysteresis
+- iterations=60
+- trials=5
+- threads=1
+- log.progress=false
+- log.tensorboard=false

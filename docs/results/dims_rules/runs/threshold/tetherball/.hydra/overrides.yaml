@@ -1,0 +1,9 @@
+- task=tetherball
+- reducer=rwpca
+- reducer.dims_rule=threshold
+- iterations=30
+- trials=2
+- threads=1
+- log.progress=false
+- log.tensorboard=false
+- eval.every=5

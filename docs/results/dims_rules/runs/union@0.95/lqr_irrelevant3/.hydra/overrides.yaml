@@ -1,0 +1,9 @@
+- task=lqr_irrelevant3
+- reducer=rwpca
+- reducer.dims_rule=union
+- reducer.controller_share=0.95
+- iterations=60
+- trials=5
+- threads=1
+- log.progress=false
+- log.tensorboard=false

@@ -1,0 +1,10 @@
+- task=tetherball
+- reducer=rwpca
+- reducer.dims_rule=union
+- reducer.controller_share=0.95
+- iterations=30
+- trials=2
+- threads=1
+- log.progress=false
+- log.tensorboard=false
+- eval.every=5

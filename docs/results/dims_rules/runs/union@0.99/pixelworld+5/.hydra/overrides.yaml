@@ -1,0 +1,10 @@
+- task=pixelworld
+- reducer=rwpca
+- reducer.dims_rule=union
+- iterations=50
+- trials=15
+- threads=1
+- log.progress=false
+- log.tensorboard=false
+- eval.every=5
+- seed=5
