@@ -66,6 +66,11 @@ def _lqr_optimum(params, episodes: int, seed: int, evaluation: int) -> float:
     return optimal_return(params, episodes, seed + EVAL_SEED_OFFSET, evaluation)
 
 
+def rule_key(rule: str):
+    base = rule.split("@")[0]
+    return (RULE_ORDER.index(base) if base in RULE_ORDER else len(RULE_ORDER), rule)
+
+
 def trial_stats(folder: Path) -> dict:
     rows = list(csv.DictReader((folder / "metrics.csv").open()))
     summary = json.loads((folder / "summary.json").read_text())
@@ -122,10 +127,6 @@ def table(root: Path) -> str:
         # <task>+<suffix>/: more seeds of the same task (run_dims_rules.sh SUFFIX=...)
         rule, task = folder.parent.parent.name, folder.parent.name.split("+")[0]
         runs.setdefault(task, {}).setdefault(rule, []).append(trial_stats(folder))
-
-    def rule_key(rule: str):
-        base = rule.split("@")[0]
-        return (RULE_ORDER.index(base) if base in RULE_ORDER else len(RULE_ORDER), rule)
 
     lines = []
     for task in sorted(runs):
@@ -187,7 +188,8 @@ def delivery_rows(folders: list[Path]) -> dict[int, list[float]]:
 
 def delivery_table(root: Path) -> str:
     """Pixelworld: mean noise-free delivery by evaluation, the Fig. 4 threshold run first."""
-    groups = {"threshold (Fig. 4)": sorted(FIG4_THRESHOLD.glob("seed=*"))}
+    baseline = "threshold (Fig. 4)"
+    groups = {baseline: sorted(FIG4_THRESHOLD.glob("seed=*"))}
     for folder in sorted(root.glob("*/pixelworld*/seed=*")):
         if (folder / "summary.json").exists():
             groups.setdefault(folder.parent.parent.name, []).append(folder)
@@ -198,7 +200,9 @@ def delivery_table(root: Path) -> str:
         f"| rule | seeds | {header} | log det Sigma at {DELIVERY_AT[-1]} |",
         "|---|---:|" + "---:|" * (len(DELIVERY_AT) + 1),
     ]
-    for rule, folders in groups.items():
+    for rule, folders in sorted(
+        groups.items(), key=lambda item: (item[0] != baseline, rule_key(item[0]))
+    ):
         if not folders:
             continue
         rates = delivery_rows(folders)

@@ -1,0 +1,13 @@
+- task=pixelworld
+- reducer=rwpca
+- reducer.full_until_controller=true
+- reducer.dims_rule=union
+- reducer.controller_share=0.95
+- iterations=50
+- trials=20
+- threads=1
+- resume=true
+- skip_finished=true
+- log.progress=false
+- log.tensorboard=false
+- eval.every=5
