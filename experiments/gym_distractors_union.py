@@ -1,20 +1,22 @@
-"""rwPCA with ``reducer.dims_rule=union`` on the Gymnasium benchmark's distractor setting, against
-the benchmark's own none / rwpca (threshold) runs of that setting.
+"""rwPCA with the controller dimension rules (``reducer.dims_rule=union``, with and without
+``reducer.full_until_controller``) on the Gymnasium benchmark's distractor setting, against the
+benchmark's own none / rwpca (threshold) runs of that setting.
 
-    .venv/bin/python experiments/gym_distractors_union.py run      # resumable (skip_finished)
+    .venv/bin/python experiments/gym_distractors_union.py run [--rule R] [--envs E ...]  # resumable
     .venv/bin/python experiments/gym_distractors_union.py report   # table.md from the runs
 
 The protocol is experiments/gym_benchmark.yaml's (10 episodes an iteration, 50 iterations, 10
 noise-free evaluation episodes every 5, seeds 0-4 in lockstep, 60 distractor features of the
-default kind), with ``reducer=rwpca reducer.dims_rule=union reducer.controller_share=0.95``.
-Runs land in docs/results/gym_distractors_union/runs/<env>/seed=<k>/; the table compares their
-final noise-free returns with docs/results/gym_benchmark/distractors/<env>/final_scores.csv
+default kind), with the overrides of ``RULES[R]``. Runs land in
+docs/results/gym_distractors_union/runs/<rule>/<env>/seed=<k>/; the table compares their final
+noise-free returns with docs/results/gym_benchmark/distractors/<env>/final_scores.csv
 (docs/method.md, "Dimension rules").
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import subprocess
 import sys
@@ -32,20 +34,26 @@ SPEC = yaml.safe_load((HERE / "gym_benchmark.yaml").read_text())
 OUT = ROOT / "docs" / "results" / "gym_distractors_union"
 RUNS = OUT / "runs"
 BENCHMARK = ROOT / "docs" / "results" / "gym_benchmark" / "distractors"
-RULE = ["reducer=rwpca", "reducer.dims_rule=union", "reducer.controller_share=0.95"]
+BENCHMARK_RUNS = ROOT / "docs" / "results" / "gym_benchmark" / "runs" / "distractors"
+AFTER = 10  # the fall is measured on the batches after this iteration (issue 22, item 4)
+UNION = ["reducer=rwpca", "reducer.dims_rule=union", "reducer.controller_share=0.95"]
+RULES = {  # name -> overrides; the table's columns in this order
+    "union": UNION,
+    "union+full": [*UNION, "reducer.full_until_controller=true"],
+}
 
 
-def run() -> int:
+def run(rule: str, envs: list[str]) -> int:
     status = 0
-    for env in SPEC["envs"]:
-        print(f"union on {env} with distractors", flush=True)
+    for env in envs:
+        print(f"{rule} on {env} with distractors", flush=True)
         command = [
             sys.executable,
             "-m",
             "rwdr.train",
             "task=gym",
             f"task.id={env}",
-            *RULE,
+            *RULES[rule],
             f"task.episodes={SPEC['episodes']}",
             f"iterations={SPEC['iterations']}",
             f"eval.episodes={SPEC['eval_episodes']}",
@@ -58,48 +66,90 @@ def run() -> int:
             "resume=true",
             "log.progress=false",
             "log.tensorboard=false",
-            f"hydra.run.dir={RUNS / env}",
+            f"hydra.run.dir={RUNS / rule / env}",
         ]
         status = subprocess.run(command, cwd=ROOT).returncode or status
     return status
 
 
-def union_scores(env: str) -> dict[int, float]:
+def rule_scores(rule: str, env: str) -> dict[int, float]:
     scores = {}
-    for summary in sorted((RUNS / env).glob("seed=*/summary.json")):
+    for summary in sorted((RUNS / rule / env).glob("seed=*/summary.json")):
         data = json.loads(summary.read_text())
         scores[int(summary.parent.name.split("=")[1])] = float(data["final_eval_return"])
     return scores
 
 
+def worst_fall(folders: list[Path]) -> float:
+    """The largest fall of a batch's training return after iteration ``AFTER`` below the best
+    batch before it, as a fraction of the run's gain (its best batch over its first; 1: a fall
+    as large as all it gained), the worst of the trials in ``folders``."""
+    falls = []
+    for folder in folders:
+        with open(folder / "metrics.csv") as f:
+            train = [float(r["train_return"]) for r in csv.DictReader(f) if r["iteration"] != "0"]
+        gain = max(train) - train[0]
+        if gain > 0:
+            falls += [(max(train[:i]) - train[i]) / gain for i in range(AFTER, len(train))]
+    return max(falls, default=float("nan"))
+
+
+def trial_folders(method: str, env: str) -> list[Path]:
+    """The finished trials of a benchmark method (none, rwpca) or of one of ``RULES``."""
+    root = RUNS / method / env if method in RULES else BENCHMARK_RUNS / env / method / "seeds=0-4"
+    return sorted(summary.parent for summary in root.glob("seed=*/summary.json"))
+
+
 def report() -> str:
     from rwdr.report.metrics import iqm, probability_of_improvement
 
+    rules = [rule for rule in RULES if (RUNS / rule).is_dir()]
+    described = "; ".join(f"`rwpca ({rule})` is `{' '.join(RULES[rule][1:])}`" for rule in rules)
     lines = [
         "IQM of the final noise-free return over 5 seeds with distractors ("
         "task.distractors.dims=60), 50 iterations of 10 episodes. `none` and `rwpca (threshold)` "
-        "are the Gymnasium benchmark's runs (docs/results/gym_benchmark/); `rwpca (union)` is "
-        "`reducer.dims_rule=union reducer.controller_share=0.95`. Generated by "
+        f"are the Gymnasium benchmark's runs (docs/results/gym_benchmark/); {described}. "
+        "P(x > none): the probability that a seed of x beats a seed of none. Generated by "
         "`.venv/bin/python experiments/gym_distractors_union.py report`.",
         "",
-        "| env | none | rwpca (threshold) | rwpca (union) | P(union > none) | "
-        "P(union > threshold) | union >= none? |",
-        "|---|---|---|---|---|---|---|",
+        "| env | none | rwpca (threshold) | "
+        + " | ".join(f"rwpca ({rule}) | P({rule} > none) | {rule} >= none?" for rule in rules)
+        + " |",
+        "|---|---|---|" + "---|---|---|" * len(rules),
     ]
     for env in SPEC["envs"]:
         benchmark = read_final_scores(BENCHMARK / env / "final_scores.csv")
         none = np.array(list(benchmark.get("none", {}).values()))
         threshold = np.array(list(benchmark.get("rwpca", {}).values()))
-        union = np.array(list(union_scores(env).values()))
-        if not (none.size and threshold.size and union.size):
-            lines.append(f"| {env} | (runs missing) | | | | | |")
-            continue
-        p_none = probability_of_improvement(union, none)
-        p_threshold = probability_of_improvement(union, threshold)
-        lines.append(
-            f"| {env} | {iqm(none):.4g} | {iqm(threshold):.4g} | {iqm(union):.4g} | "
-            f"{p_none:.2f} | {p_threshold:.2f} | {'yes' if iqm(union) >= iqm(none) else 'no'} |"
-        )
+        cells = [env, f"{iqm(none):.4g}" if none.size else "-"]
+        cells.append(f"{iqm(threshold):.4g}" if threshold.size else "-")
+        for rule in rules:
+            scores = np.array(list(rule_scores(rule, env).values()))
+            if not (none.size and scores.size):
+                cells += ["(runs missing)", "", ""]
+                continue
+            partial = " (partial)" if scores.size < SPEC["seeds"] else ""
+            at_least = "yes" if iqm(scores) >= iqm(none) else "no"
+            cells += [
+                f"{iqm(scores):.4g}{partial}",
+                f"{probability_of_improvement(scores, none):.2f}",
+                at_least,
+            ]
+        lines.append("| " + " | ".join(cells) + " |")
+    methods = {"none": "none", "rwpca (threshold)": "rwpca"} | {f"rwpca ({r})": r for r in rules}
+    lines += [
+        "",
+        f"Worst fall: the largest fall of a training batch's return after iteration {AFTER} "
+        "below the best batch before it, as a fraction of the run's gain (its best batch over "
+        "its first; 1 = a fall as large as all it gained), worst of the 5 seeds. Batches are "
+        "10 noisy episodes, so where a run gains little this is mostly noise.",
+        "",
+        "| env | " + " | ".join(methods) + " |",
+        "|---|" + "---|" * len(methods),
+    ]
+    for env in SPEC["envs"]:
+        falls = [worst_fall(trial_folders(method, env)) for method in methods.values()]
+        lines.append(f"| {env} | " + " | ".join(f"{fall:.2f}" for fall in falls) + " |")
     text = "\n".join(lines) + "\n"
     (OUT / "table.md").write_text(text)
     return text
@@ -108,10 +158,12 @@ def report() -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("command", choices=["run", "report"])
+    parser.add_argument("--rule", choices=list(RULES), default="union")
+    parser.add_argument("--envs", nargs="+", choices=SPEC["envs"], default=SPEC["envs"])
     args = parser.parse_args()
     OUT.mkdir(parents=True, exist_ok=True)
     if args.command == "run":
-        return run()
+        return run(args.rule, args.envs)
     print(report(), end="")
     return 0
 
