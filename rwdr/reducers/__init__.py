@@ -16,8 +16,10 @@ the first fit every reducer is the identity, ``n_components == n_features`` (Alg
 Eigen-decompositions run in float64; outputs have the input's floating dtype.
 
 Modules: ``base`` (checks, covariances, the eigenproblem and dimension rules, the identity),
-``pca`` (PCA, rwPCA, pre-PCA), ``kernel`` (kernel rwPCA), ``cmi`` (CMI selection); this package
-adds :class:`Standardized` and the factory :func:`make_reducer`, and re-exports the rest.
+``pca`` (PCA, rwPCA, pre-PCA), ``kernel`` (kernel rwPCA), ``cmi`` (the CMI selector), with its
+information estimators (``information``, ``sparse_information``) and greedy selection (``cmim``);
+this package adds :class:`Standardized` and the factory :func:`make_reducer`, and re-exports the
+rest.
 """
 
 from __future__ import annotations
@@ -51,10 +53,10 @@ from rwdr.reducers.base import (
     weighted_covariance,
     weighted_mean,
 )
-from rwdr.reducers.cmi import (
-    CMISelector,
+from rwdr.reducers.cmi import CMISelector
+from rwdr.reducers.cmim import cmim_select
+from rwdr.reducers.information import (
     ConditionalInformationTable,
-    cmim_select,
     conditional_mutual_information_from_counts,
     marginal_information,
     mutual_information_from_counts,
