@@ -35,17 +35,11 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 from threadpoolctl import threadpool_limits
 
-from rwdr.config import (
-    ADDABLE_PREFIXES,
-    ConfigError,
-    check_overrides_apply,
-    conf_dir,
-    register_configs,
-    validate,
-)
+from rwdr.config import ConfigError, conf_dir, register_configs
 from rwdr.errors import ERROR_FILE, one_line
 from rwdr.runfolder import run_accepted, settle_hydra_files
 from rwdr.runlock import RunFolderLock
+from rwdr.validation import ADDABLE_PREFIXES, check_overrides_apply, validate
 
 # config groups whose value, given as a string, picks an option (a dict sets its keys)
 GROUPS = ("task", "reducer", "algo", "baseline")

@@ -37,13 +37,7 @@ from rwdr.builders import (
     seed_everything,
 )
 from rwdr.checkpoint import last_checkpoint_note
-from rwdr.config import (
-    check_overrides_apply,
-    command_line_overrides,
-    conf_dir,
-    register_configs,
-    validate,
-)
+from rwdr.config import conf_dir, register_configs
 from rwdr.errors import ERROR_FILE, report_config_errors
 from rwdr.hooks import restore_or_evaluate_start, run_summary
 from rwdr.job import Interrupted, interrupts_as_exceptions, run_job
@@ -67,6 +61,7 @@ from rwdr.lockstep import (
 from rwdr.recorder import open_run_outputs, progress_bar, write_summary
 from rwdr.runfolder import accept_run, replace_file, settle_hydra_files
 from rwdr.tasks import Task, make_task
+from rwdr.validation import check_overrides_apply, command_line_overrides, validate
 
 __all__ = ["Interrupted", "cli", "main", "run", "run_trials"]
 

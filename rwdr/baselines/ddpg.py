@@ -67,11 +67,12 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
 from rwdr.baselines import TRANSITION_KEYS
 from rwdr.builders import seed_everything
-from rwdr.config import ConfigError, command_line_overrides
+from rwdr.config import ConfigError
 from rwdr.lockstep import TrialFolder, lockstep_seed, trial_config  # noqa: F401 (experiments/)
 from rwdr.recorder import namespaced_scalars
 from rwdr.refit import first_episode_mask
 from rwdr.tasks import Task
+from rwdr.validation import command_line_overrides
 
 # Lillicrap et al. (2016), Sec. 7: final layers of actor and critic U[-3e-3, 3e-3], "to ensure the
 # initial outputs for the policy and value estimates were near zero". Not in BaselineConf.
