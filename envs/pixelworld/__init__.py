@@ -19,14 +19,14 @@ from rwdr.envs.pixelworld.dynamics import (
 )
 from rwdr.envs.pixelworld.env import PixelWorldGymEnv, image_to_rgb
 
-__all__ = [
-    "PixelWorldDynamics",
+__all__ = [  # by module: batched, dynamics, env
     "PixelWorldEnv",
-    "PixelWorldGymEnv",
+    "PixelWorldDynamics",
     "PixelWorldParams",
     "PixelWorldState",
     "StepResult",
     "block_normal",
-    "image_to_rgb",
     "row_seeds",
+    "PixelWorldGymEnv",
+    "image_to_rgb",
 ]

@@ -24,34 +24,20 @@ from rwdr.reducers.base import (
 )
 from rwdr.reducers.cmim import cmim_select, single_intra_op_thread
 from rwdr.reducers.information import (
-    ConditionalInformationTable,
-    conditional_mutual_information_from_counts,
-    marginal_information,
     mutual_information_from_counts,
     quantile_bin_codes,
     uniform_bin_codes,
 )
-from rwdr.reducers.sparse_information import (
-    SPARSE_FRACTION_LIMIT,
-    SparseCodes,
-    SparseConditionalInformation,
-)
+from rwdr.reducers.sparse_information import SparseCodes, SparseConditionalInformation
 
-# the estimators (information), the sparse counts (sparse_information) and the selection
-# (cmim) have their own modules; this one is the reducer, and re-exports their public names
+# The estimators (information), the sparse counts (sparse_information) and the selection (cmim)
+# have their own modules; this one is the reducer. The names tests/test_cmi.py reads here stay.
 __all__ = [
-    "SPARSE_FRACTION_LIMIT",
-    "TARGET_BINS",
     "CMISelector",
-    "ConditionalInformationTable",
     "SparseCodes",
     "SparseConditionalInformation",
     "cmim_select",
-    "conditional_mutual_information_from_counts",
-    "marginal_information",
     "mutual_information_from_counts",
-    "quantile_bin_codes",
-    "single_intra_op_thread",
     "uniform_bin_codes",
 ]
 
