@@ -40,6 +40,9 @@ from rwdr.tasks import make_task  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "docs/results/ddpg_budget"
 SEEDS = [0, 1, 2, 3, 4]
+# Every setting starts from the same actors (seeded as the single runs), so the untrained
+# actors' 1000-episode evaluation (row 0) is made once, in this setting's run, and shared.
+START_EVAL_IN = "0.03"
 START_RETURN = -637.0  # REPS's zero-mean start controller, Fig. 4 (docs/results/fig4_lockstep)
 
 
@@ -49,6 +52,7 @@ def overrides(ups: str, iterations: int) -> list[str]:
         f"baseline.updates_per_step={ups}",
         f"iterations={iterations}",
         "eval.every=5",
+        f"eval.at_start={str(ups == START_EVAL_IN).lower()}",
         f"trials={len(SEEDS)}",
         f"seed={SEEDS[0]}",
         "threads=1",
@@ -146,6 +150,12 @@ def report() -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
+    row0 = {
+        s: read(OUT / "runs" / f"ups_{START_EVAL_IN}" / f"seed={s}" / "metrics.csv")[0]
+        for s in SEEDS
+    }
+    start = {s: num(r["eval_return"]) for s, r in row0.items()}
+    start_coin = {s: num(r["eval_coin_rate"]) for s, r in row0.items()}
     settings = sorted((p for p in (OUT / "runs").glob("ups_*")), key=lambda p: float(p.name[4:]))
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
     (ax_it, ax_wall), (ax_coin, ax_sat) = axes
@@ -157,7 +167,9 @@ def report() -> None:
         "| Q / MC return |",
         "|" + "---|" * 17,
     ]
-    for color, run_dir in zip(plt.rcParams["axes.prop_cycle"].by_key()["color"], settings):
+    for color, run_dir in zip(
+        plt.rcParams["axes.prop_cycle"].by_key()["color"], settings, strict=False
+    ):
         ups = run_dir.name[4:]
         metrics = {s: read(run_dir / f"seed={s}" / "metrics.csv") for s in SEEDS}
         probes = read(run_dir / "probes.csv")
@@ -180,13 +192,13 @@ def report() -> None:
         for j, s in enumerate(SEEDS):
             for r in metrics[s]:
                 i = int(r["iteration"])
-                if i <= n_it and r["eval_return"] != "":
+                if 1 <= i <= n_it and r["eval_return"] != "":
                     evals.setdefault(i, [None] * len(SEEDS))[j] = num(r["eval_return"])
-                    if i == 0:
-                        p_ret[j, 0] = num(r["eval_return"])  # not 50 episodes: the run's row 0
-                        p_coin[j, 0] = num(r["eval_coin_rate"])
                 if i == n_it:
                     last[s] = r
+            # row 0, the untrained actors (1000 episodes), shared by the settings
+            evals.setdefault(0, [None] * len(SEEDS))[j] = start[s]
+            p_ret[j, 0], p_coin[j, 0] = start[s], start_coin[s]
         for r in probes:
             i, j = int(r["iteration"]), SEEDS.index(int(r["seed"]))
             if i <= n_it:
@@ -211,8 +223,8 @@ def report() -> None:
         def pmean(key, rows=pr_last):
             return np.mean([num(r[key]) for r in rows]) if rows else math.nan
 
-        updates = np.mean([num(r["updates"]) for m in metrics.values() for r in m[1:n_it + 1]])
-        upd_s = [num(r["update_seconds"]) for r in metrics[SEEDS[0]][1:n_it + 1]]
+        updates = np.mean([num(r["updates"]) for m in metrics.values() for r in m[1 : n_it + 1]])
+        upd_s = [num(r["update_seconds"]) for r in metrics[SEEDS[0]][1 : n_it + 1]]
         ms_update = 1000 * (np.sum(upd_s) - np.sum(list(probe_s.values())[:n_it]) / len(SEEDS))
         ms_update /= updates * n_it
         fin = (

@@ -3,7 +3,13 @@
 flushed), one torch thread, random minibatches: 20 warm-up updates, then the best of 3 rounds
 of UPDATES (default 300). docs/method.md, "Defaults", quotes it.
 
-    python experiments/ddpg_update_cost.py [UPDATES]
+    python experiments/ddpg_update_cost.py [UPDATES] [--hidden=W1,W2] [--flops]
+
+``--hidden=8,8``: networks that far narrower, so that what is left of an update's time is its fixed
+cost (Python, vmap, TorchRL's calls, kernel launches), which a faster device does not remove.
+``--flops``: also count one update's floating-point operations (torch.utils.flop_counter: the
+matrix products forward and backward, 2 per multiply-add; Adam, the soft update and the
+elementwise ops are not counted) per trial, as the GPU estimate of docs/results/ddpg_budget uses.
 """
 
 import sys
@@ -24,7 +30,11 @@ register_configs()
 conf = str(Path(__file__).resolve().parents[1] / "conf")
 with initialize_config_dir(config_dir=conf, version_base="1.3"):
     cfg = compose("config", overrides=["baseline=ddpg"])
-updates = int(sys.argv[1]) if len(sys.argv) > 1 else 300
+args = [a for a in sys.argv[1:] if not a.startswith("--")]
+flags = dict(a[2:].partition("=")[::2] for a in sys.argv[1:] if a.startswith("--"))
+updates = int(args[0]) if args else 300
+if "hidden" in flags:
+    cfg.baseline.hidden = [int(w) for w in flags["hidden"].split(",")]
 task = make_task(cfg.task, torch.device("cpu"))
 spec = task.make_env(1, 0).action_spec_unbatched
 n, f = cfg.baseline.batch_size, task.n_features
@@ -58,3 +68,24 @@ for trials in (1, 5):
             learner.update(batches[i % 20], [True] * trials)
         rounds.append(1000 * (time.perf_counter() - start) / updates / trials)
     print(f"K={trials}: {min(rounds):.2f} ms per update per trial (rounds {rounds})", flush=True)
+    if "flops" in flags:
+        # flop_counter's own mode tracks modules, which tensordict's modules refuse: its
+        # per-op formulas, counted by a plain dispatch mode
+        from torch.utils._python_dispatch import TorchDispatchMode
+        from torch.utils.flop_counter import flop_registry
+
+        class Flops(TorchDispatchMode):
+            total = 0
+
+            def __torch_dispatch__(self, func, types, fargs=(), kwargs=None):
+                out = func(*fargs, **(kwargs or {}))
+                count = flop_registry.get(func._overloadpacket)
+                if count is not None:  # the registry's formulas take the tensors' shapes
+                    Flops.total += count(*fargs, **(kwargs or {}), out_val=out)
+                return out
+
+        with Flops():
+            learner.update(batches[0], [True] * trials)
+        counter = Flops
+        per_trial = counter.total / trials
+        print(f"K={trials}: {per_trial / 1e9:.3f} GFLOP per update per trial (matmuls)", flush=True)
