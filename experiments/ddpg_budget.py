@@ -43,6 +43,7 @@ SEEDS = [0, 1, 2, 3, 4]
 # Every setting starts from the same actors (seeded as the single runs), so the untrained
 # actors' 1000-episode evaluation (row 0) is made once, in this setting's run, and shared.
 START_EVAL_IN = "0.03"
+FIG4 = ROOT / "docs/results/fig4_lockstep/runs/ddpg/seeds=0-4"  # 0.03, 50 iterations
 START_RETURN = -637.0  # REPS's zero-mean start controller, Fig. 4 (docs/results/fig4_lockstep)
 
 
@@ -143,6 +144,66 @@ def num(x):
     return float(x) if x not in ("", None) else math.nan
 
 
+def setting(run_dir: Path, start: dict[int, dict]) -> dict | None:
+    """One setting's curves: per seed and iteration the noise-free return and coin rate (50
+    episodes from probes.csv; row 0 the shared 1000-episode start), saturation, the
+    1000-episode evaluations, lockstep wall time (probes out) and the last metrics rows."""
+    import numpy as np
+
+    metrics = {s: read(run_dir / f"seed={s}" / "metrics.csv") for s in SEEDS}
+    n_it = min(max((int(r["iteration"]) for r in m), default=0) for m in metrics.values())
+    if n_it == 0:
+        return None
+    probes = read(run_dir / "probes.csv")
+    probe_s = {int(r["iteration"]): num(r["probe_seconds"]) for r in probes}
+    shape = (len(SEEDS), n_it + 1)
+    out = {
+        "n_it": n_it,
+        "done": sum((run_dir / f"seed={s}" / "summary.json").exists() for s in SEEDS),
+        "ret": np.full(shape, np.nan),
+        "coin": np.full(shape, np.nan),
+        "sat": np.full(shape, np.nan),
+        "evals": {0: [num(start[s]["eval_return"]) for s in SEEDS]},
+        "last": {},
+        "probes": [r for r in probes if int(r["iteration"]) == n_it],
+    }
+    for j, s in enumerate(SEEDS):
+        out["ret"][j, 0] = num(start[s]["eval_return"])
+        out["coin"][j, 0] = num(start[s]["eval_coin_rate"])
+        for r in metrics[s]:
+            i = int(r["iteration"])
+            if 1 <= i <= n_it and r["eval_return"] != "":
+                out["evals"].setdefault(i, [math.nan] * len(SEEDS))[j] = num(r["eval_return"])
+            if i == n_it:
+                out["last"][s] = r
+    for r in probes:
+        i, j = int(r["iteration"]), SEEDS.index(int(r["seed"]))
+        if i <= n_it:
+            out["ret"][j, i], out["coin"][j, i] = (
+                num(r["eval50_return"]),
+                num(r["eval50_coin_rate"]),
+            )
+            out["sat"][j, i] = num(r["saturation"])
+    rows = [r for r in metrics[SEEDS[0]] if 1 <= int(r["iteration"]) <= n_it]
+    # a trial's columns hold 1/K of the lockstep's time; the probes (inside it) taken out
+    out["it_s"] = [
+        len(SEEDS) * num(r["seconds"]) - probe_s.get(int(r["iteration"]), 0) for r in rows
+    ]
+    out["wall"] = np.concatenate([[0.0], np.cumsum(out["it_s"])])
+    out["updates"] = np.mean([num(r["updates"]) for m in metrics.values() for r in m[1 : n_it + 1]])
+    update_s = sum(num(r["update_seconds"]) for r in rows) * len(SEEDS)
+    update_s -= sum(probe_s.get(int(r["iteration"]), 0) for r in rows)
+    out["ms_update"] = 1000 * update_s / len(SEEDS) / (out["updates"] * n_it)
+    return out
+
+
+def mean_std(x) -> str:
+    import numpy as np
+
+    x = np.asarray(x, float)
+    return f"{x.mean():.0f} ± {x.std():.0f}"
+
+
 def report() -> None:
     import matplotlib
 
@@ -150,111 +211,108 @@ def report() -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    row0 = {
-        s: read(OUT / "runs" / f"ups_{START_EVAL_IN}" / f"seed={s}" / "metrics.csv")[0]
-        for s in SEEDS
-    }
-    start = {s: num(r["eval_return"]) for s, r in row0.items()}
-    start_coin = {s: num(r["eval_coin_rate"]) for s, r in row0.items()}
-    settings = sorted((p for p in (OUT / "runs").glob("ups_*")), key=lambda p: float(p.name[4:]))
+    start_dir = OUT / "runs" / f"ups_{START_EVAL_IN}"
+    start = {s: read(start_dir / f"seed={s}" / "metrics.csv")[0] for s in SEEDS}
+    runs = {}
+    for run_dir in sorted((OUT / "runs").glob("ups_*/"), key=lambda p: float(p.name[4:])):
+        curves = setting(run_dir, start)
+        if curves is not None:
+            runs[run_dir.name[4:]] = curves
+    fig4 = {s: read(FIG4 / f"seed={s}" / "metrics.csv") for s in SEEDS}
+    common = min(c["n_it"] for c in runs.values())
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
     (ax_it, ax_wall), (ax_coin, ax_sat) = axes
     lines = [
-        "| updates a step | updates an iteration (a trial) | iterations | finished | "
-        "start eval | final eval (1000 ep.) mean ± std | IQM | min / max | best eval mean ± std "
-        "| final delivery | final coin | s an iteration (5 trials) | ms an update a trial "
-        "| saturation (last) | action std across states | dQ/da sign agreement "
-        "| Q / MC return |",
-        "|" + "---|" * 17,
+        f"| updates a step | updates an iteration (a trial) | iterations | finished "
+        f"| eval (50 ep.) at iteration {common} | final eval (1000 ep.): iteration, mean ± std "
+        "| IQM | min / max | final delivery | final coin | s an iteration (5 trials) "
+        "| ms an update a trial | saturation | action std across states "
+        "| dQ/da sign agreement | Q / MC return |",
+        "|" + "---|" * 16,
     ]
-    for color, run_dir in zip(
-        plt.rcParams["axes.prop_cycle"].by_key()["color"], settings, strict=False
-    ):
-        ups = run_dir.name[4:]
-        metrics = {s: read(run_dir / f"seed={s}" / "metrics.csv") for s in SEEDS}
-        probes = read(run_dir / "probes.csv")
-        done = sum((run_dir / f"seed={s}" / "summary.json").exists() for s in SEEDS)
-        n_it = min(max((int(r["iteration"]) for r in m), default=0) for m in metrics.values())
-        if n_it == 0:
-            continue
-        probe_s = {int(r["iteration"]): num(r["probe_seconds"]) for r in probes}
-        # lockstep wall time of each iteration: K trials' shares, the probes taken out
-        it_s = [
-            len(SEEDS) * num(r["seconds"]) - probe_s.get(int(r["iteration"]), 0.0)
-            for r in metrics[SEEDS[0]]
-            if 1 <= int(r["iteration"]) <= n_it
-        ]
-        wall = np.concatenate([[0.0], np.cumsum(it_s)]) / 60
-        p_ret = np.full((len(SEEDS), n_it + 1), np.nan)
-        p_coin, p_sat = p_ret.copy(), p_ret.copy()
-        evals = {}  # iteration -> [5] 1000-episode eval returns
-        last = {}
-        for j, s in enumerate(SEEDS):
-            for r in metrics[s]:
-                i = int(r["iteration"])
-                if 1 <= i <= n_it and r["eval_return"] != "":
-                    evals.setdefault(i, [None] * len(SEEDS))[j] = num(r["eval_return"])
-                if i == n_it:
-                    last[s] = r
-            # row 0, the untrained actors (1000 episodes), shared by the settings
-            evals.setdefault(0, [None] * len(SEEDS))[j] = start[s]
-            p_ret[j, 0], p_coin[j, 0] = start[s], start_coin[s]
-        for r in probes:
-            i, j = int(r["iteration"]), SEEDS.index(int(r["seed"]))
-            if i <= n_it:
-                p_ret[j, i], p_coin[j, i] = num(r["eval50_return"]), num(r["eval50_coin_rate"])
-                p_sat[j, i] = num(r["saturation"])
-        its = np.arange(n_it + 1)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for color, (ups, c) in zip(colors, runs.items(), strict=False):
+        n_it, its = c["n_it"], np.arange(c["n_it"] + 1)
         label = f"{ups} updates a step"
-        for ax, x, y in ((ax_it, its, p_ret), (ax_wall, wall, p_ret), (ax_coin, its, p_coin)):
+        wall = c["wall"] / 60
+        for ax, x, y in (
+            (ax_it, its, c["ret"]),
+            (ax_wall, wall, c["ret"]),
+            (ax_coin, its, c["coin"]),
+            (ax_sat, its, c["sat"]),
+        ):
+            x, y = (x[1:], y[:, 1:]) if ax is ax_sat else (x, y)
             ax.plot(x, y.T, color=color, lw=0.5, alpha=0.5)
             ax.plot(x, np.nanmean(y, 0), color=color, lw=2, label=label)
-        ax_sat.plot(its[1:], p_sat[:, 1:].T, color=color, lw=0.5, alpha=0.5)
-        ax_sat.plot(its[1:], np.nanmean(p_sat[:, 1:], 0), color=color, lw=2, label=label)
-        ev_its = sorted(i for i, v in evals.items() if None not in v)
+        ev = sorted(c["evals"])
         for ax, x in ((ax_it, its), (ax_wall, wall)):
-            ax.plot(
-                [x[i] for i in ev_its], [np.mean(evals[i]) for i in ev_its], "o", color=color, ms=6
-            )
-        final = np.array(evals[ev_its[-1]]) if ev_its and ev_its[-1] == n_it else None
-        best = np.max([evals[i] for i in ev_its if i > 0], 0) if len(ev_its) > 1 else None
-        pr_last = [r for r in probes if int(r["iteration"]) == n_it]
+            ax.plot([x[i] for i in ev], [np.mean(c["evals"][i]) for i in ev], "o", color=color)
+        final = np.array(c["evals"][ev[-1]]) if ev[-1] == n_it else None
+        last, pr = c["last"], c["probes"]
 
-        def pmean(key, rows=pr_last):
+        def pmean(key, rows=pr):
             return np.mean([num(r[key]) for r in rows]) if rows else math.nan
 
-        updates = np.mean([num(r["updates"]) for m in metrics.values() for r in m[1 : n_it + 1]])
-        upd_s = [num(r["update_seconds"]) for r in metrics[SEEDS[0]][1 : n_it + 1]]
-        ms_update = 1000 * (np.sum(upd_s) - np.sum(list(probe_s.values())[:n_it]) / len(SEEDS))
-        ms_update /= updates * n_it
+        def lmean(key, rows=last):
+            return np.mean([num(r[key]) for r in rows.values()])
+
         fin = (
-            f"{final.mean():.0f} ± {final.std():.0f} | {iqm(final.tolist()):.0f} "
-            f"| {final.min():.0f} / {final.max():.0f}"
+            f"{n_it}: {mean_std(final)} | {iqm(final.tolist()):.0f} "
+            f"| {final.min():.0f} / {final.max():.0f} "
+            f"| {lmean('eval_delivery_rate'):.2f} | {lmean('eval_coin_rate'):.2f}"
             if final is not None
-            else "n/a | n/a | n/a"
+            else "none (partial) | | | | "
         )
         lines.append(
-            f"| {ups} | {updates:.0f} | {n_it} | {done}/{len(SEEDS)} "
-            f"| {np.mean(evals[0]):.0f} | {fin} "
-            f"| {best.mean():.0f} ± {best.std():.0f} "
-            f"| {np.mean([num(r['eval_delivery_rate']) for r in last.values()]):.2f} "
-            f"| {np.mean([num(r['eval_coin_rate']) for r in last.values()]):.2f} "
-            f"| {np.mean(it_s):.0f} | {ms_update:.1f} "
+            f"| {ups} | {c['updates']:.0f} | {n_it} | {c['done']}/{len(SEEDS)} "
+            f"| {mean_std(c['ret'][:, common])} | {fin} "
+            f"| {np.mean(c['it_s']):.0f} | {c['ms_update']:.1f} "
             f"| {pmean('saturation'):.2f} | {pmean('unit_std'):.3f} | {pmean('dqda_sign'):.2f} "
-            f"| {np.mean([num(r['q_pred']) for r in last.values()]):.1f} / "
-            f"{np.mean([num(r['discounted_return']) for r in last.values()]):.1f} |"
+            f"| {lmean('q_pred'):.1f} / {lmean('discounted_return'):.1f} |"
         )
+    # Fig. 4's DDPG run of seeds 0-4 (the same trials at 0.03, to float32 rounding): 50 iterations
+    ev = [int(r["iteration"]) for r in fig4[SEEDS[0]] if r["eval_return"] != ""]
+    f4 = np.array(
+        [[num(r["eval_return"]) for r in fig4[s] if r["eval_return"] != ""] for s in SEEDS]
+    )
+    f4_coin = [[num(r["eval_coin_rate"]) for r in fig4[s] if r["eval_return"] != ""] for s in SEEDS]
+    f4_s = [len(SEEDS) * num(r["seconds"]) for r in fig4[SEEDS[0]][1:]]
+    f4_wall = np.concatenate([[0.0], np.cumsum(f4_s)])[ev] / 60
+    label = "0.03, Fig. 4's run of seeds 0-4 (1000 ep.)"
+    for ax, x, y in ((ax_it, ev, f4), (ax_wall, f4_wall, f4), (ax_coin, ev, np.array(f4_coin))):
+        ax.plot(x, y.T, color="k", lw=0.5, alpha=0.4, ls="--")
+        ax.plot(x, y.mean(0), color="k", lw=1.5, ls="--", marker="o", ms=3, label=label)
+    f4_last = {s: fig4[s][-1] for s in SEEDS}
+    f4_updates = np.mean([num(r["updates"]) for m in fig4.values() for r in m[1:]])
+    f4_ms = 1000 * sum(num(r["update_seconds"]) for r in fig4[SEEDS[0]][1:])
+    f4_ms /= f4_updates * (len(fig4[SEEDS[0]]) - 1)
+
+    def f4_mean(key):
+        return np.mean([num(r[key]) for r in f4_last.values()])
+
+    lines.append(
+        f"| 0.03 (Fig. 4's run of seeds 0-4) | {f4_updates:.0f} | {ev[-1]} | 5/5 | "
+        f"| {ev[-1]}: {mean_std(f4[:, -1])} | {iqm(f4[:, -1].tolist()):.0f} "
+        f"| {f4[:, -1].min():.0f} / {f4[:, -1].max():.0f} "
+        f"| {f4_mean('eval_delivery_rate'):.2f} | {f4_mean('eval_coin_rate'):.2f} "
+        f"| {np.mean(f4_s):.0f} | {f4_ms:.1f} | | | "
+        f"| {f4_mean('q_pred'):.1f} / {f4_mean('discounted_return'):.1f} |"
+    )
     for ax in (ax_it, ax_wall):
         ax.axhline(START_RETURN, color="gray", ls=":", lw=1)
-        ax.set(ylabel="noise-free return (lines: 50 ep., dots: 1000 ep. mean)")
-    ax_it.set(xlabel="iteration (25,000 env steps a trial)")
-    ax_wall.set(xlabel="wall time of the 5-trial lockstep run (min, one core, shared machine)")
-    ax_coin.set(xlabel="iteration", ylabel="coin rate (50 ep.)", ylim=(-0.02, 1.02))
+        ax.set(ylabel="noise-free return (lines: 50 ep.; dots: 1000 ep.)")
+    ax_it.set(xlabel="iteration (25,000 env steps a trial)", xlim=(-0.3, 10.3))
+    ax_wall.set(xlabel="wall time of the 5-trial lockstep run (min, log)", xscale="log")
+    ax_coin.set(xlabel="iteration", ylabel="coin rate", ylim=(-0.02, 1.02), xlim=(-0.3, 10.3))
     ax_sat.set(
         xlabel="iteration", ylabel="actor saturation (|unit action| > 0.99)", ylim=(-0.02, 1.02)
     )
-    ax_it.legend(fontsize=8)
-    fig.suptitle("DDPG on pixelworld, 5 seeds in lockstep: thin = seed, thick = mean", fontsize=10)
+    ax_it.legend(fontsize=7)
+    fig.suptitle(
+        "DDPG on pixelworld, seeds 0-4 in lockstep: thin = seed, thick = mean; "
+        f"dotted: the REPS start's {START_RETURN:.0f}",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(OUT / "curves.png", dpi=110)
     (OUT / "table.md").write_text("\n".join(lines) + "\n")

@@ -3,10 +3,11 @@
 flushed), one torch thread, random minibatches: 20 warm-up updates, then the best of 3 rounds
 of UPDATES (default 300). docs/method.md, "Defaults", quotes it.
 
-    python experiments/ddpg_update_cost.py [UPDATES] [--hidden=W1,W2] [--flops]
+    python experiments/ddpg_update_cost.py [UPDATES] [--hidden=W1,W2] [--trials=1,5] [--flops]
 
 ``--hidden=8,8``: networks that far narrower, so that what is left of an update's time is its fixed
 cost (Python, vmap, TorchRL's calls, kernel launches), which a faster device does not remove.
+``--trials=1,5,20``: the lockstep sizes to time (default 1 and 5).
 ``--flops``: also count one update's floating-point operations (torch.utils.flop_counter: the
 matrix products forward and backward, 2 per multiply-add; Adam, the soft update and the
 elementwise ops are not counted) per trial, as the GPU estimate of docs/results/ddpg_budget uses.
@@ -38,7 +39,7 @@ if "hidden" in flags:
 task = make_task(cfg.task, torch.device("cpu"))
 spec = task.make_env(1, 0).action_spec_unbatched
 n, f = cfg.baseline.batch_size, task.n_features
-for trials in (1, 5):
+for trials in [int(k) for k in flags.get("trials", "1,5").split(",")]:
     learner = make_lockstep_learner(cfg.baseline, list(range(trials)), f, spec, torch.device("cpu"))
 
     def batch(trials: int, g: torch.Generator) -> TensorDict:
