@@ -225,10 +225,11 @@ def report() -> None:
     lines = [
         f"| updates a step | updates an iteration (a trial) | iterations | finished "
         f"| eval (50 ep.) at iteration {common} | final eval (1000 ep.): iteration, mean ± std "
-        "| IQM | min / max | final delivery | final coin | s an iteration (5 trials) "
+        "| IQM | min / max | best eval (50 ep.), iterations 1-n | best eval (1000 ep.) "
+        "| final delivery | final coin | s an iteration (5 trials) "
         "| ms an update a trial | saturation | action std across states "
         "| dQ/da sign agreement | Q / MC return |",
-        "|" + "---|" * 16,
+        "|" + "---|" * 18,
     ]
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for color, (ups, c) in zip(colors, runs.items(), strict=False):
@@ -259,9 +260,11 @@ def report() -> None:
         fin = (
             f"{n_it}: {mean_std(final)} | {iqm(final.tolist()):.0f} "
             f"| {final.min():.0f} / {final.max():.0f} "
+            f"| {mean_std(np.nanmax(c['ret'][:, 1:], 1))} "
+            f"| {mean_std(np.max([c['evals'][i] for i in ev if i > 0], 0))} "
             f"| {lmean('eval_delivery_rate'):.2f} | {lmean('eval_coin_rate'):.2f}"
             if final is not None
-            else "none (partial) | | | | "
+            else f"none (partial) | | | {mean_std(np.nanmax(c['ret'][:, 1:], 1))} | | | "
         )
         lines.append(
             f"| {ups} | {c['updates']:.0f} | {n_it} | {c['done']}/{len(SEEDS)} "
@@ -293,7 +296,7 @@ def report() -> None:
     lines.append(
         f"| 0.03 (Fig. 4's run of seeds 0-4) | {f4_updates:.0f} | {ev[-1]} | 5/5 | "
         f"| {ev[-1]}: {mean_std(f4[:, -1])} | {iqm(f4[:, -1].tolist()):.0f} "
-        f"| {f4[:, -1].min():.0f} / {f4[:, -1].max():.0f} "
+        f"| {f4[:, -1].min():.0f} / {f4[:, -1].max():.0f} | | {mean_std(f4[:, 1:].max(1))} "
         f"| {f4_mean('eval_delivery_rate'):.2f} | {f4_mean('eval_coin_rate'):.2f} "
         f"| {np.mean(f4_s):.0f} | {f4_ms:.1f} | | | "
         f"| {f4_mean('q_pred'):.1f} / {f4_mean('discounted_return'):.1f} |"
@@ -302,12 +305,15 @@ def report() -> None:
         ax.axhline(START_RETURN, color="gray", ls=":", lw=1)
         ax.set(ylabel="noise-free return (lines: 50 ep.; dots: 1000 ep.)")
     ax_it.set(xlabel="iteration (25,000 env steps a trial)", xlim=(-0.3, 10.3))
-    ax_wall.set(xlabel="wall time of the 5-trial lockstep run (min, log)", xscale="log")
+    ax_wall.set(xlabel="wall time of the 5-trial lockstep run (min; machine load differs by run)")
     ax_coin.set(xlabel="iteration", ylabel="coin rate", ylim=(-0.02, 1.02), xlim=(-0.3, 10.3))
     ax_sat.set(
-        xlabel="iteration", ylabel="actor saturation (|unit action| > 0.99)", ylim=(-0.02, 1.02)
+        xlabel="iteration",
+        ylabel="actor saturation (|unit action| > 0.99)",
+        ylim=(-0.02, 1.02),
+        xlim=(-0.3, 10.3),
     )
-    ax_it.legend(fontsize=7)
+    ax_it.legend(fontsize=7, loc="lower right")
     fig.suptitle(
         "DDPG on pixelworld, seeds 0-4 in lockstep: thin = seed, thick = mean; "
         f"dotted: the REPS start's {START_RETURN:.0f}",

@@ -62,13 +62,16 @@ for trials in [int(k) for k in flags.get("trials", "1,5").split(",")]:
     batches = [batch(trials, g) for _ in range(20)]
     for b in batches:
         learner.update(b, [True] * trials)
-    rounds = []
+    rounds, cpu = [], []
     for _ in range(3):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         for i in range(updates):
             learner.update(batches[i % 20], [True] * trials)
         rounds.append(1000 * (time.perf_counter() - start) / updates / trials)
+        cpu.append(1000 * (time.process_time() - start_cpu) / updates / trials)
     print(f"K={trials}: {min(rounds):.2f} ms per update per trial (rounds {rounds})", flush=True)
+    # the process's own CPU time: what the update costs a core, whatever else loads the machine
+    print(f"K={trials}: {min(cpu):.2f} ms CPU time per update per trial (rounds {cpu})", flush=True)
     if "flops" in flags:
         # flop_counter's own mode tracks modules, which tensordict's modules refuse: its
         # per-op formulas, counted by a plain dispatch mode
