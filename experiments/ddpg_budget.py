@@ -32,7 +32,7 @@ torch.set_num_threads(1)
 from ddpg_diagnosis import EVAL_EPISODES, PROBE_STATES, config, iqm, probe  # noqa: E402
 
 from rwdr import train  # noqa: E402
-from rwdr.baselines import ddpg  # noqa: E402
+from rwdr.baselines import ddpg_lockstep  # noqa: E402
 from rwdr.builders import EVAL_SEED_OFFSET  # noqa: E402
 from rwdr.evaluate import evaluate_trials  # noqa: E402
 from rwdr.tasks import make_task  # noqa: E402
@@ -73,7 +73,7 @@ def install_probes(cfg, path: Path) -> None:
     index = torch.randperm(frames, generator=torch.Generator().manual_seed(0))[:PROBE_STATES]
     blocks, state = [], {"iteration": 0, "clock": None, "writer": None}
     f = path.open("w", newline="")
-    build, batch_of = ddpg.make_lockstep_learner, ddpg.episode_batch
+    build, batch_of = ddpg_lockstep.make_lockstep_learner, ddpg_lockstep.episode_batch
 
     def episode_batch(block, *args, **kwargs):
         blocks.append(block.get("observation").reshape(frames, -1)[index])
@@ -120,8 +120,9 @@ def install_probes(cfg, path: Path) -> None:
         learner.train = trained
         return learner
 
-    ddpg.make_lockstep_learner = make_lockstep_learner
-    ddpg.episode_batch = episode_batch
+    # the names the DDPG lockstep loop calls (rwdr.baselines.ddpg_lockstep)
+    ddpg_lockstep.make_lockstep_learner = make_lockstep_learner
+    ddpg_lockstep.episode_batch = episode_batch
 
 
 def run(ups: str, iterations: int) -> None:

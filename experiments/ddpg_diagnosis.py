@@ -7,7 +7,7 @@ rwdr/baselines/ddpg.py: TorchRL's DDPGLoss / SoftUpdate / OU module, K trials vm
     OMP_NUM_THREADS=1 .venv/bin/python experiments/ddpg_diagnosis.py run CANDIDATE [ITERATIONS]
     .venv/bin/python experiments/ddpg_diagnosis.py report      # table.md + curves.png
 
-Each iteration is the training loop of ``rwdr.baselines.ddpg.lockstep_ddpg_trials`` (collect
+Each iteration is the training loop of ``rwdr.baselines.ddpg_lockstep`` (``DDPGIteration``) (collect
 25 x 1000 steps a trial with OU noise, each row's first episode into the replay buffer,
 ``round(updates_per_step * transitions)`` updates), followed by diagnostics on that iteration's
 states (a fixed 2,000-state subsample of each trial's batch) with the updated networks:
