@@ -75,3 +75,10 @@ def with_constant_column(features: Tensor) -> Tensor:
     """``[1, features]`` for features [N, p] -> [N, p + 1] (the bias of a linear map, in the
     features' dtype and device)."""
     return torch.cat([features.new_ones(features.shape[0], 1), features], dim=1)  # p = 0 too
+
+
+def fix_signs(vectors: Tensor) -> Tensor:
+    """Flip each column so that its largest-magnitude entry is positive (deterministic)."""
+    largest = vectors.abs().argmax(dim=0)
+    signs = torch.sign(vectors[largest, torch.arange(vectors.shape[1], device=vectors.device)])
+    return vectors * torch.where(signs == 0, torch.ones_like(signs), signs)

@@ -18,7 +18,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.trainers import OptimizationStepper, Trainer
 
 from rwdr.policies import LinearGaussianHead, controller_kl
-from rwdr.reducers.base import CONTROLLER_DIMS_RULES
+from rwdr.reducers.dims_rules import CONTROLLER_DIMS_RULES
 from rwdr.trust_region import TrustRegion, whitened, whitened_means
 
 EPISODE_SELECTIONS = ("complete", "first")  # task.refit_episodes

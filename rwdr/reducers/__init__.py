@@ -29,24 +29,12 @@ import inspect
 import torch
 from torch import Tensor, nn
 
-from rwdr.linalg import as_float64, gram_matrix
+from rwdr.linalg import as_float64, fix_signs, gram_matrix
 from rwdr.reducers.base import (
-    CONTROLLER_DIMS_RULES,
-    CONTROLLER_GRAM_JITTER,
-    CONTROLLER_UNION_RIDGE,
-    DIMS_RULES,
     STANDARDIZE_MIN_STD,
     WEIGHTINGS,
     Identity,
     _Reducer,
-    carried_shares,
-    controller_dims,
-    controller_reads_nothing,
-    controller_share_dims,
-    controller_union_directions,
-    count_components,
-    explained_variance_ratios,
-    fix_signs,
     row_weighted_covariance,
     sample_covariance,
     sorted_eigh,
@@ -56,6 +44,19 @@ from rwdr.reducers.base import (
 )
 from rwdr.reducers.cmi import CMISelector
 from rwdr.reducers.cmim import cmim_select
+from rwdr.reducers.dims_rules import (
+    CONTROLLER_DIMS_RULES,
+    CONTROLLER_GRAM_JITTER,
+    CONTROLLER_UNION_RIDGE,
+    DIMS_RULES,
+    carried_shares,
+    controller_dims,
+    controller_reads_nothing,
+    controller_share_dims,
+    controller_union_directions,
+    count_components,
+    explained_variance_ratios,
+)
 from rwdr.reducers.information import (
     ConditionalInformationTable,
     conditional_mutual_information_from_counts,

@@ -8,7 +8,8 @@ import torch
 from torch import Tensor
 
 from rwdr.ranges import check_value
-from rwdr.reducers.base import BANDWIDTH, CONTROLLER_DIMS_RULES, LANDMARKS, _require_finite
+from rwdr.reducers.base import BANDWIDTH, LANDMARKS, _require_finite
+from rwdr.reducers.dims_rules import CONTROLLER_DIMS_RULES
 from rwdr.reducers.pca import ReturnWeightedPCA
 
 # --------------------------------------------------------------------------------------------

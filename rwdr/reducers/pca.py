@@ -5,11 +5,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from rwdr.linalg import column_means
 from rwdr.ranges import check_value
 from rwdr.reducers.base import (
     WEIGHTING,
     _EigenReducer,
-    column_means,
     row_weighted_covariance,
     sample_covariance,
     streamed_covariance,

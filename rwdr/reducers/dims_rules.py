@@ -1,0 +1,186 @@
+"""The dimension rules: how many reduced features a refit keeps, and which directions outside
+the leading components still carry the old controller (docs/method.md, "Dimension rules")."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from rwdr.linalg import as_float64, column_means, fix_signs, gram_matrix
+
+# relative diagonal loading of the components' Gram matrix in controller_dims: components with
+# no variance in the batch are zero columns, and the loading keeps the factor defined
+CONTROLLER_GRAM_JITTER = 1e-12
+# rows of [1, the kept features] the controller-rule LS solves are loaded by this much (relative
+# to the largest diagonal entry) in controller_union_directions: near-constant pixels would
+# otherwise turn round-off into large weights in the directions it adds
+CONTROLLER_UNION_RIDGE = 1e-9
+# full_until_controller: a controller whose whitened means vary by less than this (mean squared
+# deviation over the batch, in units of its Sigma) reads no feature; the K = 0 start gives 0
+IDLE_CONTROLLER_TOLERANCE = 1e-12
+DIMS_RULES = (
+    "threshold",
+    "monotone",
+    "controller",
+    "share",
+    "union",
+    "union_refit",
+    "hysteresis",
+    "gradual",
+)
+# the rules that read the old controller's whitened means (``fit(..., controller_means=...)``)
+CONTROLLER_DIMS_RULES = ("controller", "share", "union", "union_refit")
+# union_refit: union whose controller means also hold the new weighted-ML controller fitted on
+# the complete features (rwdr.refit), so a direction the start controller (K = 0) cannot
+# protect still enters
+
+
+def count_components(
+    eigenvalues: Tensor, explained_variance: float, eigenvalue_tolerance: float
+) -> int:
+    """Smallest n whose leading eigenvalues explain ``explained_variance`` of the total.
+
+    With ``explained_variance == 1`` it counts the eigenvalues above ``eigenvalue_tolerance``
+    times the largest (round-off never counts as variance). Always at least 1.
+    """
+    total = eigenvalues.sum()
+    if total <= 0:  # constant data or a single sample: no direction explains anything
+        return 1
+    if explained_variance >= 1.0:
+        return max(1, int((eigenvalues > eigenvalue_tolerance * eigenvalues[0]).sum()))
+    cumulative = torch.cumsum(eigenvalues, dim=0) / total
+    return min(int((cumulative < explained_variance).sum()) + 1, eigenvalues.shape[0])
+
+
+def explained_variance_ratios(eigenvalues: Tensor) -> Tensor:
+    total = eigenvalues.sum()
+    return eigenvalues / total if total > 0 else torch.zeros_like(eigenvalues)
+
+
+def _carried_prefixes(rows: Tensor, components: Tensor, controller_means: Tensor):
+    """(explained [d], total, N): the part of the centred whitened means' squared norm that
+    ``[1, rows @ components[:, :n]]`` explains, for every prefix n (one Cholesky factor of the
+    components' Gram matrix: forward substitution is Gram-Schmidt in the components' order),
+    and their total squared norm."""
+    centred = as_float64(rows) - column_means(rows)  # the constant column takes the means
+    targets = controller_means.to(torch.float64)
+    targets = targets - targets.mean(0)
+    basis = components.to(torch.float64)
+    gram = basis.T @ gram_matrix(centred) @ basis
+    jitter = CONTROLLER_GRAM_JITTER * float(gram.diagonal().max().clamp_min(1e-300))
+    factor, _ = torch.linalg.cholesky_ex(gram + jitter * torch.eye(gram.shape[0]).to(gram))
+    coordinates = torch.linalg.solve_triangular(
+        factor, basis.T @ (centred.T @ targets), upper=False
+    )
+    explained = coordinates.pow(2).sum(-1).cumsum(0)
+    return explained, targets.pow(2).sum(), rows.shape[0]
+
+
+def controller_dims(
+    rows: Tensor, components: Tensor, controller_means: Tensor, tolerance: float
+) -> int:
+    """Smallest n whose leading ``components`` [d, d] still carry the controller (the rule
+    ``dims_rule="controller"``, docs/method.md "Dimension rules").
+
+    ``controller_means`` [N, a] are the controller's means on the states of ``rows`` [N, d],
+    whitened by its Sigma. Regressed on ``[1, rows @ components[:, :n]]`` (what a controller on
+    the n reduced features can express), their residual r costs the KL
+    ``0.5 mean_i |r_i|^2``; the n returned is the smallest whose KL is within ``tolerance``
+    (``d`` if none is). All prefixes come from one Cholesky factor of the components' Gram
+    matrix: forward substitution is Gram-Schmidt in the components' order.
+    """
+    explained, total, count = _carried_prefixes(rows, components, controller_means)
+    kl = 0.5 * (total - explained) / count
+    within = (kl <= tolerance).nonzero()
+    return int(within[0]) + 1 if within.numel() else components.shape[1]
+
+
+def carried_shares(rows: Tensor, components: Tensor, controller_means: Tensor) -> Tensor:
+    """[d]: for each n, the share of the controller's mean variance over the batch that
+    ``[1, rows @ components[:, :n]]`` carries (the R^2 of the whitened means regressed on the
+    n leading reduced features; ``dims_rule="share"``). Unchanged when Sigma is scaled: the
+    whitened means scale, their share does not. All ones when the means do not vary."""
+    explained, total, _ = _carried_prefixes(rows, components, controller_means)
+    if total <= 0:
+        return torch.ones_like(explained)
+    return (explained / total).clamp(max=1.0)
+
+
+def controller_share_dims(
+    rows: Tensor, components: Tensor, controller_means: Tensor, share: float
+) -> int:
+    """Smallest n whose leading ``components`` carry at least ``share`` of the controller's
+    whitened mean variance over the batch (``dims_rule="share"``; ``d`` if none does)."""
+    within = (carried_shares(rows, components, controller_means) >= share).nonzero()
+    return int(within[0]) + 1 if within.numel() else components.shape[1]
+
+
+def controller_union_directions(
+    rows: Tensor,
+    eigenvectors: Tensor,
+    n: int,
+    controller_means: Tensor,
+    share: float,
+    max_extra: int | None = None,
+) -> Tensor:
+    """[d, e] orthonormal directions outside the n leading ``eigenvectors`` [d, d] that the
+    controller still reads (``dims_rule="union"``, docs/method.md "Dimension rules"), the fewest
+    (e <= a, the action dimension) with which ``[1, rows @ [T_n, extra]]`` carries ``share`` of
+    the controller's whitened mean variance; [d, 0] when the n leading ones already do.
+
+    The complement's coordinates are first made uncorrelated with the kept ones on the batch
+    (a Schur complement of the Gram matrix), the residual of the whitened means is regressed on
+    them (ridge ``CONTROLLER_UNION_RIDGE``), and the fitted residual's principal directions are
+    taken in the order of what they explain: with all of them the old controller's mean map is
+    expressible in the new features, so the trust region's start is feasible.
+    """
+    d = eigenvectors.shape[1]
+    basis = eigenvectors.to(torch.float64)
+    empty = basis.new_zeros(basis.shape[0], 0)
+    if n >= d or (max_extra is not None and max_extra < 1):
+        return empty
+    centred = as_float64(rows) - column_means(rows)
+    targets = controller_means.to(torch.float64)
+    targets = targets - targets.mean(0)
+    total = targets.pow(2).sum()
+    if total <= 0:
+        return empty
+    gram = basis.T @ gram_matrix(centred) @ basis  # in the eigenbasis
+    cross = basis.T @ (centred.T @ targets)  # [d, a]
+    ridge = CONTROLLER_UNION_RIDGE * float(gram.diagonal().max().clamp_min(1e-300))
+    eye = torch.eye(d, dtype=gram.dtype, device=gram.device)
+    loaded = gram + ridge * eye
+    kept, rest = slice(0, n), slice(n, d)
+    a_kk, a_kr, a_rr = loaded[kept, kept], loaded[kept, rest], loaded[rest, rest]
+    solved = torch.linalg.solve(a_kk, torch.cat([a_kr, cross[kept]], 1))
+    explained_kept = (cross[kept] * solved[:, a_kr.shape[1] :]).sum()
+    if explained_kept >= share * total:
+        return empty
+    schur = a_rr - a_kr.T @ solved[:, : a_kr.shape[1]]
+    residual = cross[rest] - a_kr.T @ solved[:, a_kr.shape[1] :]  # [d - n, a]
+    coefficients = torch.linalg.solve(schur, residual)  # [d - n, a]
+    gains = coefficients.T @ residual  # [a, a], what each combination adds
+    gains = (gains + gains.T) / 2
+    values, vectors = torch.linalg.eigh(gains)
+    values, vectors = values.flip(0).clamp(min=0.0), vectors.flip(1)
+    reached = explained_kept + values.cumsum(0) >= share * total
+    useful = values > CONTROLLER_GRAM_JITTER * total
+    count = int(reached.nonzero()[0]) + 1 if reached.any() else int(useful.sum())
+    count = min(count, int(useful.sum()))
+    if max_extra is not None:
+        count = min(count, max_extra)
+    if count < 1:
+        return empty
+    directions = basis[:, rest] @ (coefficients @ vectors[:, :count])  # [d, count]
+    directions = directions - basis[:, kept] @ (basis[:, kept].T @ directions)
+    orthonormal, _ = torch.linalg.qr(directions)
+    return fix_signs(orthonormal)
+
+
+def controller_reads_nothing(controller_means: Tensor) -> bool:
+    """Whether the controller's whitened means [N, a] are constant over the batch (within
+    ``IDLE_CONTROLLER_TOLERANCE``): it reads no feature, so a controller rule has nothing to
+    protect (``full_until_controller``, docs/method.md "Dimension rules")."""
+    targets = controller_means.to(torch.float64)
+    spread = (targets - targets.mean(0)).pow(2).sum(-1).mean()
+    return bool(spread <= IDLE_CONTROLLER_TOLERANCE)
