@@ -9,11 +9,13 @@ export MUJOCO_GL ?= egl
 
 .PHONY: install train test test-slow lint bench bench-env reproduce-pixelworld reproduce-tetherball reproduce-gym report readme-tables make-train-results clean
 
+# One resolve; byte-code compiled afterwards on every core (pip compiles on one; a file that is
+# not Python 3.11, such as torch's py312 test helpers, is skipped as pip skips it).
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -c constraints.txt torch
-	$(PY) -m pip install -q -c constraints.txt -e '.[tetherball,gym,report,dev,cluster]'
+	$(PY) -m pip install -q --no-compile -c constraints.txt torch -e '.[tetherball,gym,report,dev,cluster]'
+	$(PY) -m compileall -q -j 0 $$($(PY) -c 'import sysconfig; print(sysconfig.get_path("purelib"))') > /dev/null || true
 	touch $(STAMP)
 
 install: $(STAMP)

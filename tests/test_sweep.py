@@ -205,7 +205,8 @@ def test_two_job_sweep_through_submitit_local_then_skipped_on_rerun(tmp_path):
 
 @pytest.mark.parametrize(
     "swept",
-    [["reducer=pca,rwpca"], ["+method=pca,rwpca"]],
+    # the same grouping either way: the plain group override in make test-slow
+    [pytest.param(["reducer=pca,rwpca"], marks=pytest.mark.slow), ["+method=pca,rwpca"]],
     ids=["reducer-swept", "method-preset"],
 )
 def test_report_groups_a_plain_multirun_by_its_swept_override(tmp_path, swept):

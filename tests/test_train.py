@@ -22,7 +22,6 @@ from tests.support.cli import (
 
 CONF = str(ROOT / "conf")
 REDUCERS = ["none", "pca", "rwpca", "kpca", "pre_pca", "cmi"]
-ALGOS = ["reps", "rwr"]
 
 
 # -- pieces of the hook ------------------------------------------------------------------------
@@ -45,23 +44,30 @@ def test_time_features():
     ]
 
 
-# -- smoke runs of every reducer x algo -------------------------------------------------------
+# -- smoke runs of every reducer, and RWR ----------------------------------------------------
+# Every reducer under REPS; RWR (the other weights) with the identity and rwPCA, the reducer the
+# weights feed: a reducer's code does not depend on which algorithm made its weights.
+RWR_REDUCERS = ["none", "rwpca"]
+RUNS = [("reps", r) for r in REDUCERS] + [("rwr", r) for r in RWR_REDUCERS]
+
+
 @pytest.fixture(scope="module")
 def sweep(tmp_path_factory):
-    """Every reducer x algo; pre_pca in its own sweep, the only one its small pretraining
-    applies to (the command line refuses a key the chosen reducer does not use)."""
+    """The RUNS; pre_pca in its own sweep, the only one its small pretraining applies to (the
+    command line refuses a key the chosen reducer does not use)."""
     folder = tmp_path_factory.mktemp("sweep")
     layout = [f"hydra.sweep.dir={folder}", "hydra.sweep.subdir=${algo.name}-${reducer.name}"]
     others = ",".join(r for r in REDUCERS if r != "pre_pca")
-    code, stderr = rwdr_train_in_process(
-        "-m", f"reducer={others}", f"algo={','.join(ALGOS)}", *TINY_PIXELWORLD, *layout
-    )
-    assert code == 0, stderr[-2000:]
+    for algo, reducers in (("reps", others), ("rwr", ",".join(RWR_REDUCERS))):
+        code, stderr = rwdr_train_in_process(
+            "-m", f"reducer={reducers}", f"algo={algo}", *TINY_PIXELWORLD, *layout
+        )
+        assert code == 0, stderr[-2000:]
     code, stderr = rwdr_train_in_process(
         "-m",
         "reducer=pre_pca",
         "reducer.pretrain_samples=100",
-        f"algo={','.join(ALGOS)}",
+        "algo=reps",
         *TINY_PIXELWORLD,
         *layout,
     )
@@ -69,8 +75,7 @@ def sweep(tmp_path_factory):
     return folder
 
 
-@pytest.mark.parametrize("algo", ALGOS)
-@pytest.mark.parametrize("reducer", REDUCERS)
+@pytest.mark.parametrize(("algo", "reducer"), RUNS)
 def test_every_reducer_and_algo_writes_its_files(sweep, reducer, algo):
     run_dir = sweep / f"{algo}-{reducer}"
     rows = read_metrics(run_dir)
