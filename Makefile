@@ -9,13 +9,16 @@ export MUJOCO_GL ?= egl
 
 .PHONY: install train test test-slow lint bench bench-env reproduce-pixelworld reproduce-tetherball reproduce-gym report readme-tables make-train-results clean
 
-# One resolve; byte-code compiled afterwards on every core (pip compiles on one; a file that is
-# not Python 3.11, such as torch's py312 test helpers, is skipped as pip skips it).
+# One resolve, without pip's byte-compiling of all 14,000 modules (30 s on 2 cores); instead the
+# byte-code of what a run imports (2,500 modules) is written by importing it once. Where the
+# environment sets PYTHONDONTWRITEBYTECODE (this sandbox does), every interpreter would otherwise
+# recompile torch on each start; `make test` unsets it too, so what a test imports besides is
+# compiled once.
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q --no-compile -c constraints.txt torch -e '.[tetherball,gym,report,dev,cluster]'
-	$(PY) -m compileall -q -j 0 $$($(PY) -c 'import sysconfig; print(sysconfig.get_path("purelib"))') > /dev/null || true
+	PYTHONDONTWRITEBYTECODE= $(PY) -c 'import rwdr.train, rwdr.report'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -27,11 +30,11 @@ train: $(STAMP)
 
 # one pytest-xdist worker per core; a file's tests stay on one worker (module fixtures run once)
 test: $(STAMP)
-	$(PY) -m pytest -q -n auto --dist loadfile $(ARGS)
+	PYTHONDONTWRITEBYTECODE= $(PY) -m pytest -q -n auto --dist loadfile $(ARGS)
 
 test-slow: $(STAMP)
 	$(PY) -m pip install -q -c constraints.txt -e '.[stats]'  # rliable, the report's reference
-	$(PY) -m pytest -q -m slow $(ARGS)
+	PYTHONDONTWRITEBYTECODE= $(PY) -m pytest -q -m slow $(ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check rwdr envs tests hydra_plugins

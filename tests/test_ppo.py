@@ -18,6 +18,7 @@ from rwdr.config import register_configs
 from rwdr.envs.lqr import LQRParams, optimal_return
 from rwdr.recorder import BASE_COLUMNS
 from rwdr.tasks import make_task
+from tests.support import zygote
 from tests.support.cli import read_metrics, rwdr_train, rwdr_train_in_process, train_command
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -200,7 +201,7 @@ def test_a_killed_run_resumes_to_the_metrics_of_an_uninterrupted_run(tmp_path):
     overrides = [*LQR, "iterations=6"]
     rwdr_train(*overrides, f"hydra.run.dir={tmp_path / 'whole'}")
     folder = tmp_path / "killed"
-    process = subprocess.Popen(
+    process = zygote.Popen(
         [*train_command(*overrides, f"hydra.run.dir={folder}")],
         cwd=ROOT,
         stdout=subprocess.DEVNULL,

@@ -20,6 +20,7 @@ import torch
 from rwdr.checkpoint import CHECKPOINT, PREVIOUS, load_checkpoint
 from rwdr.errors import UserPartError
 from rwdr.recorder import MetricsCSV
+from tests.support import zygote
 from tests.support.cli import (
     ROOT,
     TINY_PIXELWORLD,
@@ -56,8 +57,9 @@ def summary_without_wall_time(folder: Path) -> dict:
 
 
 def start_run(*overrides: str, stderr=subprocess.DEVNULL) -> subprocess.Popen:
-    """``python -m rwdr.train`` in the background, in a fresh interpreter."""
-    return subprocess.Popen(
+    """``python -m rwdr.train`` in the background, in a separate process (forked from the
+    worker's pre-imported zygote)."""
+    return zygote.Popen(
         train_command(*overrides),
         cwd=ROOT,
         env=train_environment(),
@@ -259,7 +261,7 @@ def test_a_failing_sweep_job_leaves_the_others_finished_and_is_reported(tmp_path
     assert (tmp_path / "job2" / "summary.json").exists()
     assert "non-finite" in (tmp_path / "job1" / "error.txt").read_text()
 
-    report = subprocess.run(
+    report = zygote.run(
         [*train_command()[:2], "rwdr.report", str(tmp_path)],
         capture_output=True,
         text=True,

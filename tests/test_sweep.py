@@ -15,6 +15,7 @@ import torch
 
 import rwdr.launcher
 import rwdr.train
+from tests.support import zygote
 from tests.support.cli import read_metrics, rwdr_train_in_process
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -42,7 +43,7 @@ def multirun_command(*overrides, task=TINY):
 
 
 def multirun(*overrides, task=TINY, env=None):
-    return subprocess.run(
+    return zygote.run(
         multirun_command(*overrides, task=task),
         capture_output=True,
         text=True,
@@ -161,7 +162,7 @@ def test_a_job_folder_outside_the_sweep_folder_is_refused(tmp_path):
 
 def test_sigterm_stops_the_sweep_with_one_line_and_passes_it_on_to_the_running_job(tmp_path):
     layout = [f"hydra.sweep.dir={tmp_path}", 'hydra.sweep.subdir="seed=${seed}"']
-    sweep = subprocess.Popen(
+    sweep = zygote.Popen(
         multirun_command("seed=0,1,2", "iterations=100000", *layout),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,

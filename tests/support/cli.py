@@ -6,9 +6,10 @@ import contextlib
 import csv
 import io
 import os
-import subprocess
 import sys
 from pathlib import Path
+
+from tests.support import zygote
 
 ROOT = Path(__file__).resolve().parents[2]
 # A pixelworld run that takes a second or two with any reducer (pre_pca pretrains on one batch
@@ -32,7 +33,9 @@ def train_environment(env=None) -> dict:
 
 
 def rwdr_train(*overrides, check=True, env=None):
-    result = subprocess.run(
+    """``python -m rwdr.train`` in a separate process, forked from the worker's pre-imported
+    zygote (tests/support/zygote.py: what a separate process keeps and what it does not)."""
+    result = zygote.run(
         train_command(*overrides),
         capture_output=True,
         text=True,
