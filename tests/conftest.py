@@ -17,3 +17,24 @@ def _random_states_seeded_by_test_name(request):
     np.random.seed(seed)
     torch.manual_seed(seed)
     yield
+
+
+# The files that take longest go first: pytest-xdist's --dist loadfile hands files to the two
+# workers in collection order, so a long file collected last would run alone at the end. The
+# order only balances the workers; a file missing from the list runs after these, in its usual
+# order. Measured with `pytest --junitxml` (per-file sums of the test times, December 2026).
+LONGEST_FIRST = (
+    "test_reliability.py",
+    "test_lockstep.py",
+    "test_config_catalogue.py",
+    "test_train.py",
+    "test_ddpg.py",
+    "test_sweep.py",
+    "test_contextual.py",
+    "test_gym.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: keeps the rest

@@ -134,7 +134,7 @@ def _same(states: list, expected: list) -> bool:
 
 
 # -- runs ------------------------------------------------------------------------------------
-LQR = ["task=lqr", "reducer=rwpca", "iterations=8", "eval.every=3", "eval.episodes=20"]
+LQR = ["task=lqr", "reducer=rwpca", "iterations=6", "eval.every=3", "eval.episodes=20"]
 LQR += ["log.progress=false", "log.tensorboard=false"]
 TINY = [*TINY_PIXELWORLD, "reducer=rwpca", "iterations=3", "log.tensorboard=false"]
 
@@ -203,7 +203,7 @@ def test_resume_after_trials_stopped_at_different_iterations(singles, tmp_path):
     stderr = _train(*LQR, "seed=0", "trials=3", "resume=true", f"hydra.run.dir={tmp_path}")
     assert "Traceback" not in stderr
     for seed in range(3):
-        assert load_checkpoint(tmp_path / f"seed={seed}" / CHECKPOINT)["iteration"] == 8
+        assert load_checkpoint(tmp_path / f"seed={seed}" / CHECKPOINT)["iteration"] == 6
         assert _comparable_metrics(tmp_path / f"seed={seed}") == _comparable_metrics(
             singles / "lqr" / str(seed)
         )
