@@ -96,7 +96,7 @@ def kill_when_rows(overrides: list[str], folder: Path, rows: int) -> int:
 # -- resume and determinism ------------------------------------------------------------------
 @pytest.mark.parametrize(
     "overrides",
-    [LQR, pytest.param(PIXELWORLD, marks=pytest.mark.slow)],  # pixelworld: 16 s, make test-slow
+    [[*LQR, "iterations=9"], pytest.param(PIXELWORLD, marks=pytest.mark.slow)],  # pixelworld: 16 s
     ids=["lqr-rwpca", "pixelworld-pre_pca"],
 )
 def test_killed_run_resumes_to_the_metrics_of_an_uninterrupted_run(tmp_path, overrides):
