@@ -9,11 +9,10 @@ export MUJOCO_GL ?= egl
 
 .PHONY: install train test test-slow lint bench bench-env reproduce-pixelworld reproduce-tetherball reproduce-gym report readme-tables make-train-results clean
 
-# One resolve, without pip's byte-compiling of all 14,000 modules (30 s on 2 cores); instead the
-# byte-code of what a run imports (2,500 modules) is written by importing it once. Where the
-# environment sets PYTHONDONTWRITEBYTECODE (this sandbox does), every interpreter would otherwise
-# recompile torch on each start; `make test` unsets it too, so what a test imports besides is
-# compiled once.
+# One resolve, without pip's byte-compiling of every module of the venv: the byte-code of what a
+# run imports, a fifth of them, is written by importing it once (docs/usage.md, "Test time").
+# Where the environment sets PYTHONDONTWRITEBYTECODE, every interpreter would otherwise recompile
+# torch at each start; `make test` unsets it too, so what a test imports besides compiles once.
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip

@@ -19,10 +19,10 @@ def _random_states_seeded_by_test_name(request):
     yield
 
 
-# The files that take longest go first: pytest-xdist's --dist loadfile hands files to the two
+# The files that take longest go first: pytest-xdist's --dist loadfile hands files to the
 # workers in collection order, so a long file collected last would run alone at the end. The
 # order only balances the workers; a file missing from the list runs after these, in its usual
-# order. Measured with `pytest --junitxml` (per-file sums of the test times, December 2026).
+# order. The list is the per-file sums of `pytest --junitxml`'s test times, longest first.
 LONGEST_FIRST = (
     "test_reliability.py",
     "test_lockstep.py",

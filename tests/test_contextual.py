@@ -103,7 +103,11 @@ TINY_TETHERBALL = [
 ]
 
 
-@pytest.mark.parametrize("reducer", ["none", "pca", "rwpca", "pre_pca", "cmi"])
+@pytest.mark.parametrize(  # the identity and plain PCA (rwPCA with equal weights) in make test-slow
+    "reducer",
+    [pytest.param(r, marks=pytest.mark.slow) for r in ("none", "pca")]
+    + ["rwpca", "pre_pca", "cmi"],
+)
 def test_tetherball_runs_with_every_reducer(tmp_path, reducer):
     """Also with the preset's dims_rule=controller, which pre_pca, cmi and none ignore."""
     overrides = (

@@ -180,8 +180,8 @@ def test_gradual_lowers_n_by_at_most_one_per_refit():
 # -- the failure case: regulators with irrelevant features, fixed seeds --------------------------
 
 
-@pytest.mark.slow  # ~10 s each: learning runs of a rule that is not the default (the unit tests
-@pytest.mark.parametrize("task", ["lqr_irrelevant", "lqr_irrelevant3"])  # above cover union)
+@pytest.mark.slow  # learning runs of a rule that is not the default; the unit tests above cover it
+@pytest.mark.parametrize("task", ["lqr_irrelevant", "lqr_irrelevant3"])
 def test_union_rule_regulators_with_irrelevant_features_never_collapse(task, tmp_path):
     """With dims_rule=threshold every drop of n gave a 7-15x worse next batch on both
     regulators (docs/results/dims_rules/table.md). With union: no batch after iteration 10

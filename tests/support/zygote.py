@@ -1,8 +1,8 @@
 """Separate processes for ``python -m <module>`` without paying for their imports each time.
 
-A fresh interpreter spends 5-7 s importing torch, tensordict and torchrl before a test's run
-starts; with some 25 of them that was a third of ``make test``. The zygote is one process per
-pytest worker that imports ``rwdr.train`` once and forks a child for each launch. The child is a
+A fresh interpreter spends seconds importing torch, tensordict and torchrl before a test's run
+starts (docs/usage.md, "Test time"). The zygote is one process per pytest worker that imports
+``rwdr.train`` once and forks a child for each launch. The child is a
 separate process like a fresh interpreter's: its own pid, exit status (negative when a signal
 killed it), signal handlers, stdin/stdout/stderr, environment, working directory and
 ``sys.argv``, the interpreter's exit (non-daemon threads joined, atexit handlers run, streams
