@@ -10,14 +10,19 @@ export MUJOCO_GL ?= egl
 .PHONY: install train test test-slow lint bench bench-env reproduce-pixelworld reproduce-tetherball reproduce-gym report readme-tables make-train-results clean
 
 # One resolve, without pip's byte-compiling of every module of the venv: the byte-code of what a
-# run imports, a fifth of them, is written by importing it once (docs/usage.md, "Test time").
-# Where the environment sets PYTHONDONTWRITEBYTECODE, every interpreter would otherwise recompile
-# torch at each start; `make test` unsets it too, so what a test imports besides compiles once.
+# run imports, a fifth of them, is written by importing it once, beside the tests' own libraries
+# on the other core (docs/usage.md, "Test time"). Where the environment sets
+# PYTHONDONTWRITEBYTECODE, every interpreter would otherwise recompile torch at each start;
+# `make test` unsets it too, so what a test imports besides compiles once.
+TEST_IMPORTS := import scipy.optimize, scipy.stats, sklearn.decomposition, sklearn.feature_selection, \
+	matplotlib.pyplot, matplotlib.backends.backend_pdf, pytest, xdist, imageio, \
+	tensorboard.backend.event_processing.event_accumulator, movement_primitives.dmp
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q --no-compile -c constraints.txt torch -e '.[tetherball,gym,report,dev,cluster]'
-	PYTHONDONTWRITEBYTECODE= $(PY) -c 'import rwdr.train, rwdr.report'
+	PYTHONDONTWRITEBYTECODE= $(PY) -c 'import rwdr.train, rwdr.report' & run=$$!; \
+	PYTHONDONTWRITEBYTECODE= $(PY) -c '$(TEST_IMPORTS)' || true; wait $$run
 	touch $(STAMP)
 
 install: $(STAMP)
