@@ -39,6 +39,7 @@ PRELOAD = ("rwdr.train", "rwdr.report")
 # changes one of them needs a fresh interpreter.
 IMPORT_TIME = ("PYTHON", "TORCH", "OMP_", "MKL_", "OPENBLAS", "KMP_", "CUDA", "MUJOCO", "PYOPENGL")
 IMPORT_TIME += ("RL_", "LD_", "GLOG", "TOKENIZERS", "NUMEXPR")
+SET_BY_USERS = ("PYTHON", "MUJOCO", "PYOPENGL", "CUDA", "OMP_", "MKL_", "LD_")
 _LENGTH = struct.Struct("!Q")
 
 
@@ -143,13 +144,14 @@ class _Zygote:
     """This worker's zygote, started on first use and stopped when the worker exits."""
 
     def __init__(self):
-        self.process, self.path, self.env = None, None, None
+        self.process, self.path, self.env, self.started_with = None, None, None, None
 
     def start(self, env: dict) -> bool:
         if self.process is not None:
             return self.process.poll() is None
         folder = tempfile.mkdtemp(prefix="rwdr-zygote-")
         self.path, self.env = os.path.join(folder, "socket"), dict(env)
+        self.started_with = dict(env)
         self.process = subprocess.Popen(
             [sys.executable, "-m", "tests.support.zygote", self.path],
             cwd=ROOT,
@@ -157,9 +159,12 @@ class _Zygote:
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
         )
-        ready = self.process.stdout.readline()  # after the imports
+        ready = self.process.stdout.readline()  # after the imports: what they set in os.environ
         atexit.register(self.stop)
-        return ready == b"ready\n"
+        if not ready.startswith(b"ready "):
+            return False
+        self.env.update(json.loads(ready.removeprefix(b"ready ")))
+        return True
 
     def stop(self):
         if self.process is not None and self.process.poll() is None:
@@ -179,11 +184,17 @@ _ZYGOTE = _Zygote()
 
 
 def _needs_fresh_interpreter(args, env: dict) -> bool:
+    """Whether the request sets a variable read at import to another value than the zygote's
+    imports saw (a variable they set themselves, where the request has none, a fresh
+    interpreter's imports would set the same way)."""
     if len(args) < 3 or args[0] != sys.executable or args[1] != "-m":
         return True
-    base = _ZYGOTE.env or env
-    changed = {k for k in env.keys() | base.keys() if env.get(k) != base.get(k)}
-    return any(k.startswith(IMPORT_TIME) for k in changed)
+    if _ZYGOTE.env is None:
+        return False  # the zygote starts with this environment
+    changed = {k for k in env if env[k] != _ZYGOTE.env.get(k)}
+    # one the request leaves out counts where no library sets it for itself at import
+    removed = {k for k in _ZYGOTE.started_with if k not in env and k.startswith(SET_BY_USERS)}
+    return any(k.startswith(IMPORT_TIME) for k in changed | removed)
 
 
 def _open(spec, default_fd: int, pipes: list, closing: list) -> tuple[int, int | None]:
@@ -261,20 +272,29 @@ def _exit_code(exit_: SystemExit) -> int:
 
 def _run_as_main(request: dict) -> int:
     """The child: ``python -m module args`` in this already-importing interpreter."""
+    import builtins
     import runpy
     import threading
     import traceback
+    import types
 
     os.chdir(request["cwd"])
-    os.environ.clear()
-    os.environ.update(request["env"])
+    os.environ.clear()  # the request's, and what the imports set where it has nothing
+    os.environ.update({**request["set_by_imports"], **request["env"]})
     module, *rest = request["argv"][1:]
-    sys.argv = [module, *rest]  # runpy puts the module's file in argv[0], as -m does
+    sys.argv = [module, *rest]  # runpy puts the module's file in argv[0]
     sys.path[0] = request["cwd"]  # -m puts the working directory first
+    for name in [n for n in sys.modules if n == "tests" or n.startswith("tests.")]:
+        del sys.modules[name]  # the zygote's own package: found on that path or not at all
     sys.modules.pop(module, None)  # -m runs the module's code as __main__, not its import
+    main = types.ModuleType("__main__")  # a fresh interpreter's, not the zygote's globals
+    main.__dict__["__builtins__"] = builtins
+    sys.modules["__main__"] = main
     interrupted, code = False, 0
     try:
-        runpy.run_module(module, run_name="__main__", alter_sys=True)
+        # what `python -m` itself calls: the same argv[0], the same one-line error (and exit 1)
+        # for a module that is not found
+        runpy._run_module_as_main(module, alter_argv=True)
     except SystemExit as exit_:
         code = _exit_code(exit_)
     except KeyboardInterrupt:
@@ -327,14 +347,16 @@ def _monitor(connection: socket.socket, listener: socket.socket, request: dict, 
 def serve(path: str) -> None:
     import importlib
 
+    before = dict(os.environ)
     for module in PRELOAD:
         importlib.import_module(module)
+    set_by_imports = {k: v for k, v in os.environ.items() if before.get(k) != v}
     parent = os.getppid()
     listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     listener.bind(path)
     listener.listen(16)
     listener.settimeout(1.0)
-    sys.stdout.write("ready\n")
+    sys.stdout.write(f"ready {json.dumps(set_by_imports)}\n")
     sys.stdout.flush()
     while os.getppid() == parent:  # the worker that started us is alive
         try:
@@ -348,6 +370,7 @@ def serve(path: str) -> None:
             continue
         connection.settimeout(None)
         request, fds = _receive(connection)
+        request["set_by_imports"] = set_by_imports
         sys.stdout.flush()
         sys.stderr.flush()
         if os.fork() == 0:
