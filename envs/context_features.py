@@ -1,4 +1,4 @@
-"""Context bases of a contextual controller (tetherball): ``task.context_features`` (issue 26).
+"""Context bases of a contextual controller (tetherball): ``task.context_features``.
 
 The controller's mean is linear in its features, ``theta = k + K phi(s)``. ``linear`` (the
 default) is the 20-variable context itself. The richer bases append a nonlinear block to it,

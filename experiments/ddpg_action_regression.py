@@ -1,4 +1,4 @@
-"""Issue 25 item 1: which way does the data say the action helps? Iteration 1's batch of seeds
+"""DDPG's collapse: which way does the data say the action helps? Iteration 1's batch of seeds
 0-4 (the untrained actor plus OU noise, as in ddpg_diagnosis.py's runs), each seed's ridge
 regression (1e-3) of the one-step reward and of the (undiscounted) return to go on
 (observation / 20, unit action, 1), first-episode steps; prints the two action coefficients.

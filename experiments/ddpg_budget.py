@@ -1,4 +1,4 @@
-"""Issue 25 item 2: DDPG's budget on pixelworld, ``baseline.updates_per_step`` against return.
+"""DDPG's budget on pixelworld, ``baseline.updates_per_step`` against return.
 
 Each setting is one lockstep run of seeds 0-4 (``trials=5``) through ``rwdr.train.run`` at Fig.
 4's protocol otherwise (``+method=ddpg``, 1000-episode noise-free evaluation every 5 iterations

@@ -1,4 +1,4 @@
-"""Issue 25 item 1: the critic alone (actor frozen at its init) on iteration 1's replay, seeds 0-4
+"""DDPG's collapse: the critic alone (actor frozen at its init) on iteration 1's replay, seeds 0-4
 in lockstep: does its dQ/da become state-dependent with more updates?
 
     OMP_NUM_THREADS=1 .venv/bin/python experiments/ddpg_critic_only.py WEIGHT_DECAY UPDATES [TAU]

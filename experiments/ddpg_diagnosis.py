@@ -1,4 +1,4 @@
-"""Issue 25 item 1: why DDPG's actor saturates at a corner of pixelworld's action box.
+"""Why DDPG's actor saturates at a corner of pixelworld's action box.
 
 A short diagnosis (5 seeds in lockstep, a few iterations), not Fig. 4. Each candidate changes one
 thing against the default ``baseline=ddpg`` on ``task=pixelworld`` (conf/baseline/ddpg.yaml,
@@ -107,7 +107,7 @@ CANDIDATES = {
     "invert_gradients": ([], patch_invert_gradients, "linear actor output, inverting gradients"),
     "ou_sigma_0.1": (["baseline.ou_sigma=0.1"], None, "OU sigma 0.1 of the half-width"),
     "replay_all": ([], None, "every collected transition into the replay, not first episodes"),
-    # the budget (issue 25 item 2), here only for the probes: 2,500 updates an iteration
+    # the budget (experiments/ddpg_budget.py), here only for the probes: 2,500 updates an iteration
     "ups_0.1": (["baseline.updates_per_step=0.1"], None, "0.1 updates a step instead of 0.03"),
 }
 

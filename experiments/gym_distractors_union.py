@@ -35,7 +35,7 @@ OUT = ROOT / "docs" / "results" / "gym_distractors_union"
 RUNS = OUT / "runs"
 BENCHMARK = ROOT / "docs" / "results" / "gym_benchmark" / "distractors"
 BENCHMARK_RUNS = ROOT / "docs" / "results" / "gym_benchmark" / "runs" / "distractors"
-AFTER = 10  # the fall is measured on the batches after this iteration (issue 22, item 4)
+AFTER = 10  # the fall is measured on the batches after this iteration
 UNION = ["reducer=rwpca", "reducer.dims_rule=union", "reducer.controller_share=0.95"]
 RULES = {  # name -> overrides; the table's columns in this order
     "union": UNION,

@@ -1,4 +1,4 @@
-"""The ceiling of tetherball's learners (issue 26, item 1): the planner and linear imitators.
+"""The ceiling of tetherball's learners : the planner and linear imitators.
 
     .venv/bin/python experiments/tetherball_ceiling.py            # ~10 min of one core
     .venv/bin/python experiments/tetherball_ceiling.py --quick    # a smoke run (seconds)

@@ -355,7 +355,7 @@ def test_selection_equals_reference_on_full_pixelworld_batches():
 
 
 # ------------------------------------------------------------------------------------------
-# Held features: CMI's re-selection and the trust region (issue 26, item 5)
+# Held features: CMI's re-selection and the trust region
 # ------------------------------------------------------------------------------------------
 
 

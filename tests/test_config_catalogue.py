@@ -349,7 +349,7 @@ def test_from_the_shell_exit_2_one_line_and_no_outputs(tmp_path, overrides, key)
     assert key in (tmp_path / "error.txt").read_text()
 
 
-# -- tracebacks that were the user's input (issue 23): one line, exit 2, no "internal error" --
+# -- the user's input that could end in a traceback: one line, exit 2, no "internal error" ------
 USER_INPUT = [
     (["seed=${oc.env:HOME}"], "seed: While dereferencing interpolation '${oc.env:HOME}'"),
     (["seed=${oc.env:RWDR_TESTS_UNSET}"], "Environment variable 'RWDR_TESTS_UNSET' not found"),

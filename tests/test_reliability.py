@@ -630,7 +630,6 @@ HAND_EDITS = {  # edit -> what the line says
     "another dtype": (_double_head, "modules.head.K is a 2-d float64 tensor, this run's"),
     "an rng state of another dtype": (_float_rng, "rng.global.torch is a 1-d float32 tensor"),
     "an iteration that is no count": (_word_iteration, "iteration is 'four', not a count"),
-    # a traceback and "internal error" before issue 23
     "a NaN controller": (_nan_head, "(ValueError: modules.head.K holds NaN or infinite values)"),
 }
 

@@ -1,4 +1,4 @@
-"""Distractor contexts of tetherball (``task.context_distractors=K``, issue 26 item 3): K
+"""Distractor contexts of tetherball (``task.context_distractors=K``): K
 opponent-state variables appended to the 20-variable context that move but never enter the turn.
 
 ## Description

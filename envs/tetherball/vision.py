@@ -1,5 +1,5 @@
 """A low-resolution view of the ball from the robot as extra context (``task.context_image=N``,
-issue 26 item 3; the paper's conclusion: "vision data can be easily added to the context").
+the paper's conclusion: "vision data can be easily added to the context").
 
 :class:`BallView` renders the start of each turn (the state the context is read from) with
 MuJoCo's offscreen ``Renderer`` at N x N pixels, from a free camera at the robot's base looking

@@ -73,9 +73,9 @@ class CMISelector(_Reducer):
     m=441, k=251) takes ~0.2 s per fit here, ~20x less than counting every sample of every pair,
     with the same selection (experiments/bench_cmi.py).
 
-    Held features (issue 26, item 5): a re-selection that drops features the controller reads
-    leaves no point of the trust region's path within its bound (the old mean map cannot be
-    expressed on the new features). When ``fit`` gets ``controller_means`` (the old controller's
+    Held features (docs/method.md, "Trust-region refit"): a re-selection that drops features the
+    controller reads leaves no point of the trust region's path within its bound (the old mean
+    map cannot be expressed on the new features). When ``fit`` gets ``controller_means`` (the old controller's
     whitened means on the batch, ``rwdr.trust_region.whitened_means``; the refit passes them when
     its trust region is on), the previously selected features that CMIM dropped (every feature
     before the first fit) stay in the selection, after the ``k`` chosen ones, until the
