@@ -78,8 +78,8 @@ class CMISelector(_Reducer):
     map cannot be expressed on the new features). When ``fit`` gets ``controller_means`` (the
     old controller's whitened means on the batch, ``rwdr.trust_region.whitened_means``; the refit
     passes them when its trust region is on), the previously selected features that CMIM dropped
-    (every feature before the first fit) stay in the selection, after the ``k`` chosen ones, until the
-    controller no longer needs them: a held feature is dropped (cheapest first) only while the
+    (every feature before the first fit) stay in the selection, after the ``k`` chosen ones,
+    until the controller no longer needs them: a held feature is dropped (cheapest first) only while the
     old means, regressed on the features that remain, leave a KL of at most ``controller_kl``
     (:meth:`_held_features`), which is then the trust region's start, so the refit stays
     feasible. Without ``controller_means`` a fit is the paper's plain re-selection.
