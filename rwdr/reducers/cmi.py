@@ -74,15 +74,15 @@ class CMISelector(_Reducer):
     with the same selection (experiments/bench_cmi.py).
 
     Held features (docs/method.md, "Trust-region refit"): a re-selection that drops features the
-    controller reads leaves no point of the trust region's path within its bound (the old mean
-    map cannot be expressed on the new features). When ``fit`` gets ``controller_means`` (the
-    old controller's whitened means on the batch, ``rwdr.trust_region.whitened_means``; the refit
-    passes them when its trust region is on), the previously selected features that CMIM dropped
-    (every feature before the first fit) stay in the selection, after the ``k`` chosen ones,
-    until the controller no longer needs them: a held feature is dropped (cheapest first) only while the
-    old means, regressed on the features that remain, leave a KL of at most ``controller_kl``
-    (:meth:`_held_features`), which is then the trust region's start, so the refit stays
-    feasible. Without ``controller_means`` a fit is the paper's plain re-selection.
+    controller reads leaves no point of the trust region's path within its bound (the old mean map
+    cannot be expressed on the new features). When ``fit`` gets ``controller_means`` (the old
+    controller's whitened means on the batch, ``rwdr.trust_region.whitened_means``; the refit passes
+    them when its trust region is on), the previously selected features that CMIM dropped (every
+    feature before the first fit) stay in the selection, after the ``k`` chosen ones, until the
+    controller no longer needs them: a held feature is dropped (cheapest first) only while the old
+    means, regressed on the features that remain, leave a KL of at most ``controller_kl``
+    (:meth:`_held_features`), which is then the trust region's start, so the refit stays feasible.
+    Without ``controller_means`` a fit is the paper's plain re-selection.
 
     >>> import torch
     >>> from rwdr.reducers import CMISelector
