@@ -41,8 +41,8 @@ test-slow: $(STAMP)
 	PYTHONDONTWRITEBYTECODE= $(PY) -m pytest -q -m slow $(ARGS)
 
 lint: $(STAMP)
-	$(PY) -m ruff check rwdr envs tests hydra_plugins
-	$(PY) -m ruff format --check rwdr envs tests hydra_plugins
+	$(PY) -m ruff check rwdr envs tests hydra_plugins experiments
+	$(PY) -m ruff format --check rwdr envs tests hydra_plugins experiments
 
 # The hot paths side by side in one process (a few minutes); writes docs/benchmarks.md.
 # BENCH_ARGS="--quick" is the smoke run, "--items 1,3" a subset, "--repeats 7" more repeats,

@@ -5,8 +5,6 @@ import sys
 from pathlib import Path
 
 import torch
-
-torch.set_num_threads(1)
 from hydra import compose, initialize_config_dir
 from torchrl.envs import InitTracker, TransformedEnv
 
@@ -15,6 +13,8 @@ from rwdr.builders import make_collector
 from rwdr.config import register_configs
 from rwdr.refit import episode_batch
 from rwdr.tasks import make_task
+
+torch.set_num_threads(1)
 
 register_configs()
 with initialize_config_dir(

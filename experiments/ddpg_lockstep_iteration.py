@@ -8,8 +8,6 @@ import time
 from pathlib import Path
 
 import torch
-
-torch.set_num_threads(1)
 from hydra import compose, initialize_config_dir
 from torchrl.envs import InitTracker, TransformedEnv
 
@@ -18,6 +16,8 @@ from rwdr.builders import make_collector
 from rwdr.config import register_configs
 from rwdr.refit import episode_batch
 from rwdr.tasks import make_task
+
+torch.set_num_threads(1)
 
 register_configs()
 K = int(sys.argv[1])
@@ -45,7 +45,7 @@ batch = next(iter(collector))
 t1 = time.perf_counter()
 blocks = batch.split(rows)
 counts = []
-for buffer, block in zip(buffers, blocks):
+for buffer, block in zip(buffers, blocks, strict=True):
     tr = episode_batch(block, task.success_keys, "first").samples.select(*ddpg.TRANSITION_KEYS)
     buffer.extend(tr)
     counts.append(round(b.updates_per_step * tr.numel()))
@@ -54,7 +54,7 @@ learner.train(buffers, counts)
 t3 = time.perf_counter()
 with torch.no_grad():
     q = learner.q(batch.get("observation"), batch.get("action"))
-checks = [ddpg.critic_check(qk, bk, b.gamma) for qk, bk in zip(q.split(rows), blocks)]
+checks = [ddpg.critic_check(qk, bk, b.gamma) for qk, bk in zip(q.split(rows), blocks, strict=True)]
 t4 = time.perf_counter()
 collector.shutdown()
 out = {

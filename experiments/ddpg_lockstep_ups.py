@@ -7,13 +7,13 @@ import time
 from pathlib import Path
 
 import torch
-
-torch.set_num_threads(1)
 from hydra import compose, initialize_config_dir
 
 from rwdr.baselines.ddpg import run_ddpg_trials
 from rwdr.config import register_configs
 from rwdr.tasks import make_task
+
+torch.set_num_threads(1)
 
 register_configs()
 ups, iterations, out = sys.argv[1], int(sys.argv[2]), Path(sys.argv[3])

@@ -7,9 +7,10 @@
 The envs, methods, budget and references are in gym_benchmark.yaml beside this file. One Hydra
 multirun a setting (clean, distractors): every env x method is a job of the seeds in lockstep
 (``trials=``), jobs one per core (``hydra/launcher=parallel``), finished trials skipped and
-interrupted ones resumed. Runs land in docs/results/gym_benchmark/runs/<setting>/<env>/<method>/seeds=0-4/
-seed=<k>/; ``report`` writes docs/results/gym_benchmark/: per setting and env rwdr.report's
-table.md, final_scores.csv and figure, then table.md, table.tsv (the README's block) and
+interrupted ones resumed. Runs land in
+docs/results/gym_benchmark/runs/<setting>/<env>/<method>/seeds=0-4/seed=<k>/; ``report`` writes
+docs/results/gym_benchmark/: per setting and env rwdr.report's table.md, final_scores.csv and
+figure, then table.md, table.tsv (the README's block) and
 fig_gym.png over all of them, and timing.json from the attempts ledger (wall time summed over
 attempts, marked partial while trials are missing).
 """
