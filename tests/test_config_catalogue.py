@@ -328,7 +328,7 @@ def test_a_bool_override_of_compact_observations_is_accepted_in_any_case():
 
 
 # -- from the shell: exit status 2, one line, no run outputs ---------------------------------
-SHELL = [  # one fresh interpreter each (~5 s): one in the default suite, the rest make test-slow
+SHELL = [  # one separate process each: one in the default suite, the rest in make test-slow
     (["threads=100000"], "threads"),  # used to fail after metrics.csv was created
     pytest.param(["seed=-1"], "seed", marks=pytest.mark.slow),
     pytest.param(

@@ -166,10 +166,10 @@ def test_first_tetherball_refit_keeps_the_imitation_start(tmp_path):
     assert after >= before - 0.05, (before, after)
 
 
-@pytest.mark.slow  # a fresh interpreter and an EGL context (~10 s)
+@pytest.mark.slow  # a separate process and an EGL context
 def test_tetherball_evaluation_turn_is_drawn_or_said_once(tmp_path):
     """With an OpenGL context the turn is a TensorBoard filmstrip; without one, one line says
-    so and the run goes on (a fresh interpreter: a failed GL start can spoil a process's next)."""
+    so and the run goes on (a separate process: a failed GL start can spoil a process's next)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     overrides = [*TINY_TETHERBALL, "iterations=2", "eval.every=1", "log.video_every=1"]

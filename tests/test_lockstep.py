@@ -250,7 +250,7 @@ def test_skip_finished_runs_only_the_unfinished_trials(singles, tmp_path):
 
 
 def test_killed_trials_resume_to_the_metrics_of_an_uninterrupted_run(singles, tmp_path):
-    """SIGKILL a trials=3 run (fresh interpreter) once trial 2 has 3 rows, resume it: every
+    """SIGKILL a trials=3 run (a separate process) once trial 2 has 3 rows, resume it: every
     trial's metrics equal its single run's."""
     overrides = [*LQR, "seed=0", "trials=3", f"hydra.run.dir={tmp_path}"]
     process = start_run(*overrides)

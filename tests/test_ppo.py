@@ -174,7 +174,7 @@ def test_a_short_lqr_run_writes_its_rows_and_summary(whole):
 
 @pytest.mark.slow  # the killed run's fresh-interpreter resume equals the in-process one already
 def test_the_same_seed_in_a_fresh_interpreter_gives_identical_metrics(whole, tmp_path):
-    """A fresh interpreter (~8 s of start-up), 2 iterations: the in-process run's first rows."""
+    """A separate process, 2 iterations: the in-process run's first rows."""
     rwdr_train(*LQR, "iterations=2", f"hydra.run.dir={tmp_path}")
     assert metrics_without_wall_time(tmp_path) == metrics_without_wall_time(whole)[:2]
 
@@ -194,7 +194,7 @@ def test_a_run_continued_from_its_checkpoint_equals_an_uninterrupted_one(whole, 
 
 @pytest.mark.slow
 def test_a_killed_run_resumes_to_the_metrics_of_an_uninterrupted_run(tmp_path):
-    """SIGKILL after 3 of 6 rows, then resume=true (~40 s: three fresh interpreters)."""
+    """SIGKILL after 3 of 6 rows, then resume=true (three separate processes)."""
     import subprocess
     import time
 

@@ -118,7 +118,8 @@ def test_killed_run_resumes_to_the_metrics_of_an_uninterrupted_run(tmp_path, ove
 
 
 def test_same_seed_twice_gives_identical_metrics_and_another_seed_does_not(tmp_path):
-    """Run a in a fresh interpreter, b and c in this one (after whatever ran here before)."""
+    """Run a in a separate process (forked from the zygote: another hash seed than this
+    interpreter's), b and c in this one (after whatever ran here before)."""
     short = [*LQR, "iterations=6"]
     rwdr_train(*short, "seed=0", f"hydra.run.dir={tmp_path / 'a'}")
     for name, seed in (("b", 0), ("c", 1)):
@@ -242,7 +243,7 @@ def test_nan_reward_stops_the_run_with_one_line_and_keeps_the_last_good_checkpoi
     assert not (tmp_path / "summary.json").exists()
 
 
-@pytest.mark.slow  # 4 fresh interpreters; test_sweep's SIGKILLed job covers failing alone
+@pytest.mark.slow  # 3 jobs, fresh interpreters; test_sweep's SIGKILLed job covers failing alone
 def test_a_failing_sweep_job_leaves_the_others_finished_and_is_reported(tmp_path):
     result = rwdr_train(
         "-m",
@@ -356,7 +357,7 @@ def test_bad_invocation_fails_with_one_line_naming_it(tmp_path, overrides, names
 
 
 SHELL_CASES = [  # an unknown key (Hydra's error), a range check (ours), an unwritable folder;
-    # one fresh interpreter each (~5 s): the unknown key by default, the rest in make test-slow
+    # one separate process each: the unknown key by default, the rest in make test-slow
     case if case[0][0] == "algo.foo=1" else pytest.param(*case, marks=pytest.mark.slow)
     for case in CATALOGUE
     if case[0][0] in ("algo.foo=1", "algo.epsilon=0") or "/dev/null" in case[1]
@@ -365,7 +366,7 @@ SHELL_CASES = [  # an unknown key (Hydra's error), a range check (ours), an unwr
 
 @pytest.mark.parametrize(("overrides", "names"), SHELL_CASES, ids=lambda v: " ".join(v))
 def test_bad_invocation_from_the_shell_exits_2_with_one_line(tmp_path, overrides, names):
-    """A few catalogue cases in a fresh interpreter: the real exit status and stderr."""
+    """A few catalogue cases in a separate process: the real exit status and stderr."""
     result = rwdr_train(*with_run_dir(overrides, tmp_path), check=False)
     lines = result.stderr.strip().splitlines()
     assert result.returncode == 2 and len(lines) == 1 and names in lines[0], lines
@@ -385,7 +386,7 @@ def test_corrupt_checkpoint_is_one_line(tmp_path):
     assert (tmp_path / CHECKPOINT).read_bytes() == b"not a checkpoint at all"
 
 
-@pytest.mark.slow  # a fresh interpreter for Hydra's own switch
+@pytest.mark.slow  # a separate process for Hydra's own switch
 def test_full_hydra_error_is_available(tmp_path):
     result = rwdr_train(
         "algo.foo=1", f"hydra.run.dir={tmp_path}", check=False, env={"HYDRA_FULL_ERROR": "1"}
