@@ -5,8 +5,9 @@ checkpoint alone.
 
     .venv/bin/python experiments/kept_axes.py outputs/fig5_context_distractors
 
-The distractors are the last inputs: ``task.context_distractors`` (tetherball's linear context
-basis) or ``task.distractors.dims`` (the distractor wrapper). A run of another reducer (none,
+The distractors are the last inputs: ``task.context_distractors`` and the pixels of
+``task.context_image`` (tetherball's linear context basis), or ``task.distractors.dims`` (the
+distractor wrapper). A run of another reducer (none,
 cmi) or another context basis is listed without the split.
 """
 
@@ -25,9 +26,11 @@ def kept_axes(checkpoint: Path) -> dict:
     components = reducer.get("inner.components")  # a state dict: PCA and rwPCA
     if components is None or config.get("task.context_features", "linear") != "linear":
         return row
-    distractors = config.get("task.context_distractors", 0) or config.get(
-        "task.distractors.dims", 0
-    )
+    # what carries nothing of the turn or step (tetherball's image is a view of the start,
+    # the real context's function: it counts apart from the real variables too)
+    distractors = (config.get("task.context_distractors") or 0) + (
+        config.get("task.context_image") or 0
+    ) ** 2 or config.get("task.distractors.dims", 0)
     carried = (components.double() ** 2).sum(1)
     real = carried[: carried.numel() - distractors]
     row.update(
@@ -45,7 +48,7 @@ def kept_axes(checkpoint: Path) -> dict:
 def table(rows: list[dict], root: Path) -> list[str]:
     lines = [
         "| run | iteration | kept of inputs | real axes: mean carried (directions) | "
-        "distractor axes: mean carried |",
+        "added axes (distractors, pixels): mean carried |",
         "|---|---:|---:|---:|---:|",
     ]
     for r in rows:
