@@ -2,11 +2,11 @@
 
 A fresh interpreter spends seconds importing torch, tensordict and torchrl before a test's run
 starts (docs/usage.md, "Test time"). The zygote is one process per pytest worker that imports
-``rwdr.train`` once and forks a child for each launch. The child is a
-separate process like a fresh interpreter's: its own pid, exit status (negative when a signal
-killed it), signal handlers, stdin/stdout/stderr, environment, working directory and
-``sys.argv``, the interpreter's exit (non-daemon threads joined, atexit handlers run, streams
-flushed), and it dies alone. It starts in milliseconds.
+``rwdr.train`` once and forks a child for each launch. The child is a separate process like a
+fresh interpreter's: its own pid, exit status (negative when a signal killed it), signal
+handlers, stdin/stdout/stderr, environment, working directory and ``sys.argv``, the
+interpreter's exit (non-daemon threads joined, atexit handlers run, streams flushed), and it
+dies alone. It starts in milliseconds.
 
 What the children share is what the imports left: the hash seed and module-level state. Their
 hash seed still differs from the pytest worker's, so a run here against one in the test's own
