@@ -9,17 +9,25 @@ import sys
 import pytest
 
 from tests.support import zygote
-from tests.support.cli import ROOT
+from tests.support.cli import ROOT, train_environment
 
 PROBE = [sys.executable, "-m", "tests.support.zygote_probe"]
-ENV = {**os.environ, "RL_LOGGING_LEVEL": "WARNING"}  # the zygote's, as rwdr's tests launch it
+ENV = train_environment()  # the zygote's, as rwdr's tests launch it
 
 
 def both(*args, **kwargs):
-    """(the zygote's result, a fresh interpreter's result) for the same command."""
+    """(the zygote's result, a fresh interpreter's result) for the same command; the first was
+    forked (its parent is not this process), the second was not."""
     options = dict(capture_output=True, text=True, timeout=120, env={**ENV, "PROBE": "yes"})
     options.update(kwargs)
-    return zygote.run([*PROBE, *args], **options), subprocess.run([*PROBE, *args], **options)
+    ours, fresh = zygote.run([*PROBE, *args], **options), subprocess.run([*PROBE, *args], **options)
+    parent = f"parent={os.getpid()}\n"
+    assert parent not in ours.stdout, "the zygote fell back to a fresh interpreter"
+    fresh.stdout = fresh.stdout.replace(parent, "")
+    ours.stdout = "".join(
+        line for line in ours.stdout.splitlines(True) if not line.startswith("parent=")
+    )
+    return ours, fresh
 
 
 @pytest.mark.parametrize(

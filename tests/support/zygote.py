@@ -24,6 +24,7 @@ import atexit
 import json
 import os
 import selectors
+import signal
 import socket
 import struct
 import subprocess
@@ -119,10 +120,10 @@ class ForkedProcess:
             os.kill(self.pid, signum)
 
     def terminate(self) -> None:
-        self.send_signal(15)
+        self.send_signal(signal.SIGTERM)
 
     def kill(self) -> None:
-        self.send_signal(9)
+        self.send_signal(signal.SIGKILL)
 
     def __enter__(self):
         return self
@@ -145,10 +146,12 @@ class _Zygote:
 
     def __init__(self):
         self.process, self.path, self.env, self.started_with = None, None, None, None
+        self.ready = False
 
     def start(self, env: dict) -> bool:
+        """Whether the zygote runs, started with ``env`` on the first call."""
         if self.process is not None:
-            return self.process.poll() is None
+            return self.ready and self.process.poll() is None
         folder = tempfile.mkdtemp(prefix="rwdr-zygote-")
         self.path, self.env = os.path.join(folder, "socket"), dict(env)
         self.started_with = dict(env)
@@ -161,10 +164,12 @@ class _Zygote:
         )
         ready = self.process.stdout.readline()  # after the imports: what they set in os.environ
         atexit.register(self.stop)
-        if not ready.startswith(b"ready "):
-            return False
-        self.env.update(json.loads(ready.removeprefix(b"ready ")))
-        return True
+        self.ready = ready.startswith(b"ready ")
+        if self.ready:
+            self.env.update(json.loads(ready.removeprefix(b"ready ")))
+        else:
+            self.stop()  # every launch then takes a fresh interpreter
+        return self.ready
 
     def stop(self):
         if self.process is not None and self.process.poll() is None:
@@ -197,7 +202,7 @@ def _needs_fresh_interpreter(args, env: dict) -> bool:
     return any(k.startswith(IMPORT_TIME) for k in changed | removed)
 
 
-def _open(spec, default_fd: int, pipes: list, closing: list) -> tuple[int, int | None]:
+def _open(spec, default_fd: int, closing: list) -> tuple[int, int | None]:
     """(the child's fd, our reading end or None) for a Popen stdout/stderr argument."""
     if spec is None:
         return default_fd, None
@@ -208,7 +213,6 @@ def _open(spec, default_fd: int, pipes: list, closing: list) -> tuple[int, int |
     if spec == subprocess.PIPE:
         read, write = os.pipe()
         closing.append(write)
-        pipes.append(read)
         return write, read
     return (spec if isinstance(spec, int) else spec.fileno()), None
 
@@ -217,14 +221,15 @@ def Popen(args, *, cwd=ROOT, env=None, stdout=None, stderr=None, text=False, **k
     """``subprocess.Popen(args, ...)`` for ``[sys.executable, "-m", module, ...]``, forked from
     the zygote; anything else, or an environment it cannot give, runs in a fresh interpreter."""
     env = dict(os.environ if env is None else env)
-    kwargs.pop("stdin", None)
+    if kwargs.get("stdin", subprocess.DEVNULL) == subprocess.DEVNULL:
+        kwargs.pop("stdin", None)  # the forked child reads /dev/null; other stdins fall back
     if kwargs or _needs_fresh_interpreter(args, env) or not _ZYGOTE.start(env):
         return subprocess.Popen(
             args, cwd=cwd, env=env, stdout=stdout, stderr=stderr, text=text, **kwargs
         )
-    closing, pipes = [os.open(os.devnull, os.O_RDONLY)], []
-    out, out_read = _open(stdout, 1, pipes, closing)
-    err, err_read = (out, None) if stderr == subprocess.STDOUT else _open(stderr, 2, pipes, closing)
+    closing = [os.open(os.devnull, os.O_RDONLY)]
+    out, out_read = _open(stdout, 1, closing)
+    err, err_read = (out, None) if stderr == subprocess.STDOUT else _open(stderr, 2, closing)
     try:
         control = _ZYGOTE.fork(args, cwd, env, [closing[0], out, err])
     finally:
@@ -311,8 +316,6 @@ def _run_as_main(request: dict) -> int:
         except (OSError, ValueError):
             pass
     if interrupted:  # an uncaught KeyboardInterrupt ends the interpreter by SIGINT
-        import signal
-
         signal.signal(signal.SIGINT, signal.SIG_DFL)
         os.kill(os.getpid(), signal.SIGINT)
     return code

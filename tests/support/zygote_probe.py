@@ -13,6 +13,7 @@ if __name__ == "__main__":
     print(
         f"argv0={os.path.basename(sys.argv[0])} cwd={os.getcwd()} probe={os.environ.get('PROBE')}"
     )
+    print(f"parent={os.getppid()}")  # the caller for a fresh interpreter, not for a forked one
     print("to stderr", file=sys.stderr)
     if mode == "exit":
         sys.exit(int(sys.argv[2]))
