@@ -26,11 +26,11 @@ def kept_axes(checkpoint: Path) -> dict:
     components = reducer.get("inner.components")  # a state dict: PCA and rwPCA
     if components is None or config.get("task.context_features", "linear") != "linear":
         return row
-    # what carries nothing of the turn or step (tetherball's image is a view of the start,
-    # the real context's function: it counts apart from the real variables too)
-    distractors = (config.get("task.context_distractors") or 0) + (
-        config.get("task.context_image") or 0
-    ) ** 2 or config.get("task.distractors.dims", 0)
+    # the inputs appended after the real ones: tetherball's distractor contexts and image
+    # pixels, or the distractor wrapper's features
+    image = config.get("task.context_image") or 0
+    distractors = (config.get("task.context_distractors") or 0) + image**2
+    distractors = distractors or config.get("task.distractors.dims", 0)
     carried = (components.double() ** 2).sum(1)
     real = carried[: carried.numel() - distractors]
     row.update(

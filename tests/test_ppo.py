@@ -172,8 +172,8 @@ def test_a_short_lqr_run_writes_its_rows_and_summary(whole):
     assert (whole / "checkpoint.pt").exists()
 
 
-@pytest.mark.slow  # the killed run's fresh-interpreter resume equals the in-process one already
-def test_the_same_seed_in_a_fresh_interpreter_gives_identical_metrics(whole, tmp_path):
+@pytest.mark.slow  # the killed run's separate-process resume equals the in-process one already
+def test_the_same_seed_in_a_separate_process_gives_identical_metrics(whole, tmp_path):
     """A separate process, 2 iterations: the in-process run's first rows."""
     rwdr_train(*LQR, "iterations=2", f"hydra.run.dir={tmp_path}")
     assert metrics_without_wall_time(tmp_path) == metrics_without_wall_time(whole)[:2]

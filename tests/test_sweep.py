@@ -2,7 +2,6 @@
 before any job runs, the submitit_local preset runs jobs, and finished runs are skipped."""
 
 import json
-import os
 import shutil
 import signal
 import subprocess
@@ -16,7 +15,7 @@ import torch
 import rwdr.launcher
 import rwdr.train
 from tests.support import zygote
-from tests.support.cli import read_metrics, rwdr_train_in_process
+from tests.support.cli import read_metrics, rwdr_train_in_process, train_environment
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
@@ -48,7 +47,7 @@ def multirun(*overrides, task=TINY, env=None):
         capture_output=True,
         text=True,
         cwd=ROOT,
-        env={**os.environ, "RL_LOGGING_LEVEL": "WARNING", **(env or {})},
+        env=train_environment(env),
         timeout=600,
     )
 
@@ -168,7 +167,7 @@ def test_sigterm_stops_the_sweep_with_one_line_and_passes_it_on_to_the_running_j
         stderr=subprocess.PIPE,
         text=True,
         cwd=ROOT,
-        env={**os.environ, "RL_LOGGING_LEVEL": "WARNING"},
+        env=train_environment(),
     )
     deadline = time.monotonic() + 120
     while not (tmp_path / "seed=0" / "checkpoint.pt").exists():  # job 0 is past iteration 1
