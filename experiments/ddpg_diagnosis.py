@@ -86,6 +86,52 @@ def patch_pixel_scale():
     ddpg.CriticNet.forward = lambda self, o, a: critic_forward(self, o / PIXEL_SCALE, a)
 
 
+class InputNorm:
+    """Per-feature standardisation of the state input in both networks, with the mean and
+    variance of every observation collected so far (updated after each collection, before the
+    updates, and fixed during them): batch normalisation of the state input (Lillicrap et al.,
+    Sec. 7, low-dimensional case) in its evaluation-mode form, without its learned affine
+    (the first layer's weights and bias can take that role). A feature of variance below
+    ``MIN_VARIANCE`` (never seen to change) is only centred; values are clipped to
+    +-``CLIP`` (Stable-Baselines3's VecNormalize default), since a pixel lit once in 25,000
+    frames would otherwise be hundreds of standard deviations out. The statistics pool the 5
+    trials' batches (their states come from the same start distribution)."""
+
+    MIN_VARIANCE = 1e-6
+    CLIP = 10.0
+    count = 0
+    mean: torch.Tensor | float = 0.0
+    std: torch.Tensor | float = 1.0
+    total = total_sq = None
+
+    @classmethod
+    def update(cls, observation: torch.Tensor) -> None:
+        x = observation.reshape(-1, observation.shape[-1]).double()
+        if cls.total is None:
+            cls.total, cls.total_sq = (
+                torch.zeros(x.shape[-1], dtype=torch.float64),
+                torch.zeros(x.shape[-1], dtype=torch.float64),
+            )
+        cls.count += x.shape[0]
+        cls.total += x.sum(0)
+        cls.total_sq += (x * x).sum(0)
+        mean = cls.total / cls.count
+        var = (cls.total_sq / cls.count - mean * mean).clamp_min(0)
+        cls.mean = mean.float()
+        cls.std = torch.where(var > cls.MIN_VARIANCE, var.sqrt(), torch.ones_like(var)).float()
+
+    @classmethod
+    def apply(cls, observation: torch.Tensor) -> torch.Tensor:
+        return ((observation - cls.mean) / cls.std).clamp(-cls.CLIP, cls.CLIP)
+
+
+def patch_input_norm():
+    """Both networks read ``InputNorm.apply(observation)``; identity until the first batch."""
+    actor_forward, critic_forward = ddpg.ActorNet.forward, ddpg.CriticNet.forward
+    ddpg.ActorNet.forward = lambda self, o: actor_forward(self, InputNorm.apply(o))
+    ddpg.CriticNet.forward = lambda self, o, a: critic_forward(self, InputNorm.apply(o), a)
+
+
 def patch_invert_gradients():
     """Linear actor output (no tanh) with inverting gradients; the env gets it clamped to the
     box (the OU module projects onto the spec as well)."""
@@ -107,6 +153,7 @@ CANDIDATES = {
     "invert_gradients": ([], patch_invert_gradients, "linear actor output, inverting gradients"),
     "ou_sigma_0.1": (["baseline.ou_sigma=0.1"], None, "OU sigma 0.1 of the half-width"),
     "replay_all": ([], None, "every collected transition into the replay, not first episodes"),
+    "input_norm": ([], patch_input_norm, "state input standardised by its running statistics"),
     # the budget (experiments/ddpg_budget.py), here only for the probes: 2,500 updates an iteration
     "ups_0.1": (["baseline.updates_per_step=0.1"], None, "0.1 updates a step instead of 0.03"),
 }
@@ -180,6 +227,8 @@ def run(name: str, iterations: int) -> None:
         for iteration, batch in enumerate(collector, start=1):
             tick = time.perf_counter()
             blocks = batch.split(rows)
+            if name == "input_norm":  # the collected states' statistics, as BN's running ones
+                InputNorm.update(batch.get("observation"))
             episodes = [episode_batch(bl, task.success_keys, task.refit_episodes) for bl in blocks]
             counts = []
             for buffer, block, trial in zip(buffers, blocks, episodes, strict=True):

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.envs.utils import set_exploration_type
@@ -152,12 +153,52 @@ class RolloutCollector(Collector):
                 carrier = next_carrier
         self._carrier = carrier
         out = self._final_rollout
-        try:
-            result = torch.stack(steps, out.ndim - 1, out=out)
-        except RuntimeError:  # as Collector.rollout: a locked buffer
-            with out.unlock_():
-                result = torch.stack(steps, out.ndim - 1, out=out)
-        return self._maybe_set_truncated(result)
+        if not _stacked_leaf_by_leaf(steps, out, out.ndim - 1):
+            try:
+                torch.stack(steps, out.ndim - 1, out=out)
+            except RuntimeError:  # as Collector.rollout: a locked buffer
+                with out.unlock_():
+                    torch.stack(steps, out.ndim - 1, out=out)
+        return self._maybe_set_truncated(out)
+
+
+def _stacked_leaf_by_leaf(steps: list, out: TensorDictBase, dim: int) -> bool:
+    """``torch.stack(steps, dim, out=out)`` one leaf at a time, for the plain case: every step
+    a ``TensorDict`` of tensors and one nested ``next`` of tensors, with exactly ``out``'s keys.
+    The same values in the same buffers, in half the time of the tensordict stack (about 13 us
+    of a 10-row Gymnasium step's, docs/benchmarks.md item 9). False, with nothing written,
+    where the steps are anything else (the caller then stacks them as TorchRL does)."""
+    if type(out) is not TensorDict:
+        return False
+    leaves, nested = {}, {}
+    for key, value in out.items():
+        if type(value) is torch.Tensor:
+            leaves[key] = value
+        elif key == "next" and type(value) is TensorDict:
+            nested = {k: v for k, v in value.items() if type(v) is torch.Tensor}
+            if len(nested) != len(value.keys()):
+                return False
+        else:
+            return False
+    root_keys = leaves.keys() | ({"next"} if nested else set())
+    roots, nexts = [], []
+    for step in steps:
+        if type(step) is not TensorDict:
+            return False
+        entries = step._tensordict  # tensordict 0.14's own key -> value dict, not copied
+        if entries.keys() != root_keys:
+            return False
+        if nested:
+            inner = entries["next"]
+            if type(inner) is not TensorDict or inner._tensordict.keys() != nested.keys():
+                return False
+            nexts.append(inner._tensordict)
+        roots.append(entries)
+    for key, buffer in leaves.items():
+        torch.stack([entries[key] for entries in roots], dim, out=buffer)
+    for key, buffer in nested.items():
+        torch.stack([entries[key] for entries in nexts], dim, out=buffer)
+    return True
 
 
 def make_collector(

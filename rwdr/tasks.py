@@ -190,7 +190,8 @@ def check_env_kwargs(env_id: str, kwargs: dict) -> None:
         )
 
 
-_PLAIN_FLOATS = (float, np.float64, np.float32)  # rewards that need no conversion check
+# rewards that need no conversion check (bool is not among them: type(True) is bool)
+_PLAIN_NUMBERS = (float, int, np.float64, np.float32)
 
 
 class _UserEnv(gym.Wrapper):
@@ -207,14 +208,21 @@ class _UserEnv(gym.Wrapper):
     def _relay(self, doing: str, call, *args, **kwargs):
         try:
             return call(*args, **kwargs)
-        except UserPartError:
-            raise
-        except KeyboardInterrupt as error:
+        except BaseException as error:
+            self._raise_relayed(error, doing)
+
+    def _raise_relayed(self, error: BaseException, doing: str):
+        """Called inside an ``except`` block: re-raises ``error`` as the :class:`UserPartError`
+        it stands for, or as itself."""
+        if isinstance(error, UserPartError):
+            raise error
+        if isinstance(error, KeyboardInterrupt):
             if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-                raise  # Python's own handler: it may be the user's Ctrl-C (rwdr.api.fit)
+                raise error  # Python's own handler: it may be the user's Ctrl-C (rwdr.api.fit)
             raise UserPartError(self._part, doing, error) from error
-        except USER_EXITS as error:
+        if isinstance(error, USER_EXITS):
             raise UserPartError(self._part, doing, error) from error
+        raise error
 
     def reset(self, **kwargs):
         observation, info = self._relay("its reset", self.env.reset, **kwargs)
@@ -223,14 +231,20 @@ class _UserEnv(gym.Wrapper):
         return observation, info
 
     def step(self, action):
-        observation, reward, terminated, truncated, info = self._relay(
-            "its step", self.env.step, action
-        )
-        # the common case, checked at a fraction of the general checks' cost (they run at
-        # every row's every step): an array of the space's shape and a float that float32 holds
-        if not self._plain_observation(observation):
+        # the relay inlined, and the common case checked at a fraction of the general checks'
+        # cost (this runs at every row's every step): an array of the space's shape and a
+        # number that float32 holds (InvertedPendulum's reward is an int)
+        try:
+            observation, reward, terminated, truncated, info = self.env.step(action)
+        except BaseException as error:
+            self._raise_relayed(error, "its step")
+        if not (
+            type(observation) is np.ndarray
+            and observation.shape == self._shape
+            and observation.dtype.kind in "biuf"
+        ):
             self._check_observation(observation, "step")
-        if type(reward) in _PLAIN_FLOATS and -FLOAT32_MAX <= reward <= FLOAT32_MAX:
+        if type(reward) in _PLAIN_NUMBERS and -FLOAT32_MAX <= reward <= FLOAT32_MAX:
             return observation, float(reward), terminated, truncated, info
         return observation, self._checked_reward(reward), terminated, truncated, info
 

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import re
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -72,7 +74,7 @@ def linear_policy(n_features: int = 3, n_actions: int = 2):
     return make_policy(reducer, head, return_log_prob=True)
 
 
-def test_collected_batches_equal_torchrl_s_collector_and_generic_step_and_reset():
+def test_collected_batches_equal_torchrl_s_collector_and_generic_step_and_reset(monkeypatch):
     """rwdr's collection cuts TorchRL's per-step cost (docs/benchmarks.md, item 9):
     RolloutCollector's plain loop with the policy fixed for a batch, and GymBatchEnv's own
     step, next root and reset of ended rows. Its batches, of rows ending at different steps,
@@ -82,6 +84,15 @@ def test_collected_batches_equal_torchrl_s_collector_and_generic_step_and_reset(
     from torchrl.collectors import Collector
     from torchrl.envs import EnvBase
 
+    from rwdr import builders
+
+    stacked = []  # what the plain loop's leaf-by-leaf stack returned: it must be what is compared
+    leaf_by_leaf = builders._stacked_leaf_by_leaf
+    monkeypatch.setattr(
+        builders,
+        "_stacked_leaf_by_leaf",
+        lambda *args: stacked.append(leaf_by_leaf(*args)) or stacked[-1],
+    )
     batches = []
     for generic in (False, True):
         env = countdown_env(4, seed=3)
@@ -108,6 +119,7 @@ def test_collected_batches_equal_torchrl_s_collector_and_generic_step_and_reset(
             assert torch.equal(ours[key], generic[key]), key
         assert ours.device == generic.device == torch.device("cpu")
     assert not torch.equal(batches[0][2]["scale"], batches[0][1]["scale"])  # the refit shows
+    assert len(stacked) >= 3 and all(stacked)  # zip draws one batch more than it keeps
 
 
 def test_actions_reach_the_env_clipped_and_the_batch_keeps_the_sample():
@@ -322,3 +334,55 @@ def test_rwpca_learns_inverted_pendulum_through_60_distractors(tmp_path):
     none = _final_return(tmp_path, "none", "reducer=none", *distracted)
     assert rwpca >= clean / 3, (rwpca, clean)
     assert none <= rwpca, (none, rwpca)
+
+
+class _RewardOf(gym.Env):
+    """One-dim env whose step returns the reward it was given, and raises what it was given."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def __init__(self, reward=0.0, error=None):
+        self.reward, self.error = reward, error
+
+    def reset(self, *, seed=None, options=None):
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        if self.error is not None:
+            raise self.error
+        return np.zeros(1, np.float32), self.reward, False, False, {}
+
+
+@pytest.mark.parametrize(
+    "reward, expected",
+    [(1, 1.0), (-3, -3.0), (True, 1.0), (np.float32(0.5), 0.5), (np.int64(7), 7.0), (2.5, 2.5)],
+)
+def test_a_user_env_s_numeric_rewards_come_back_as_floats(reward, expected):
+    """The relay's fast path (a Python int or float, InvertedPendulum's int among them) and its
+    general check give the same float; the env's own exceptions come back naming the env."""
+    from rwdr.tasks import _UserEnv
+
+    env = _UserEnv(_RewardOf(reward), "task.id 'x'")
+    env.reset()
+    value = env.step(np.zeros(1, np.float32))[1]
+    assert type(value) is float and value == expected
+
+
+@pytest.mark.parametrize(
+    "reward, error, says",
+    [
+        (10**40, None, "its reward 1e+40 does not fit the float32"),
+        ("1", None, "its reward must be a number"),
+        (0.0, ValueError("boom"), "task.id 'x': its step raised ValueError: boom"),
+    ],
+)
+def test_a_user_env_s_bad_reward_or_error_is_named(reward, error, says):
+    from rwdr.errors import UserPartError
+    from rwdr.tasks import _UserEnv
+
+    env = _UserEnv(_RewardOf(reward, error), "task.id 'x'")
+    env.reset()
+    with pytest.raises(UserPartError, match=re.escape(says)) as raised:
+        env.step(np.zeros(1, np.float32))
+    assert error is None or raised.value.__cause__ is error

@@ -705,3 +705,32 @@ def test_preconditioner_whitens_the_dual_hessian(weighted):
         P @ hessian @ P, torch.eye(q, dtype=torch.float64), atol=1e-8, rtol=0
     )
     torch.testing.assert_close(P_inv @ P, torch.eye(q, dtype=torch.float64), atol=1e-10, rtol=0)
+
+
+@pytest.mark.parametrize("epsilon", [0.05, 1.0, 3.0])
+def test_exact_eta_bisection_stops_once_the_interval_cannot_shrink(epsilon):
+    """The eta bisection ends when lo and hi are adjacent floats; its result is the full
+    100-step bisection's, bit for bit, and its eta's weights have KL = epsilon (scipy's
+    brentq on the same KL as oracle)."""
+    from scipy.optimize import brentq
+
+    from rwdr.objectives.dual_solver import _exact_log_eta
+
+    generator = torch.Generator().manual_seed(1)
+    delta = torch.randn(5000, generator=generator, dtype=torch.float64) * 30
+    eta_min, eta_max = 1e-8, 1e8
+
+    def kl(log_eta):
+        z = delta / math.exp(log_eta)
+        log_p = z - torch.logsumexp(z, 0)
+        return float((log_p.exp() * (log_p + math.log(delta.numel()))).sum())
+
+    lo, hi = math.log(eta_min), math.log(eta_max)
+    for _ in range(100):  # the loop without the early stop
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if kl(mid) > epsilon else (lo, mid)
+    full = math.log(math.exp(0.5 * (lo + hi)) - eta_min)
+    found = _exact_log_eta(delta, epsilon, eta_min, eta_max)
+    assert found == full
+    root = brentq(lambda x: kl(x) - epsilon, math.log(eta_min), math.log(eta_max), xtol=1e-14)
+    assert math.log(eta_min + math.exp(found)) == pytest.approx(root, abs=1e-9)

@@ -425,6 +425,25 @@ def head_with_known_parameters(covariance):
     return head
 
 
+@pytest.mark.parametrize("shape", [(7, 2), (3, 5, 4), (1,)])
+def test_diagonal_log_prob_is_the_distributions_float_for_float(shape):
+    """The collected steps' log-prob, computed without building the distribution, is
+    torchrl's IndependentNormal's to the last bit (the runs' numbers do not move), and a
+    non-finite mean gives a non-finite log-prob instead of the distribution's argument error."""
+    from torchrl.modules import IndependentNormal
+
+    from rwdr.policies.policy import diagonal_normal_log_prob
+
+    generator = torch.Generator().manual_seed(3)
+    loc = torch.randn(shape, generator=generator) * 4
+    scale = torch.rand(shape, generator=generator) * 2 + 1e-3
+    value = loc + torch.randn(shape, generator=generator) * scale * 3
+    ours = diagonal_normal_log_prob(value, loc, scale)
+    assert torch.equal(ours, IndependentNormal(loc, scale).log_prob(value))
+    loc[..., 0] = float("nan")
+    assert torch.isnan(diagonal_normal_log_prob(value, loc, scale)).all()
+
+
 @pytest.mark.parametrize("covariance", COVARIANCES)
 def test_policy_random_samples_have_the_controller_mean_and_covariance(covariance):
     torch.manual_seed(0)

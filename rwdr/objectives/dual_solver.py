@@ -130,6 +130,11 @@ def _exact_log_eta(
         return hi
     for _ in range(steps):
         mid = 0.5 * (lo + hi)
+        if mid == lo or mid == hi:
+            # lo and hi are adjacent floats: kl(lo) > epsilon >= kl(hi) always holds, so every
+            # step left would set lo or hi to itself; stopping here gives the same result
+            # (after about 57 of the 100 steps, for half of a small task's refit time)
+            break
         if kl(mid) > epsilon:
             lo = mid
         else:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Iterator
 
 import torch
@@ -13,6 +14,21 @@ from torch import nn
 from torchrl.modules import IndependentNormal
 
 from rwdr.policies.head import LinearGaussianHead
+
+_LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
+
+
+def diagonal_normal_log_prob(
+    value: torch.Tensor, loc: torch.Tensor, scale: torch.Tensor
+) -> torch.Tensor:
+    """``IndependentNormal(loc, scale).log_prob(value)``, the same operations in the same order
+    (torch's ``Normal.log_prob``, summed over the last dim as ``Independent`` sums it), so the
+    same floats, without building the distribution at every collected step (about 15 us of a
+    Gymnasium step's, docs/benchmarks.md item 9). Unlike the distribution's argument checks, a
+    non-finite ``loc`` gives a non-finite log-prob instead of an error here: the batch check
+    after the collection names it."""
+    var = scale**2
+    return (-((value - loc) ** 2) / (2 * var) - scale.log() - _LOG_SQRT_2PI).sum(-1)
 
 
 def _owned_tensors(module: nn.Module, out: list) -> None:
@@ -182,8 +198,11 @@ class LinearGaussianPolicy(TensorDictModuleBase):
         outputs = [("loc", loc), ("scale" if diagonal else "scale_tril", scale)]
         outputs.append((self.action_key, action))
         if self.log_prob_key is not None:
-            dist = dist or self._distribution(loc, scale)
-            outputs.append((self.log_prob_key, dist.log_prob(action)))
+            if diagonal:
+                log_prob = diagonal_normal_log_prob(action, loc, scale)
+            else:
+                log_prob = (dist or self._distribution(loc, scale)).log_prob(action)
+            outputs.append((self.log_prob_key, log_prob))
         if self._fixed is not None and type(tensordict) is TensorDict:
             # unchecked: each output has the observation's leading dims, device and no names
             for key, value in outputs:
