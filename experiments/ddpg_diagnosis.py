@@ -154,6 +154,13 @@ CANDIDATES = {
     "ou_sigma_0.1": (["baseline.ou_sigma=0.1"], None, "OU sigma 0.1 of the half-width"),
     "replay_all": ([], None, "every collected transition into the replay, not first episodes"),
     "input_norm": ([], patch_input_norm, "state input standardised by its running statistics"),
+    # the way back from the box's edge kept open (inverting gradients) and the critic given 10x
+    # the updates to learn a state-dependent slope before the actor has followed a constant one
+    "invert_gradients_ups_0.3": (
+        ["baseline.updates_per_step=0.3"],
+        patch_invert_gradients,
+        "inverting gradients, 0.3 updates a step",
+    ),
     # the budget (experiments/ddpg_budget.py), here only for the probes: 2,500 updates an iteration
     "ups_0.1": (["baseline.updates_per_step=0.1"], None, "0.1 updates a step instead of 0.03"),
 }

@@ -5,3 +5,8 @@ defaults:
   - override /baseline: ppo
 
 method: ppo
+# The one stated sweep of PPO's Adam step size on pixelworld (1e-4, 3e-4, 1e-3; seed 0, 20
+# iterations; docs/results/ppo_lr/): 1e-3 had the best noise-free return at every evaluation.
+# baseline=ppo alone keeps the literature's 3e-4 (conf/baseline/ppo.yaml).
+baseline:
+  lr: 1.0e-3

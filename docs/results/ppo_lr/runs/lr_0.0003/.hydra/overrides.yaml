@@ -1,0 +1,9 @@
+- task=pixelworld
+- +method=ppo
+- baseline.lr=0.0003
+- seed=0
+- iterations=20
+- eval.every=5
+- skip_finished=True
+- resume=True
+- log.progress=False
