@@ -5,12 +5,16 @@ sota-implementations/ppo builds it): one job per step size, seed 0, ITERATIONS i
 Fig. 4's batches (25 episodes x 1000 steps), the 1000-episode noise-free evaluation every 5
 iterations and at the last, one job at a time (one core):
 
-    nice -n 5 .venv/bin/python experiments/ppo_lr.py run [ITERATIONS]   # runs/lr_<lr>/
+    nice -n 5 .venv/bin/python experiments/ppo_lr.py run [ITERATIONS]   # runs/lr_<lr>/ (50)
     .venv/bin/python experiments/ppo_lr.py report                        # table.md, curves.png
 
 ``run`` is the multirun ``python -m rwdr.train -m +method=ppo 'baseline.lr=...' ...`` into
 docs/results/ppo_lr/runs/ (finished runs are skipped, interrupted ones resume from their
-checkpoints; checkpoints and TensorBoard logs stay out of git).
+checkpoints; checkpoints and TensorBoard logs stay out of git). ``run 50`` makes the committed
+runs from scratch. A run that ``run 20`` finished is not continued by ``run 50`` (skip_finished
+refuses a finished run of other ``iterations``); the committed ones were continued with
+``python -m rwdr.train task=pixelworld +method=ppo baseline.lr=LR seed=0 iterations=50
+eval.every=5 resume=true hydra.run.dir=RUN_DIR``, which gives the uninterrupted run's rows.
 """
 
 from __future__ import annotations
@@ -59,8 +63,8 @@ def report() -> None:
         "",
         "| lr | iterations | eval return by iteration | final eval return | final delivery "
         "| final coin | best eval return | train return, last 5 iterations | action std | "
-        "clip fraction | approx. KL | s an iteration |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "clip fraction | approx. KL | max approx. KL (iteration) | s an iteration |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for folder in sorted((OUT / "runs").glob("lr_*"), key=lambda p: float(p.name[3:])):
@@ -73,6 +77,7 @@ def report() -> None:
         final_eval = [r for r in rows if r["eval_return"]][-1]
         late = [num(r["train_return"]) for r in trained[-5:]]
         finished = (folder / "summary.json").exists()
+        peak = max(trained, key=lambda r: num(r["kl_approx"]))
         lines.append(
             f"| {folder.name[3:]} | {last['iteration']}{'' if finished else ' (running)'} "
             f"| {', '.join(f'{i}: {v:.0f}' for i, v in evals)} "
@@ -82,6 +87,7 @@ def report() -> None:
             f"| {max(v for _, v in evals):.0f} | {sum(late) / len(late):.0f} "
             f"| {num(last['action_std']):.3f} | {num(last['clip_fraction']):.3f} "
             f"| {num(last['kl_approx']):.4f} "
+            f"| {num(peak['kl_approx']):.3g} ({peak['iteration']}) "
             f"| {sum(num(r['seconds']) for r in trained) / len(trained):.0f} |"
         )
         label = f"lr {folder.name[3:]}"
@@ -102,5 +108,5 @@ def report() -> None:
 
 if __name__ == "__main__":
     if sys.argv[1] == "run":
-        sys.exit(run(int(sys.argv[2]) if len(sys.argv) > 2 else 20))
+        sys.exit(run(int(sys.argv[2]) if len(sys.argv) > 2 else 50))
     report()

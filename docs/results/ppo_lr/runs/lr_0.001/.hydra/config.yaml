@@ -120,7 +120,7 @@ seed: 0
 trials: 1
 device: cpu
 threads: 1
-iterations: 20
+iterations: 50
 kl_stop: 0.1
 stop_on_convergence: false
 method: ppo

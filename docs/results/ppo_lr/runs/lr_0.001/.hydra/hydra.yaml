@@ -2,8 +2,8 @@ hydra:
   run:
     dir: outputs/runs/${now:%Y-%m-%d_%H-%M-%S}_${task.name}_${reducer.name}_${algo.name}_s${seed}
   sweep:
-    dir: outputs/ppo_lr
-    subdir: lr_${baseline.lr}
+    dir: outputs/fig4_ppo
+    subdir: ${rwdr_job_subdir:${method},${seed},${trials}}
   launcher:
     _target_: hydra_plugins.rwdr_launcher.ProcessLauncher
     n_jobs: 1
@@ -110,15 +110,14 @@ hydra:
     hydra:
     - hydra/launcher=parallel
     - hydra.launcher.n_jobs=1
-    - hydra.sweep.dir=outputs/ppo_lr
-    - hydra.sweep.subdir=lr_${baseline.lr}
+    - hydra.sweep.dir=outputs/fig4_ppo
+    - hydra.sweep.subdir="${rwdr_job_subdir:${method},${seed},${trials}}"
     - hydra.mode=MULTIRUN
     task:
     - task=pixelworld
     - +method=ppo
-    - baseline.lr=0.001
     - seed=0
-    - iterations=20
+    - iterations=50
     - eval.every=5
     - skip_finished=True
     - resume=True
@@ -126,9 +125,9 @@ hydra:
   job:
     name: train
     chdir: false
-    override_dirname: +method=ppo,baseline.lr=0.001,eval.every=5,iterations=20,task=pixelworld
-    id: '2'
-    num: 2
+    override_dirname: +method=ppo,eval.every=5,iterations=50,task=pixelworld
+    id: '0'
+    num: 0
     config_name: config
     env_set: {}
     env_copy: []
@@ -156,7 +155,7 @@ hydra:
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/outputs/ppo_lr/lr_0.001
+    output_dir: /work/main/outputs/fig4_ppo/ppo/seed=0
     choices:
       method: ppo
       task: pixelworld

@@ -1,8 +1,7 @@
 - task=pixelworld
 - +method=ppo
-- baseline.lr=0.001
 - seed=0
-- iterations=20
+- iterations=50
 - eval.every=5
 - skip_finished=True
 - resume=True
