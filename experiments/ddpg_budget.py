@@ -30,6 +30,7 @@ import torch
 
 torch.set_num_threads(1)
 from ddpg_diagnosis import EVAL_EPISODES, PROBE_STATES, config, iqm, probe  # noqa: E402
+from results_files import number, read_rows, write_table_and_figure  # noqa: E402
 
 from rwdr import train  # noqa: E402
 from rwdr.baselines import ddpg_lockstep  # noqa: E402
@@ -137,26 +138,18 @@ def run(ups: str, iterations: int) -> None:
     train.run(cfg, run_dir, overrides=args)
 
 
-def read(path: Path) -> list[dict]:
-    return list(csv.DictReader(path.open())) if path.exists() else []
-
-
-def num(x):
-    return float(x) if x not in ("", None) else math.nan
-
-
 def setting(run_dir: Path, start: dict[int, dict]) -> dict | None:
     """One setting's curves: per seed and iteration the noise-free return and coin rate (50
     episodes from probes.csv; row 0 the shared 1000-episode start), saturation, the
     1000-episode evaluations, lockstep wall time (probes out) and the last metrics rows."""
     import numpy as np
 
-    metrics = {s: read(run_dir / f"seed={s}" / "metrics.csv") for s in SEEDS}
+    metrics = {s: read_rows(run_dir / f"seed={s}" / "metrics.csv") for s in SEEDS}
     n_it = min(max((int(r["iteration"]) for r in m), default=0) for m in metrics.values())
     if n_it == 0:
         return None
-    probes = read(run_dir / "probes.csv")
-    probe_s = {int(r["iteration"]): num(r["probe_seconds"]) for r in probes}
+    probes = read_rows(run_dir / "probes.csv")
+    probe_s = {int(r["iteration"]): number(r["probe_seconds"]) for r in probes}
     shape = (len(SEEDS), n_it + 1)
     out = {
         "n_it": n_it,
@@ -164,35 +157,37 @@ def setting(run_dir: Path, start: dict[int, dict]) -> dict | None:
         "ret": np.full(shape, np.nan),
         "coin": np.full(shape, np.nan),
         "sat": np.full(shape, np.nan),
-        "evals": {0: [num(start[s]["eval_return"]) for s in SEEDS]},
+        "evals": {0: [number(start[s]["eval_return"]) for s in SEEDS]},
         "last": {},
         "probes": [r for r in probes if int(r["iteration"]) == n_it],
     }
     for j, s in enumerate(SEEDS):
-        out["ret"][j, 0] = num(start[s]["eval_return"])
-        out["coin"][j, 0] = num(start[s]["eval_coin_rate"])
+        out["ret"][j, 0] = number(start[s]["eval_return"])
+        out["coin"][j, 0] = number(start[s]["eval_coin_rate"])
         for r in metrics[s]:
             i = int(r["iteration"])
             if 1 <= i <= n_it and r["eval_return"] != "":
-                out["evals"].setdefault(i, [math.nan] * len(SEEDS))[j] = num(r["eval_return"])
+                out["evals"].setdefault(i, [math.nan] * len(SEEDS))[j] = number(r["eval_return"])
             if i == n_it:
                 out["last"][s] = r
     for r in probes:
         i, j = int(r["iteration"]), SEEDS.index(int(r["seed"]))
         if i <= n_it:
             out["ret"][j, i], out["coin"][j, i] = (
-                num(r["eval50_return"]),
-                num(r["eval50_coin_rate"]),
+                number(r["eval50_return"]),
+                number(r["eval50_coin_rate"]),
             )
-            out["sat"][j, i] = num(r["saturation"])
+            out["sat"][j, i] = number(r["saturation"])
     rows = [r for r in metrics[SEEDS[0]] if 1 <= int(r["iteration"]) <= n_it]
     # a trial's columns hold 1/K of the lockstep's time; the probes (inside it) taken out
     out["it_s"] = [
-        len(SEEDS) * num(r["seconds"]) - probe_s.get(int(r["iteration"]), 0) for r in rows
+        len(SEEDS) * number(r["seconds"]) - probe_s.get(int(r["iteration"]), 0) for r in rows
     ]
     out["wall"] = np.concatenate([[0.0], np.cumsum(out["it_s"])])
-    out["updates"] = np.mean([num(r["updates"]) for m in metrics.values() for r in m[1 : n_it + 1]])
-    update_s = sum(num(r["update_seconds"]) for r in rows) * len(SEEDS)
+    out["updates"] = np.mean(
+        [number(r["updates"]) for m in metrics.values() for r in m[1 : n_it + 1]]
+    )
+    update_s = sum(number(r["update_seconds"]) for r in rows) * len(SEEDS)
     update_s -= sum(probe_s.get(int(r["iteration"]), 0) for r in rows)
     out["ms_update"] = 1000 * update_s / len(SEEDS) / (out["updates"] * n_it)
     return out
@@ -213,13 +208,13 @@ def report() -> None:
     import numpy as np
 
     start_dir = OUT / "runs" / f"ups_{START_EVAL_IN}"
-    start = {s: read(start_dir / f"seed={s}" / "metrics.csv")[0] for s in SEEDS}
+    start = {s: read_rows(start_dir / f"seed={s}" / "metrics.csv")[0] for s in SEEDS}
     runs = {}
     for run_dir in sorted((OUT / "runs").glob("ups_*/"), key=lambda p: float(p.name[4:])):
         curves = setting(run_dir, start)
         if curves is not None:
             runs[run_dir.name[4:]] = curves
-    fig4 = {s: read(FIG4 / f"seed={s}" / "metrics.csv") for s in SEEDS}
+    fig4 = {s: read_rows(FIG4 / f"seed={s}" / "metrics.csv") for s in SEEDS}
     common = min(c["n_it"] for c in runs.values())
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.5))
     (ax_it, ax_wall), (ax_coin, ax_sat) = axes
@@ -253,10 +248,10 @@ def report() -> None:
         last, pr = c["last"], c["probes"]
 
         def pmean(key, rows=pr):
-            return np.mean([num(r[key]) for r in rows]) if rows else math.nan
+            return np.mean([number(r[key]) for r in rows]) if rows else math.nan
 
         def lmean(key, rows=last):
-            return np.mean([num(r[key]) for r in rows.values()])
+            return np.mean([number(r[key]) for r in rows.values()])
 
         fin = (
             f"{n_it}: {mean_std(final)} | {iqm(final.tolist()):.0f} "
@@ -277,22 +272,24 @@ def report() -> None:
     # Fig. 4's DDPG run of seeds 0-4 (the same trials at 0.03, to float32 rounding): 50 iterations
     ev = [int(r["iteration"]) for r in fig4[SEEDS[0]] if r["eval_return"] != ""]
     f4 = np.array(
-        [[num(r["eval_return"]) for r in fig4[s] if r["eval_return"] != ""] for s in SEEDS]
+        [[number(r["eval_return"]) for r in fig4[s] if r["eval_return"] != ""] for s in SEEDS]
     )
-    f4_coin = [[num(r["eval_coin_rate"]) for r in fig4[s] if r["eval_return"] != ""] for s in SEEDS]
-    f4_s = [len(SEEDS) * num(r["seconds"]) for r in fig4[SEEDS[0]][1:]]
+    f4_coin = [
+        [number(r["eval_coin_rate"]) for r in fig4[s] if r["eval_return"] != ""] for s in SEEDS
+    ]
+    f4_s = [len(SEEDS) * number(r["seconds"]) for r in fig4[SEEDS[0]][1:]]
     f4_wall = np.concatenate([[0.0], np.cumsum(f4_s)])[ev] / 60
     label = "0.03, Fig. 4's run of seeds 0-4 (1000 ep.)"
     for ax, x, y in ((ax_it, ev, f4), (ax_wall, f4_wall, f4), (ax_coin, ev, np.array(f4_coin))):
         ax.plot(x, y.T, color="k", lw=0.5, alpha=0.4, ls="--")
         ax.plot(x, y.mean(0), color="k", lw=1.5, ls="--", marker="o", ms=3, label=label)
     f4_last = {s: fig4[s][-1] for s in SEEDS}
-    f4_updates = np.mean([num(r["updates"]) for m in fig4.values() for r in m[1:]])
-    f4_ms = 1000 * sum(num(r["update_seconds"]) for r in fig4[SEEDS[0]][1:])
+    f4_updates = np.mean([number(r["updates"]) for m in fig4.values() for r in m[1:]])
+    f4_ms = 1000 * sum(number(r["update_seconds"]) for r in fig4[SEEDS[0]][1:])
     f4_ms /= f4_updates * (len(fig4[SEEDS[0]]) - 1)
 
     def f4_mean(key):
-        return np.mean([num(r[key]) for r in f4_last.values()])
+        return np.mean([number(r[key]) for r in f4_last.values()])
 
     lines.append(
         f"| 0.03 (Fig. 4's run of seeds 0-4) | {f4_updates:.0f} | {ev[-1]} | 5/5 | "
@@ -320,10 +317,7 @@ def report() -> None:
         f"dotted: the REPS start's {START_RETURN:.0f}",
         fontsize=10,
     )
-    fig.tight_layout()
-    fig.savefig(OUT / "curves.png", dpi=110)
-    (OUT / "table.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_table_and_figure(OUT, lines, fig)
 
 
 if __name__ == "__main__":

@@ -39,6 +39,7 @@ import torch
 
 torch.set_num_threads(1)
 from hydra import compose, initialize_config_dir  # noqa: E402
+from results_files import read_rows, write_table_and_figure  # noqa: E402
 from torchrl.envs import InitTracker, TransformedEnv  # noqa: E402
 
 from rwdr.baselines import ddpg  # noqa: E402
@@ -102,19 +103,15 @@ class InputNorm:
     count = 0
     mean: torch.Tensor | float = 0.0
     std: torch.Tensor | float = 1.0
-    total = total_sq = None
+    total: torch.Tensor | float = 0.0  # per-feature sums over every state seen, float64
+    total_sq: torch.Tensor | float = 0.0
 
     @classmethod
     def update(cls, observation: torch.Tensor) -> None:
         x = observation.reshape(-1, observation.shape[-1]).double()
-        if cls.total is None:
-            cls.total, cls.total_sq = (
-                torch.zeros(x.shape[-1], dtype=torch.float64),
-                torch.zeros(x.shape[-1], dtype=torch.float64),
-            )
         cls.count += x.shape[0]
-        cls.total += x.sum(0)
-        cls.total_sq += (x * x).sum(0)
+        cls.total = cls.total + x.sum(0)
+        cls.total_sq = cls.total_sq + (x * x).sum(0)
         mean = cls.total / cls.count
         var = (cls.total_sq / cls.count - mean * mean).clamp_min(0)
         cls.mean = mean.float()
@@ -308,7 +305,7 @@ def report() -> None:
     for name in CANDIDATES:
         path = OUT / "runs" / f"{name}.csv"
         if path.exists():
-            runs[name] = list(csv.DictReader(path.open()))
+            runs[name] = read_rows(path)
     lines = [
         f"Each candidate at iteration {COMPARE_AT} (or its last, if fewer); seeds 0-4.",
         "",
@@ -352,10 +349,7 @@ def report() -> None:
     axes[0].set(xlabel="iteration", ylabel=f"eval return (mean of 5 seeds, {EVAL_EPISODES} ep.)")
     axes[1].set(xlabel="iteration", ylabel="saturation (|unit action| > 0.99)", ylim=(-0.02, 1.02))
     axes[1].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(OUT / "curves.png", dpi=110)
-    (OUT / "table.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_table_and_figure(OUT, lines, fig)
 
 
 if __name__ == "__main__":

@@ -19,11 +19,11 @@ eval.every=5 resume=true hydra.run.dir=RUN_DIR``, which gives the uninterrupted 
 
 from __future__ import annotations
 
-import csv
-import math
 import subprocess
 import sys
 from pathlib import Path
+
+from results_files import number, read_rows, write_table_and_figure
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "docs/results/ppo_lr"
@@ -43,14 +43,6 @@ def run(iterations: int) -> int:
     return subprocess.call(command, cwd=ROOT)
 
 
-def read(path: Path) -> list[dict]:
-    return list(csv.DictReader(path.open())) if path.exists() else []
-
-
-def num(value) -> float:
-    return float(value) if value not in ("", None) else math.nan
-
-
 def report() -> None:
     import matplotlib
 
@@ -68,42 +60,39 @@ def report() -> None:
     ]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for folder in sorted((OUT / "runs").glob("lr_*"), key=lambda p: float(p.name[3:])):
-        rows = [r for r in read(folder / "metrics.csv") if int(r["iteration"]) >= 0]
+        rows = [r for r in read_rows(folder / "metrics.csv") if int(r["iteration"]) >= 0]
         if not rows:
             continue
-        evals = [(int(r["iteration"]), num(r["eval_return"])) for r in rows if r["eval_return"]]
+        evals = [(int(r["iteration"]), number(r["eval_return"])) for r in rows if r["eval_return"]]
         trained = [r for r in rows if int(r["iteration"]) >= 1]
         last = trained[-1]
         final_eval = [r for r in rows if r["eval_return"]][-1]
-        late = [num(r["train_return"]) for r in trained[-5:]]
+        late = [number(r["train_return"]) for r in trained[-5:]]
         finished = (folder / "summary.json").exists()
-        peak = max(trained, key=lambda r: num(r["kl_approx"]))
+        peak = max(trained, key=lambda r: number(r["kl_approx"]))
         lines.append(
             f"| {folder.name[3:]} | {last['iteration']}{'' if finished else ' (running)'} "
             f"| {', '.join(f'{i}: {v:.0f}' for i, v in evals)} "
-            f"| {num(final_eval['eval_return']):.0f} "
-            f"| {num(final_eval['eval_delivery_rate']):.3f} "
-            f"| {num(final_eval['eval_coin_rate']):.3f} "
+            f"| {number(final_eval['eval_return']):.0f} "
+            f"| {number(final_eval['eval_delivery_rate']):.3f} "
+            f"| {number(final_eval['eval_coin_rate']):.3f} "
             f"| {max(v for _, v in evals):.0f} | {sum(late) / len(late):.0f} "
-            f"| {num(last['action_std']):.3f} | {num(last['clip_fraction']):.3f} "
-            f"| {num(last['kl_approx']):.4f} "
-            f"| {num(peak['kl_approx']):.3g} ({peak['iteration']}) "
-            f"| {sum(num(r['seconds']) for r in trained) / len(trained):.0f} |"
+            f"| {number(last['action_std']):.3f} | {number(last['clip_fraction']):.3f} "
+            f"| {number(last['kl_approx']):.4f} "
+            f"| {number(peak['kl_approx']):.3g} ({peak['iteration']}) "
+            f"| {sum(number(r['seconds']) for r in trained) / len(trained):.0f} |"
         )
         label = f"lr {folder.name[3:]}"
         axes[0].plot(*zip(*evals, strict=True), marker="o", label=label)
         axes[1].plot(
-            [int(r["iteration"]) for r in trained], [num(r["train_return"]) for r in trained],
+            [int(r["iteration"]) for r in trained], [number(r["train_return"]) for r in trained],
             label=label,
         )  # fmt: skip
     for ax, what in zip(axes, ("eval return (noise-free, 1000 ep.)", "train return"), strict=True):
         ax.axhline(START_RETURN, color="gray", ls=":", lw=1)
         ax.set(xlabel="iteration", ylabel=what)
     axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(OUT / "curves.png", dpi=110)
-    (OUT / "table.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_table_and_figure(OUT, lines, fig)
 
 
 if __name__ == "__main__":

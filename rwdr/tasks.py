@@ -231,18 +231,14 @@ class _UserEnv(gym.Wrapper):
         return observation, info
 
     def step(self, action):
-        # the relay inlined, and the common case checked at a fraction of the general checks'
-        # cost (this runs at every row's every step): an array of the space's shape and a
-        # number that float32 holds (InvertedPendulum's reward is an int)
+        # the relay inlined (no call through it at every row's every step), and the common case
+        # checked at a fraction of the general checks' cost: an array of the space's shape and
+        # a number that float32 holds (InvertedPendulum's reward is an int)
         try:
             observation, reward, terminated, truncated, info = self.env.step(action)
         except BaseException as error:
             self._raise_relayed(error, "its step")
-        if not (
-            type(observation) is np.ndarray
-            and observation.shape == self._shape
-            and observation.dtype.kind in "biuf"
-        ):
+        if not self._plain_observation(observation):
             self._check_observation(observation, "step")
         if type(reward) in _PLAIN_NUMBERS and -FLOAT32_MAX <= reward <= FLOAT32_MAX:
             return observation, float(reward), terminated, truncated, info
