@@ -99,10 +99,11 @@ reproduce-tetherball: $(STAMP)
 # Beyond the paper: linear-Gaussian REPS (none, pca, rwpca) on 8 of Gymnasium's continuous-control
 # envs, clean and with 60 distractor features, 5 seeds in lockstep, jobs one per core; resumable
 # (rerun to continue), then the tables and figure (experiments/gym_benchmark.yaml).
-# GYM_ENVS=Pendulum-v1,Hopper-v5 runs a subset.
+# GYM_ENVS=Pendulum-v1,Hopper-v5 runs a subset; GYM_ARGS=--deep runs PPO instead (one job a seed).
 GYM_ENVS ?=
+GYM_ARGS ?=
 reproduce-gym: $(STAMP)
-	$(PY) experiments/gym_benchmark.py run $(if $(GYM_ENVS),--envs $(GYM_ENVS)); \
+	$(PY) experiments/gym_benchmark.py run $(if $(GYM_ENVS),--envs $(GYM_ENVS)) $(GYM_ARGS); \
 	status=$$?; $(PY) experiments/gym_benchmark.py report $(if $(GYM_ENVS),--envs $(GYM_ENVS)) \
 		&& exit $$status
 

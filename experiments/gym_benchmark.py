@@ -1,14 +1,17 @@
 """Linear-Gaussian REPS on Gymnasium's continuous control, with and without distractors.
 
     python experiments/gym_benchmark.py run      # resumable: reruns what is unfinished
+    python experiments/gym_benchmark.py run --deep   # PPO's runs instead (one job a seed)
     python experiments/gym_benchmark.py report   # tables and figure from the runs
     (make reproduce-gym does both)
 
 The envs, methods, budget and references are in gym_benchmark.yaml beside this file. One Hydra
 multirun a setting (clean, distractors): every env x method is a job of the seeds in lockstep
 (``trials=``), jobs one per core (``hydra/launcher=parallel``), finished trials skipped and
-interrupted ones resumed. Runs land in
-docs/results/gym_benchmark/runs/<setting>/<env>/<method>/seeds=0-4/seed=<k>/; ``report`` writes
+interrupted ones resumed; ``run --deep`` runs the deep baselines (PPO) instead, one job per
+seed, on the same env steps, with their own attempts ledger and timing_deep.json. Runs land in
+docs/results/gym_benchmark/runs/<setting>/<env>/<method>/seeds=0-4/seed=<k>/ (a deep
+baseline's in .../<method>/seed=<k>/); ``report`` writes
 docs/results/gym_benchmark/: per setting and env rwdr.report's table.md, final_scores.csv and
 figure, then table.md, table.tsv (the README's block) and
 fig_gym.png over all of them, and timing.json from the attempts ledger (wall time summed over
@@ -39,9 +42,13 @@ RUNS = OUT / "runs"  # committed: metrics, summaries and configs (.gitignore dro
 LEDGER = OUT / "attempts.json"
 
 
-def sweep_command(setting: str, envs: list[str]) -> list[str]:
+def sweep_command(setting: str, envs: list[str], deep: bool = False) -> list[str]:
+    """The multirun of one setting: the REPS methods with their seeds in lockstep, or with
+    ``deep`` the deep baselines, one job per seed (the same seeds, episodes and iterations)."""
     s = SPEC
     seeds = s["seeds"]
+    methods = s["deep_methods"] if deep else s["methods"]
+    trials = [f"seed=range(0,{seeds})", "trials=1"] if deep else ["seed=0", f"trials={seeds}"]
     return [
         sys.executable,
         "-m",
@@ -50,13 +57,12 @@ def sweep_command(setting: str, envs: list[str]) -> list[str]:
         "hydra/launcher=parallel",
         "task=gym",
         "task.id=" + ",".join(envs),
-        "+method=" + ",".join(s["methods"]),
+        "+method=" + ",".join(methods),
         f"task.episodes={s['episodes']}",
         f"iterations={s['iterations']}",
         f"eval.episodes={s['eval_episodes']}",
         f"eval.every={s['eval_every']}",
-        "seed=0",
-        f"trials={seeds}",
+        *trials,
         *s["settings"][setting],
         "skip_finished=true",
         "resume=true",
@@ -67,41 +73,62 @@ def sweep_command(setting: str, envs: list[str]) -> list[str]:
     ]
 
 
-def expected_trials(envs: list[str]) -> int:
-    return len(SPEC["settings"]) * len(envs) * len(SPEC["methods"]) * SPEC["seeds"]
+def expected_trials(envs: list[str], deep: bool = False) -> int:
+    methods = SPEC["deep_methods"] if deep else SPEC["methods"]
+    return len(SPEC["settings"]) * len(envs) * len(methods) * SPEC["seeds"]
 
 
-def finished_trials() -> int:
+def finished_trials(deep: bool = False) -> int:
+    # REPS trials: <setting>/<env>/<method>/seeds=a-b/seed=k; deep ones: .../<method>/seed=k
+    if deep:
+        return sum(
+            len(list(RUNS.glob(f"*/*/{method}/seed=*/summary.json")))
+            for method in SPEC["deep_methods"]
+        )
     return len(list(RUNS.glob("*/*/*/seeds=*/seed=*/summary.json")))
 
 
-def run(envs: list[str]) -> int:
+def ledger(deep: bool) -> Path:
+    """The attempts ledger: the deep baselines keep their own, so that the REPS benchmark's
+    wall time stays its own."""
+    return OUT / "attempts_deep.json" if deep else LEDGER
+
+
+def run(envs: list[str], deep: bool = False) -> int:
     OUT.mkdir(parents=True, exist_ok=True)
     RUNS.mkdir(parents=True, exist_ok=True)
-    sweep_attempts.start(LEDGER, RUNS)
+    sweep_attempts.start(ledger(deep), RUNS)
     status = 0
     for setting in SPEC["settings"]:
         print(f"gym benchmark: setting {setting}, {len(envs)} envs", flush=True)
-        status = subprocess.run(sweep_command(setting, envs), cwd=ROOT).returncode or status
-    attempts = sweep_attempts._under_way(LEDGER)
+        command = sweep_command(setting, envs, deep)
+        status = subprocess.run(command, cwd=ROOT).returncode or status
+    attempts = sweep_attempts._under_way(ledger(deep))
     attempts[-1]["end"] = sweep_attempts._now()
     attempts[-1]["exit_status"] = status
-    sweep_attempts._save(LEDGER, attempts)
-    write_timing(envs)
+    sweep_attempts._save(ledger(deep), attempts)
+    write_timing(envs, deep)
     return status
 
 
-def write_timing(envs: list[str]) -> dict:
-    attempts = json.loads(LEDGER.read_text()) if LEDGER.exists() else []
+def deep_runs_exist() -> bool:
+    return finished_trials(deep=True) > 0
+
+
+def write_timing(envs: list[str], deep: bool = False) -> dict:
+    path = ledger(deep)
+    attempts = json.loads(path.read_text()) if path.exists() else []
     # an attempt still running (or killed with its session) counts to the runs' last write
     last = sweep_attempts._last_write(RUNS, sweep_attempts._now()) if RUNS.exists() else None
     seconds = [
         (a["end"] if a.get("end") is not None else max(last or a["start"], a["start"])) - a["start"]
         for a in attempts
     ]
-    finished, expected = finished_trials(), expected_trials(envs)
+    finished, expected = finished_trials(deep), expected_trials(envs, deep)
     timing = {
-        "command": "make reproduce-gym (experiments/gym_benchmark.py run)",
+        "command": "make reproduce-gym"
+        + (" GYM_ARGS=--deep (experiments/gym_benchmark.py run --deep)" if deep else "")
+        + ("" if deep else " (experiments/gym_benchmark.py run)"),
         "commits": sorted({a["commit"] for a in attempts}),
         "seconds": round(sum(seconds), 1),
         "attempts": [round(x, 1) for x in seconds],
@@ -110,7 +137,9 @@ def write_timing(envs: list[str]) -> dict:
         "expected_trials": expected,
         "partial": finished < expected,
     }
-    (OUT / "timing.json").write_text(json.dumps(timing, indent=2) + "\n")
+    (OUT / ("timing_deep.json" if deep else "timing.json")).write_text(
+        json.dumps(timing, indent=2) + "\n"
+    )
     return timing
 
 
@@ -130,7 +159,8 @@ def read_final_scores(path: Path) -> dict[str, dict[int, float]]:
 
 
 def start_returns(folder: Path) -> list[float]:
-    """Every finished trial's start-controller evaluation (row 0 of metrics.csv)."""
+    """Every finished REPS trial's start-controller evaluation (row 0 of metrics.csv; the deep
+    baselines start from their own networks)."""
     values = []
     for summary in folder.glob("*/seeds=*/seed=*/summary.json"):
         with open(summary.parent / "metrics.csv") as f:
@@ -156,6 +186,7 @@ def report(envs: list[str]) -> None:
         stratified_bootstrap_ci,
     )
 
+    methods, rivals = report_methods()
     rows, curves = [], {}
     for setting in SPEC["settings"]:
         for env in envs:
@@ -169,14 +200,14 @@ def report(envs: list[str]) -> None:
             curves[(setting, env)] = out
             starts = start_returns(folder)
             row = {"setting": setting, "env": env, "start": np.mean(starts) if starts else math.nan}
-            for method in SPEC["methods"]:
+            for method in methods:
                 values = np.array(list(scores.get(method, {}).values()))
                 row[method] = (
                     (iqm(values), stratified_bootstrap_ci(values), values.size)
                     if values.size
                     else None
                 )
-            for other in ("none", "pca"):
+            for other in rivals:
                 mine = np.array(list(scores.get("rwpca", {}).values()))
                 theirs = np.array(list(scores.get(other, {}).values()))
                 row[f"p_{other}"] = (
@@ -189,8 +220,16 @@ def report(envs: list[str]) -> None:
                 )
             rows.append(row)
     timing = write_timing(envs)
-    write_tables(rows, timing)
+    deep_timing = write_timing(envs, deep=True) if deep_runs_exist() else None
+    write_tables(rows, timing, deep_timing)
     plot(rows)
+
+
+def report_methods() -> tuple[list[str], list[str]]:
+    """The table's methods (the deep baselines once any of their runs exists) and those that
+    rwpca's probability of improvement is given against."""
+    deep = SPEC["deep_methods"] if deep_runs_exist() else []
+    return SPEC["methods"] + deep, ["none", "pca", *deep]
 
 
 def _cell(stat) -> str:
@@ -217,9 +256,16 @@ def _reference(env: str) -> str:
     return "; ".join(parts) or "-"
 
 
-def write_tables(rows: list[dict], timing: dict) -> None:
-    methods = SPEC["methods"]
-    head = ["setting", "env", "start", *methods, "P(rwpca > none)", "P(rwpca > pca)", "reference"]
+def write_tables(rows: list[dict], timing: dict, deep_timing: dict | None = None) -> None:
+    methods, rivals = report_methods()
+    head = [
+        "setting",
+        "env",
+        "start",
+        *methods,
+        *(f"P(rwpca > {other})" for other in rivals),
+        "reference",
+    ]
     header = [
         "# Linear-Gaussian REPS on Gymnasium's continuous control",
         "",
@@ -227,7 +273,13 @@ def write_tables(rows: list[dict], timing: dict) -> None:
         f"after {SPEC['iterations']} iterations of {SPEC['episodes']} episodes (the env's own "
         f"horizon); `distractors`: {' '.join(SPEC['settings']['distractors'])}. "
         "`start`: the start controller's mean return. "
-        f"Generated by `python experiments/gym_benchmark.py report`.",
+        + (
+            f"{', '.join(SPEC['deep_methods'])}: one job a seed, the same env steps, "
+            "its own network start (`run --deep`). "
+            if report_methods()[0] != SPEC["methods"]
+            else ""
+        )
+        + "Generated by `python experiments/gym_benchmark.py report`.",
         "",
     ]
     lines = []  # the README's generated block: the partial mark, the table, the wall time
@@ -248,8 +300,7 @@ def write_tables(rows: list[dict], timing: dict) -> None:
             r["env"],
             f"{r['start']:.4g}",
             *(_cell(r[m]) for m in methods),
-            _p(r["p_none"]),
-            _p(r["p_pca"]),
+            *(_p(r[f"p_{other}"]) for other in rivals),
             _reference(r["env"]),
         ]
         lines.append("| " + " | ".join(cells) + " |")
@@ -261,6 +312,17 @@ def write_tables(rows: list[dict], timing: dict) -> None:
         f"{len(timing['attempts'])} attempt(s){still} (an open attempt counts to the runs' "
         "last write).",
     ]
+    if deep_timing is not None:
+        state = (
+            f"partial: {deep_timing['finished_trials']} of {deep_timing['expected_trials']} trials"
+            if deep_timing["partial"]
+            else "complete"
+        )
+        lines.append(
+            f"{', '.join(SPEC['deep_methods'])} ({state}; `make reproduce-gym GYM_ARGS=--deep`): "
+            f"{deep_timing['seconds']:.0f} s in {len(deep_timing['attempts'])} attempt(s), "
+            "not counted above."
+        )
     (OUT / "table.md").write_text("\n".join(header + lines) + "\n")
     (OUT / "summary.md").write_text("\n".join(lines) + "\n")
     (OUT / "table.tsv").write_text("\n".join(tsv) + "\n")
@@ -278,7 +340,7 @@ def plot(rows: list[dict]) -> None:
     envs = list(dict.fromkeys(r["env"] for r in rows))
     if not envs:
         return
-    methods = SPEC["methods"]
+    methods = report_methods()[0]
     colors = method_colors(methods)
     columns = 4
     fig, axes = plt.subplots(
@@ -319,10 +381,13 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("command", choices=["run", "report"])
     parser.add_argument("--envs", default=",".join(SPEC["envs"]), help="comma-separated subset")
+    parser.add_argument(
+        "--deep", action="store_true", help="run: also the deep baselines (PPO), one job a seed"
+    )
     args = parser.parse_args()
     envs = [e for e in args.envs.split(",") if e]
     if args.command == "run":
-        return run(envs)
+        return run(envs, args.deep)
     report(envs)
     return 0
 

@@ -5,6 +5,11 @@
 # max_episode_steps), plus one batch for the observation statistics (task.standardize).
 seeds: 5                      # trials in lockstep, seeds 0-4 (one process per method)
 methods: [none, pca, rwpca]   # REPS with these reducers (+method= presets)
+# Deep baselines on the same env steps, one job per seed (PPO does not run trials in lockstep);
+# only with `run --deep` (make reproduce-gym GYM_ARGS=--deep): about 10-25 s an iteration of
+# 10,000 frames on one core here (10 epochs of 64-frame Adam steps), so several times the REPS
+# benchmark's cost (issue 25; docs/results/gym_benchmark/README.md).
+deep_methods: [ppo]
 episodes: 10                  # per iteration
 iterations: 50
 eval_episodes: 10             # noise-free, every eval_every iterations and at the start
