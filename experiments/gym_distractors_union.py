@@ -40,6 +40,14 @@ UNION = ["reducer=rwpca", "reducer.dims_rule=union", "reducer.controller_share=0
 RULES = {  # name -> overrides; the table's columns in this order
     "union": UNION,
     "union+full": [*UNION, "reducer.full_until_controller=true"],
+    # the controller carried in full (share 1: at most a added directions), with and without
+    # the new refit's directions (docs/method.md, "Dimension rules")
+    "union@1.0": ["reducer=rwpca", "reducer.dims_rule=union", "reducer.controller_share=1.0"],
+    "union_refit@1.0": [
+        "reducer=rwpca",
+        "reducer.dims_rule=union_refit",
+        "reducer.controller_share=1.0",
+    ],
 }
 
 

@@ -4,7 +4,7 @@
 # committed runs are in docs/results/dims_rules/runs). Table:
 #   .venv/bin/python experiments/dims_rules_table.py $ROOT
 # Usage: bash experiments/run_dims_rules.sh TASK ITERATIONS TRIALS RULE [RULE...]
-# RULE: threshold | controller | monotone | share | union | hysteresis | gradual, optionally
+# RULE: threshold | controller | monotone | share | union | union_refit | hysteresis | gradual, optionally
 # with a parameter: share@0.9 (reducer.controller_share), hysteresis@5 (reducer.dims_patience);
 # a controller rule with +full keeps every direction while the controller reads nothing
 # (reducer.full_until_controller=true): union+full@0.95.
@@ -25,7 +25,7 @@ for SPEC in "$@"; do
   if [[ $SPEC == *@* ]]; then
     VALUE=${SPEC#*@}
     case $RULE in
-      share|union) ARGS+=(reducer.controller_share="$VALUE") ;;
+      share|union|union_refit) ARGS+=(reducer.controller_share="$VALUE") ;;
       hysteresis) ARGS+=(reducer.dims_patience="$VALUE") ;;
       *) echo "no parameter for $RULE" >&2; exit 2 ;;
     esac
