@@ -48,6 +48,13 @@ RULES = {  # name -> overrides; the table's columns in this order
         "reducer.dims_rule=union_refit",
         "reducer.controller_share=1.0",
     ],
+    # the old controller in full, the new refit's directions to 0.95 of what it reads
+    "union_refit@1.0:0.95": [
+        "reducer=rwpca",
+        "reducer.dims_rule=union_refit",
+        "reducer.controller_share=1.0",
+        "reducer.refit_share=0.95",
+    ],
 }
 
 

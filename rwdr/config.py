@@ -54,6 +54,7 @@ from rwdr.reducers.base import (
     FEATURES_KEPT,
     LANDMARKS,
     MAX_COMPONENTS,
+    REFIT_SHARE,
     WEIGHTING,
 )
 from rwdr.refit import EPISODE_SELECTIONS
@@ -227,6 +228,8 @@ class ReducerConf:
     controller_kl_fraction: float = ranged(POSITIVE, MISSING)
     # share, union: of the controller's whitened mean variance kept
     controller_share: float = ranged(CONTROLLER_SHARE, MISSING)
+    # union_refit: of the new refit's whitened mean variance kept; None: controller_share
+    refit_share: float | None = ranged(REFIT_SHARE, MISSING)
     # hysteresis: refits in a row asking for fewer dims before n falls
     dims_patience: int = ranged(DIMS_PATIENCE, MISSING)
     # controller rules: keep every direction while the old controller reads no feature

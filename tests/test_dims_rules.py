@@ -264,6 +264,52 @@ def test_union_refit_lets_in_what_the_new_refit_reads_when_the_start_controller_
     assert (carried > 0.99) if keeps else (carried < 0.1), carried
 
 
+def test_basis_around_keeps_the_leading_and_the_extra_directions_in_front():
+    rows, means = regulator_batch()
+    eigenvectors = reducers.sorted_eigh(reducers.sample_covariance(rows))[1]
+    extra = reducers.controller_union_directions(rows, eigenvectors, 2, means, 0.99)
+    basis = reducers.basis_around(eigenvectors, 2, extra)
+    assert basis.shape == eigenvectors.shape
+    torch.testing.assert_close(basis.T @ basis, torch.eye(basis.shape[1], dtype=basis.dtype))
+    torch.testing.assert_close(basis[:, :2], eigenvectors[:, :2])
+    torch.testing.assert_close(basis[:, 2 : 2 + extra.shape[1]], extra)
+    empty = extra[:, :0]
+    assert reducers.basis_around(eigenvectors, 2, empty) is eigenvectors
+
+
+def test_union_refit_carries_the_old_controller_in_full_and_the_refit_to_its_own_share():
+    """controller_share 1 and refit_share 0.95: the old controller (linear in the features, as
+    it is in the old reduced ones) stays expressible in full, so the trust region can start
+    from it, while the refit's small read of a low-variance direction (2% of its whitened
+    variance) is left out; one shared share of 1 must carry that read too."""
+    rows, _ = regulator_batch()
+    centred = rows - rows.mean(0)
+    eigenvectors = reducers.sorted_eigh(reducers.sample_covariance(rows))[1]
+    n = ReturnWeightedPCA(dims_rule="threshold").fit(rows).n_components
+    gains = torch.tensor([[-2.0, 0.3], [0.2, -2.5]], dtype=torch.float64)
+    old = centred @ eigenvectors[:, n : n + 2] @ gains  # reads two directions the cut drops
+    weakest = eigenvectors[:, -3]  # a direction of noise (the mixtures' 0.01 floor)
+    spurious = centred @ weakest
+    spurious = spurious / spurious.std() * old.std(0).mean() * 0.15
+    refit = old + torch.stack([spurious, -spurious], 1)
+    both = torch.cat([old, refit], 1)
+
+    split = ReturnWeightedPCA(dims_rule="union_refit", controller_share=1.0, refit_share=0.95)
+    split.fit(rows, controller_means=both)
+    kept = split.components.double()
+    assert lstsq_share(rows, kept, old) > 1 - 1e-9
+    assert lstsq_share(rows, kept, refit) >= 0.95
+    assert float((kept.T @ weakest).norm()) < 0.1  # the spurious read stays out
+    shared = ReturnWeightedPCA(dims_rule="union_refit", controller_share=1.0)
+    shared.fit(rows, controller_means=both)
+    assert float((shared.components.double().T @ weakest).norm()) > 0.99
+    assert shared.n_components > split.n_components
+    # refit_share None is the shared rule; out of (0, 1] it is refused by name
+    assert ReturnWeightedPCA(dims_rule="union_refit", controller_share=0.9).refit_share == 0.9
+    with pytest.raises(ValueError, match="refit_share"):
+        ReturnWeightedPCA(dims_rule="union_refit", refit_share=1.5)
+
+
 def refit_one_step(reducer, head, seeds) -> None:
     """RefitStepper's refit (REPS, the trust region off) on one one-step batch per seed."""
     from rwdr.objectives import REPS

@@ -12,6 +12,7 @@ from rwdr.ranges import FRACTION, POSITIVE, POSITIVE_INTEGER, Number, OneOf, che
 from rwdr.reducers.dims_rules import (
     CONTROLLER_DIMS_RULES,
     DIMS_RULES,
+    basis_around,
     controller_dims,
     controller_reads_nothing,
     controller_share_dims,
@@ -32,6 +33,7 @@ DIMS_RULE = OneOf(DIMS_RULES)
 MAX_COMPONENTS = Number(low=1, integer=True, none="no cap")
 CONTROLLER_KL = POSITIVE
 CONTROLLER_SHARE = FRACTION
+REFIT_SHARE = Number(low=0, high=1, low_open=True, none="controller_share")
 DIMS_PATIENCE = POSITIVE_INTEGER
 WEIGHTING = OneOf(WEIGHTINGS)  # rwpca
 LANDMARKS = POSITIVE_INTEGER  # kpca
@@ -291,6 +293,7 @@ class _EigenReducer(_Reducer):
         controller_share: float = 0.95,
         dims_patience: int = 3,
         full_until_controller: bool = False,
+        refit_share: float | None = None,
     ):
         super().__init__()
         # controller rules: keep every direction while the old controller reads no feature
@@ -299,6 +302,10 @@ class _EigenReducer(_Reducer):
         self.controller_share = float(
             check_value(CONTROLLER_SHARE, "controller_share", controller_share)
         )
+        # union_refit: the new refit's share may differ from the old controller's, whose full
+        # share keeps the trust region's start feasible (docs/method.md, "Dimension rules")
+        refit_share = check_value(REFIT_SHARE, "refit_share", refit_share)
+        self.refit_share = self.controller_share if refit_share is None else float(refit_share)
         self.dims_patience = check_value(DIMS_PATIENCE, "dims_patience", dims_patience)
         self.explained_variance_threshold = float(
             check_value(EXPLAINED_VARIANCE, "explained_variance", explained_variance)
@@ -387,10 +394,7 @@ class _EigenReducer(_Reducer):
         components, kept = eigenvectors[:, :n], eigenvalues[:n]
         ratios = explained_variance_ratios(eigenvalues)[:n]
         if controller_means is not None and self.dims_rule in ("union", "union_refit"):
-            room = None if self.max_components is None else self.max_components - n
-            extra = controller_union_directions(
-                rows, eigenvectors, n, controller_means, self.controller_share, room
-            ).to(eigenvectors)
+            extra = self._union_directions(rows, eigenvectors, n, controller_means)
             if extra.shape[1]:
                 variance = ((covariance.to(extra) @ extra) * extra).sum(0).clamp(min=0.0)
                 total = eigenvalues.sum()
@@ -406,6 +410,31 @@ class _EigenReducer(_Reducer):
         self._store("explained_variance_ratio", ratios)
         self._store("fitted", torch.tensor(True))
         return self
+
+    def _union_directions(
+        self, rows: Tensor, eigenvectors: Tensor, n: int, controller_means: Tensor
+    ) -> Tensor:
+        """[d, e]: the directions ``union`` adds to the n leading ``eigenvectors``. With
+        ``union_refit`` and a ``refit_share`` apart from ``controller_share``, the means are
+        [old | refit] (a columns each): first what carries ``controller_share`` of the old
+        controller, then, outside those, what carries ``refit_share`` of the new refit."""
+        room = None if self.max_components is None else self.max_components - n
+        shared = self.dims_rule != "union_refit" or self.refit_share == self.controller_share
+        if shared:
+            return controller_union_directions(
+                rows, eigenvectors, n, controller_means, self.controller_share, room
+            ).to(eigenvectors)
+        a = controller_means.shape[1] // 2
+        old, refit = controller_means[:, :a], controller_means[:, a:]
+        first = controller_union_directions(
+            rows, eigenvectors, n, old, self.controller_share, room
+        ).to(eigenvectors)
+        basis = basis_around(eigenvectors, n, first)
+        room = None if room is None else room - first.shape[1]
+        second = controller_union_directions(
+            rows, basis, n + first.shape[1], refit, self.refit_share, room
+        ).to(eigenvectors)
+        return torch.cat([first, second], 1)
 
     def _choose_n(self, eigenvalues: Tensor, floor: int = 1) -> int:
         """The threshold rule; ``monotone`` never goes below the previous fit's n;

@@ -177,6 +177,19 @@ def controller_union_directions(
     return fix_signs(orthonormal)
 
 
+def basis_around(eigenvectors: Tensor, n: int, extra: Tensor) -> Tensor:
+    """[d, d] orthonormal: the n leading ``eigenvectors``, then ``extra`` [d, e] (orthonormal,
+    orthogonal to them, as :func:`controller_union_directions` returns), then an orthonormal
+    basis of what is left; for a second union step with ``n + e`` directions kept."""
+    if extra.shape[1] == 0:
+        return eigenvectors
+    rest = eigenvectors[:, n:].to(torch.float64)
+    inside = rest.T @ extra.to(torch.float64)  # [d - n, e]: extra in the rest's coordinates
+    complete, _ = torch.linalg.qr(inside, mode="complete")
+    left = rest @ complete[:, extra.shape[1] :]
+    return torch.cat([eigenvectors[:, :n].to(left), extra.to(left), left], 1).to(eigenvectors)
+
+
 def controller_reads_nothing(controller_means: Tensor) -> bool:
     """Whether the controller's whitened means [N, a] are constant over the batch (within
     ``IDLE_CONTROLLER_TOLERANCE``): it reads no feature, so a controller rule has nothing to

@@ -75,6 +75,9 @@ class ReturnWeightedPCA(_EigenReducer):
         full_until_controller: with a rule that reads the controller, keep every direction
             while the controller's means are constant over the batch (it reads no feature,
             as the K = 0 start): the first refit does not reduce.
+        refit_share: ``"union_refit"``: the share of the new refit's whitened mean
+            variance kept, after ``controller_share`` of the old controller's (``None``: the
+            two together at ``controller_share``).
         max_components: upper bound on n (``None`` = m).
         eigenvalue_tolerance: eigenvalues below this fraction of the largest count as zero
             when ``explained_variance == 1``.
@@ -103,6 +106,7 @@ class ReturnWeightedPCA(_EigenReducer):
         controller_share: float = 0.95,
         dims_patience: int = 3,
         full_until_controller: bool = False,
+        refit_share: float | None = None,
     ):
         super().__init__(
             n_features,
@@ -114,6 +118,7 @@ class ReturnWeightedPCA(_EigenReducer):
             controller_share=controller_share,
             dims_patience=dims_patience,
             full_until_controller=full_until_controller,
+            refit_share=refit_share,
         )
         self.weighting = check_value(WEIGHTING, "weighting", weighting)
 
