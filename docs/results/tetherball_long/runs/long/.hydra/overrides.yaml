@@ -1,0 +1,9 @@
+- task=tetherball_hard
+- task.nthread=1
+- +method=rwpca
+- seed=0
+- trials=3
+- iterations=300
+- eval.every=25
+- resume=true
+- log.progress=false
