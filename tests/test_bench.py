@@ -205,3 +205,38 @@ def test_gym_item_times_an_iteration_against_gymnasium_on_the_same_actions():
     assert section.title.startswith("9. ")
     assert section.extra["ratio"] > 0
     assert re.search(r"\*\*(not )?met\*\*", "\n".join(section.body))
+
+
+def test_gym_item_keeps_each_seed_s_fastest_round_a_side(monkeypatch):
+    """A seed's run is deterministic, so a slower round is interference: each measurement keeps
+    its fastest round, per seed and per side, and the rounds alternate the sides."""
+    import numpy as np
+
+    from rwdr.bench import gym as gym_item
+
+    calls = []
+    # (ours collect, ours refit, ours wall) by (seed, round); theirs' (CPU, wall) likewise
+    ours = {(0, 0): (3.0, 1.0, 4.5), (0, 1): (2.0, 0.5, 2.6), (1, 0): (5.0, 0.2, 5.3)}
+    ours[(1, 1)] = (6.0, 0.1, 6.2)
+    theirs = {(0, 0): (1.0, 1.1), (0, 1): (2.0, 2.1), (1, 0): (4.0, 4.1), (1, 1): (3.0, 3.2)}
+    rounds_done = {0: 0, 1: 0}
+
+    def first_iteration(cfg, seed):
+        calls.append(("ours", seed))
+        collect, refit, wall = ours[(seed, rounds_done[seed])]
+        return collect, refit, wall, np.zeros((1, 1, 1)), 7
+
+    def gymnasium_steps(actions, horizon, seed):
+        calls.append(("theirs", seed))
+        measured = theirs[(seed, rounds_done[seed])]
+        rounds_done[seed] += 1
+        return measured
+
+    monkeypatch.setattr(gym_item, "_first_iteration", first_iteration)
+    monkeypatch.setattr(gym_item, "_gymnasium_steps", gymnasium_steps)
+    times, samples = gym_item._side_by_side(None, horizon=1, repeats=2, rounds=2)
+    assert calls == [("ours", 0), ("theirs", 0)] * 2 + [("ours", 1), ("theirs", 1)] * 2
+    assert times["ours"] == [2.5, 5.2] and times["collect"] == [2.0, 5.0]
+    assert times["refit"] == [0.5, 0.1] and times["ours_wall"] == [2.6, 5.3]
+    assert times["theirs"] == [1.0, 3.0] and times["theirs_wall"] == [1.1, 3.2]
+    assert times["rows"] == [] and samples == 7  # no breakdown asked for

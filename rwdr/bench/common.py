@@ -50,6 +50,7 @@ class Sizes:
     gym_episodes: int = 10  # item 9: InvertedPendulum-v5 rows
     gym_horizon: int = 1000
     gym_more_rows: tuple[int, ...] = (25, 50)  # item 9: the ratio as rows are added
+    gym_rounds: int = 3  # item 9: each seed's fastest of this many interleaved rounds a side
 
 
 FULL = Sizes(
@@ -80,6 +81,7 @@ QUICK = Sizes(
     gym_episodes=2,
     gym_horizon=30,
     gym_more_rows=(),
+    gym_rounds=1,
 )
 
 

@@ -99,25 +99,37 @@ def _replayed(cfg, actions: np.ndarray, seed: int, tensordicts: bool) -> float:
     return seconds
 
 
-def _side_by_side(cfg, horizon: int, repeats: int, breakdown: bool = False):
+def _side_by_side(cfg, horizon: int, repeats: int, rounds: int = 1, breakdown: bool = False):
     """CPU seconds of ``repeats`` seeds, run in turn: ours (collect + refit), collect, refit,
     theirs, and with ``breakdown`` the rows alone and the env's TensorDict steps; the wall
-    seconds of ours and theirs; the samples refitted."""
+    seconds of ours and theirs; the samples refitted. Each seed runs ``rounds`` times a side,
+    interleaved, and keeps each measurement's fastest round: a seed's run is deterministic,
+    so a slower round only adds what other processes took of the caches and the cores
+    (timeit's rule), which is what made single rounds' ratios move by 2x here."""
     keys = ("ours", "collect", "refit", "theirs", "rows", "env", "ours_wall", "theirs_wall")
     times: dict[str, list[float]] = {key: [] for key in keys}
     samples = 0
     for repeat in range(repeats):
-        c, r, wall, actions, samples = _first_iteration(cfg, repeat)
-        times["collect"].append(c)
-        times["refit"].append(r)
-        times["ours"].append(c + r)
-        times["ours_wall"].append(wall)
-        theirs, theirs_wall = _gymnasium_steps(actions, horizon, repeat)
-        times["theirs"].append(theirs)
-        times["theirs_wall"].append(theirs_wall)
-        if breakdown:
-            times["rows"].append(_replayed(cfg, actions, repeat, tensordicts=False))
-            times["env"].append(_replayed(cfg, actions, repeat, tensordicts=True))
+        best = {key: float("inf") for key in keys}
+        for _ in range(rounds):
+            c, r, wall, actions, samples = _first_iteration(cfg, repeat)
+            theirs, theirs_wall = _gymnasium_steps(actions, horizon, repeat)
+            measured = {
+                "collect": c,
+                "refit": r,
+                "ours": c + r,
+                "ours_wall": wall,
+                "theirs": theirs,
+                "theirs_wall": theirs_wall,
+            }
+            if breakdown:
+                measured["rows"] = _replayed(cfg, actions, repeat, tensordicts=False)
+                measured["env"] = _replayed(cfg, actions, repeat, tensordicts=True)
+            for key, seconds in measured.items():
+                best[key] = min(best[key], seconds)
+        for key, seconds in best.items():
+            if seconds != float("inf"):
+                times[key].append(seconds)
     return times, samples
 
 
@@ -134,13 +146,15 @@ def _compared(times: dict[str, list[float]], ours: str, theirs: str) -> list[str
 
 
 def item_gym(sizes: Sizes, repeats: int) -> Section:
-    times, samples = _side_by_side(gym_config(sizes), sizes.gym_horizon, repeats, breakdown=True)
+    times, samples = _side_by_side(
+        gym_config(sizes), sizes.gym_horizon, repeats, sizes.gym_rounds, breakdown=True
+    )
     ours, theirs = times["ours"], times["theirs"]
     ratio = median(ours) / median(theirs)
     more_rows = []
     for rows in sizes.gym_more_rows:
         cfg = gym_config(dataclasses.replace(sizes, gym_episodes=rows))
-        more, _ = _side_by_side(cfg, sizes.gym_horizon, repeats)
+        more, _ = _side_by_side(cfg, sizes.gym_horizon, repeats, sizes.gym_rounds)
         more_rows.append(
             [f"  the same with {rows} episodes (rows), CPU s", *_compared(more, "ours", "theirs")]
             + [""] * 2
@@ -201,7 +215,8 @@ def item_gym(sizes: Sizes, repeats: int) -> Section:
         "loop without the options rwdr leaves off; its batches are TorchRL's own Collector's, "
         "entry for entry (`tests/test_gym.py`). What the ratio still measures is a cost per "
         "collected step, not per row, so the ratio falls as rows are added (docs/method.md, "
-        f'"Gymnasium tasks"). Medians of {repeats} seeds, each side run in turn; times are '
+        f'"Gymnasium tasks"). Medians of {repeats} seeds, each seed timed as the fastest of '
+        f"{sizes.gym_rounds} rounds a side, the sides interleaved; times are "
         "this process's CPU seconds (both sides run on one thread; on a shared machine wall "
         "time also counts the other jobs), the wall-clock ratio is given beside.",
         "",
