@@ -238,11 +238,18 @@ def _differences(before: dict[str, Any], now: dict[str, Any], keys) -> str:
     return shown + more
 
 
+# a key that the checkpoint's config lacks (added by a later version of rwdr) set to one of these
+# leaves the run as it was: a new option is off (null or false) unless it is asked for
+OFF_VALUES = (None, "None", False)
+
+
 def check_same_run(path: Path, stored: dict[str, Any], config: DictConfig) -> None:
     """A checkpoint only continues the run that wrote it: the same config, bar the keys in
-    ``RESUMABLE_CHANGES``."""
+    ``RESUMABLE_CHANGES``, and bar keys that only the current config has with an off value
+    (``OFF_VALUES``: an option added since, left off, so a run from before it resumes)."""
     current = comparable_config(config)
-    differences = _differences(stored, current, set(stored) | set(current))
+    added_off = {k for k in set(current) - set(stored) if current[k] in OFF_VALUES}
+    differences = _differences(stored, current, (set(stored) | set(current)) - added_off)
     if differences:
         raise CheckpointError(
             f"{path} was written by another config: {differences}; resume with the same "

@@ -811,3 +811,23 @@ def test_a_sweep_job_folder_outside_the_sweep_dir_is_refused(tmp_path):
     assert "Traceback" not in stderr
     written = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file())
     assert written == []  # refused before Hydra writes multirun.yaml
+
+
+def test_a_checkpoint_from_before_a_new_option_resumes_while_the_option_is_off(tmp_path):
+    """A key the checkpoint's config lacks (added by a later rwdr, like reducer.refit_share) does
+    not block a resume while it is off (null or false), and does once it is set: a resumed run
+    then continues the run it was, never another one."""
+    from rwdr.bench.common import run_config
+    from rwdr.checkpoint import CheckpointError, check_same_run, comparable_config
+
+    path = tmp_path / CHECKPOINT
+    config = run_config("task=lqr", "reducer=rwpca")
+    stored = comparable_config(config)
+    assert stored["reducer.refit_share"] == "None"  # null, flattened
+    older = {k: v for k, v in stored.items() if k != "reducer.refit_share"}
+    check_same_run(path, older, config)  # no error: the option was off
+    set_now = run_config("task=lqr", "reducer=rwpca", "reducer.refit_share=0.9")
+    with pytest.raises(CheckpointError, match=r"reducer\.refit_share=None \(now 0\.9\)"):
+        check_same_run(path, older, set_now)
+    with pytest.raises(CheckpointError, match="algo.epsilon"):  # a changed key still stops it
+        check_same_run(path, stored, run_config("task=lqr", "reducer=rwpca", "algo.epsilon=0.5"))
