@@ -21,6 +21,7 @@ reducer:
   dims_rule: threshold
   controller_kl_fraction: 0.1
   controller_share: 0.95
+  refit_share: null
   dims_patience: 3
   full_until_controller: false
   weighting: rows
