@@ -67,21 +67,21 @@ def trial_rows(folder: Path, seeds: int | None = None) -> dict[int, list[dict]]:
     return rows
 
 
-def block_means(trials: dict[int, list[dict]], key: str, evaluations: bool) -> list[float]:
-    """Per block of ``BLOCK`` iterations (block 0: the start's row alone where ``evaluations``),
-    the mean over trials of each trial's mean of ``key`` in the block."""
+def block_means(trials: dict[int, list[dict]], key: str, evaluations: bool) -> dict[str, float]:
+    """Per block of ``BLOCK`` iterations, by its label (first "start", the start's row alone,
+    where ``evaluations``), the mean over trials of each trial's mean of ``key`` in the block."""
     last = max((int(r["iteration"]) for rows in trials.values() for r in rows), default=0)
-    edges = [(0, 0)] if evaluations else []
-    edges += [(b + 1, b + BLOCK) for b in range(0, last, BLOCK)]
-    means = []
-    for low, high in edges:
+    edges = {"start": (0, 0)} if evaluations else {}
+    edges |= {f"{b + 1}-{b + BLOCK}": (b + 1, b + BLOCK) for b in range(0, last, BLOCK)}
+    means = {}
+    for label, (low, high) in edges.items():
         per_trial = []
         for rows in trials.values():
             values = [number(r[key]) for r in rows if low <= int(r["iteration"]) <= high]
             values = [v for v in values if not np.isnan(v)]
             if values:
                 per_trial.append(np.mean(values))
-        means.append(float(np.mean(per_trial)) if per_trial else float("nan"))
+        means[label] = float(np.mean(per_trial)) if per_trial else float("nan")
     return means
 
 
@@ -110,28 +110,23 @@ def report() -> None:
     ]
     fig, axes = plt.subplots(1, len(columns), figsize=(4 * len(columns), 3.2))
     for (key, evaluations, label), ax in zip(columns, axes, strict=True):
-        header = None
-        for name, trials in sets.items():
-            if not trials:
-                continue
-            means = block_means(trials, key, evaluations)
-            blocks = (["start"] if evaluations else []) + [
-                f"{b + 1}-{b + BLOCK}" for b in range(0, BLOCK * (len(means) - evaluations), BLOCK)
-            ]
-            if header is None or len(blocks) > len(header):
-                header = blocks
-            ax.plot(range(len(means)), means, marker=".", label=f"{name} ({len(trials)} trials)")
+        means = {name: block_means(t, key, evaluations) for name, t in sets.items() if t}
+        header = list(max(means.values(), key=len))
+        for name, blocks in means.items():
+            ax.plot(
+                range(len(blocks)),
+                list(blocks.values()),
+                marker=".",
+                label=f"{name} ({len(sets[name])} trials)",
+            )
         ax.set_title(label, fontsize=9)
         ax.set_xticks(range(len(header)))
         ax.set_xticklabels(header, rotation=60, fontsize=6)
         lines += [f"**{label}**", "", "| condition | trials | " + " | ".join(header) + " |"]
         lines.append("|---|---:|" + "---:|" * len(header))
-        for name, trials in sets.items():
-            if not trials:
-                continue
-            means = block_means(trials, key, evaluations)
-            cells = [f"{m:.3g}" for m in means] + [""] * (len(header) - len(means))
-            lines.append(f"| {name} | {len(trials)} | " + " | ".join(cells) + " |")
+        for name, blocks in means.items():
+            cells = [f"{blocks[b]:.3g}" if b in blocks else "" for b in header]
+            lines.append(f"| {name} | {len(sets[name])} | " + " | ".join(cells) + " |")
         lines.append("")
     axes[0].legend(fontsize=6)
     write_table_and_figure(OUT, lines, fig)

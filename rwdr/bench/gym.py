@@ -110,11 +110,11 @@ def _side_by_side(cfg, horizon: int, repeats: int, rounds: int = 1, breakdown: b
     times: dict[str, list[float]] = {key: [] for key in keys}
     samples = 0
     for repeat in range(repeats):
-        best = {key: float("inf") for key in keys}
+        measured = []
         for _ in range(rounds):
             c, r, wall, actions, samples = _first_iteration(cfg, repeat)
             theirs, theirs_wall = _gymnasium_steps(actions, horizon, repeat)
-            measured = {
+            round_ = {
                 "collect": c,
                 "refit": r,
                 "ours": c + r,
@@ -123,13 +123,11 @@ def _side_by_side(cfg, horizon: int, repeats: int, rounds: int = 1, breakdown: b
                 "theirs_wall": theirs_wall,
             }
             if breakdown:
-                measured["rows"] = _replayed(cfg, actions, repeat, tensordicts=False)
-                measured["env"] = _replayed(cfg, actions, repeat, tensordicts=True)
-            for key, seconds in measured.items():
-                best[key] = min(best[key], seconds)
-        for key, seconds in best.items():
-            if seconds != float("inf"):
-                times[key].append(seconds)
+                round_["rows"] = _replayed(cfg, actions, repeat, tensordicts=False)
+                round_["env"] = _replayed(cfg, actions, repeat, tensordicts=True)
+            measured.append(round_)
+        for key in measured[0]:
+            times[key].append(min(round_[key] for round_ in measured))
     return times, samples
 
 
