@@ -14,10 +14,12 @@ interval of
   planner's demonstrations (:func:`demonstrations`, the ones the imitation start uses: kept only
   where the fitted DMP returns the ball) over the first N of one demonstration stream, for
   ``--demos`` (default 4, 20, 100, 1000; 4 and 20 are the two presets' starts), with
-  ``phi`` the raw 20 context variables or the standardised ones (mean and std of 2000 start
-  contexts, as ``task.standardize`` does), each with the relative ridge ``--ridges`` of
-  :func:`regress_policy` (1e-3: the trainer's ``policy.ridge`` on tetherball; 1e-8: plain
-  least squares). The controllers are evaluated noise-free (their mean).
+  ``phi`` the raw 20 context variables, the standardised ones (mean and std of 2000 start
+  contexts, as ``task.standardize`` does), or a richer basis of ``task.context_features``
+  (envs/context_features.py: ``quadratic``, 230 features; ``rbf``, 120), each with the
+  relative ridge ``--ridges`` of :func:`regress_policy` (1e-3: the trainer's ``policy.ridge``
+  on tetherball; 1e-8: plain least squares). The controllers are evaluated noise-free (their
+  mean).
 
 Next to them, the learners' final noise-free return rates of the committed Fig. 5 runs
 (docs/results/fig5/final_scores.csv and docs/results/fig5_hard/final_scores.csv; 200 turns per
@@ -42,6 +44,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from rwdr.envs.context_features import ContextBasis  # noqa: E402
 from rwdr.envs.tetherball.imitation import regress_policy  # noqa: E402
 from rwdr.envs.tetherball.planner import (  # noqa: E402
     InterceptPlanner,
@@ -149,15 +152,22 @@ def table(rows: list[dict], learner_rows: list[dict], args) -> str:
             f"| `{r['preset']}` | {r['method']} | {r['trials']} | "
             f"{r['mean']:.3f} ± {r['std']:.3f} | {r['max']:.3f} |"
         )
-    linear = [r for r in rows if r["controller"] == "linear"]
-    best = max(linear, key=lambda r: r["return_rate"])
-    verdict = "below" if best["ci_high"] < PAPER else ("above" if best["ci_low"] > PAPER else "at")
-    lines += [
-        "",
-        f"Best linear controller: {best['return_rate']:.3f} [{best['ci_low']:.3f}, "
-        f"{best['ci_high']:.3f}] ({best['features']} contexts, N = {best['demos']}, ridge "
-        f"{best['ridge']}): {verdict} the paper's {PAPER}.",
-    ]
+    lines.append("")
+    for label, kinds in (
+        ("linear controller", ("raw", "standardised")),
+        ("controller on a richer basis", ("quadratic", "rbf")),
+    ):
+        linear = [r for r in rows if r["controller"] == "linear" and r["features"] in kinds]
+        if not linear:
+            continue
+        best = max(linear, key=lambda r: r["return_rate"])
+        verdict = "below" if best["ci_high"] < PAPER else "above"
+        verdict = verdict if best["ci_high"] < PAPER or best["ci_low"] > PAPER else "at"
+        lines.append(
+            f"Best {label}: {best['return_rate']:.3f} [{best['ci_low']:.3f}, "
+            f"{best['ci_high']:.3f}] ({best['features']} contexts, N = {best['demos']}, ridge "
+            f"{best['ridge']}): {verdict} the paper's {PAPER}."
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -168,6 +178,11 @@ def main(argv=None) -> None:
     ap.add_argument("--demo-seed", type=int, default=0)
     ap.add_argument("--demos", default="4,20,100,1000")
     ap.add_argument("--ridges", default="1e-3,1e-8")
+    ap.add_argument(
+        "--features",
+        default="raw,standardised,quadratic,rbf",
+        help="the controller's bases: raw, standardised, or a task.context_features basis",
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "docs/results/tetherball_ceiling")
     ap.add_argument("--quick", action="store_true", help="20 turns, N = 4, 20: a smoke run")
     args = ap.parse_args(argv)
@@ -196,8 +211,13 @@ def main(argv=None) -> None:
         planner, np.random.default_rng(args.demo_seed), ns[-1], max_draws=3 * ns[-1] + 100
     )
     log(f"{ns[-1]} demonstrations in {int(demos['draws'])} draws")
-    standardise = standardiser(planner)
-    for features, phi in (("raw", lambda s: s), ("standardised", standardise)):
+    bases = {"raw": lambda s: s, "standardised": standardiser(planner)}
+    for kind in ("quadratic", "rbf"):
+        bases[kind] = ContextBasis.for_simulator(kind, sim)
+    for features in args.features.split(","):
+        if features not in bases:
+            ap.error(f"--features: {features!r} is not one of {', '.join(bases)}")
+        phi = bases[features]
         for n in ns:
             for ridge in ridges:
                 k, K, _ = regress_policy(phi(demos["contexts"][:n]), demos["weights"][:n], ridge)
