@@ -42,6 +42,9 @@ policy:
   kl_bound: ${algo.epsilon}
   max_entropy_drop: null   # nats per iteration (MORE's entropy bound); null: off
   projection_ridge: 1.0e-10  # old controller regressed on the new features, relative ridge
+  # joint: one step along the path for the mean and Sigma; mean_first: the mean's own step
+  # within kl_bound, then Sigma's within what is left (and max_entropy_drop)
+  step_split: joint
 
 eval:
   episodes: 1000       # noise-free controller (paper)

@@ -7,7 +7,10 @@ reaches 0.98).
 
 Conditions (rwPCA, the preset's defaults otherwise; ``CONDITIONS`` below): ``long``, 3 trials
 of 300 iterations; ``entropy_0.1`` and ``entropy_0.3``, 5 trials of Fig. 5's 100 iterations with
-``policy.max_entropy_drop`` (MORE's entropy bound, nats per iteration; off by default). Runs
+``policy.max_entropy_drop`` (MORE's entropy bound, nats per iteration; off by default);
+``entropy_0.1_long``, ``entropy_0.1`` for 300 iterations; ``split_entropy_0.1`` and ``split``,
+5 trials of 100 with ``policy.step_split=mean_first`` (the mean's own trust-region step), with
+and without the 0.1 entropy bound. Runs
 land in docs/results/tetherball_long/runs/<condition>/seed=<k>/; the report compares them with
 Fig. 5's committed ``tetherball_hard`` rwpca runs of the same seeds (docs/results/fig5/), by
 blocks of iterations: the noise-free return rate and mean return of the evaluations, the
@@ -36,6 +39,13 @@ CONDITIONS = {  # name -> (trials, iterations, extra overrides)
     "long": (3, 300, ["eval.every=25"]),
     "entropy_0.1": (5, 100, ["policy.max_entropy_drop=0.1", "eval.every=10"]),
     "entropy_0.3": (5, 100, ["policy.max_entropy_drop=0.3", "eval.every=10"]),
+    "entropy_0.1_long": (5, 300, ["policy.max_entropy_drop=0.1", "eval.every=10"]),
+    "split_entropy_0.1": (
+        5,
+        100,
+        ["policy.max_entropy_drop=0.1", "policy.step_split=mean_first", "eval.every=10"],
+    ),
+    "split": (5, 100, ["policy.step_split=mean_first", "eval.every=10"]),
 }
 BLOCK = 25  # iterations per block of the table
 
@@ -91,7 +101,16 @@ def report() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    sets = {name: trial_rows(RUNS / name) for name in CONDITIONS if (RUNS / name).is_dir()}
+    sets = {}
+    for name in CONDITIONS:
+        trials = trial_rows(RUNS / name) if (RUNS / name).is_dir() else {}
+        if not trials:
+            continue
+        finished = all((RUNS / name / f"seed={k}" / "summary.json").is_file() for k in trials)
+        if not finished:  # a run in progress is shown as far as every trial has got
+            reached = min(int(rows[-1]["iteration"]) for rows in trials.values() if rows)
+            name = f"{name} (partial: to iteration {reached})"
+        sets[name] = trials
     widest = max((len(t) for t in sets.values()), default=0)
     sets = {"fig5 (default, 100 it.)": trial_rows(FIG5, seeds=max(widest, 1)), **sets}
     lines = [

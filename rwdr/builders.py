@@ -63,7 +63,7 @@ def make_trust_region(cfg: DictConfig) -> TrustRegion | None:
     p = cfg.policy
     if not p.trust_region:
         return None
-    return TrustRegion(p.kl_bound, p.max_entropy_drop, p.projection_ridge)
+    return TrustRegion(p.kl_bound, p.max_entropy_drop, p.projection_ridge, p.step_split)
 
 
 @contextlib.contextmanager

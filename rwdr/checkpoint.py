@@ -241,14 +241,22 @@ def _differences(before: dict[str, Any], now: dict[str, Any], keys) -> str:
 # a key that the checkpoint's config lacks (added by a later version of rwdr) set to one of these
 # leaves the run as it was: a new option is off (null or false) unless it is asked for
 OFF_VALUES = (None, "None", False)
+# options added since whose default is not null or false, with the value that does what rwdr did
+# before they existed
+AS_BEFORE = {"policy.step_split": "joint"}
 
 
 def check_same_run(path: Path, stored: dict[str, Any], config: DictConfig) -> None:
     """A checkpoint only continues the run that wrote it: the same config, bar the keys in
     ``RESUMABLE_CHANGES``, and bar keys that only the current config has with an off value
-    (``OFF_VALUES``: an option added since, left off, so a run from before it resumes)."""
+    (``OFF_VALUES``: an option added since, left off, so a run from before it resumes; or at
+    its ``AS_BEFORE`` value)."""
     current = comparable_config(config)
-    added_off = {k for k in set(current) - set(stored) if current[k] in OFF_VALUES}
+    added_off = {
+        k
+        for k in set(current) - set(stored)
+        if current[k] in OFF_VALUES or (k in AS_BEFORE and current[k] == AS_BEFORE[k])
+    }
     differences = _differences(stored, current, (set(stored) | set(current)) - added_off)
     if differences:
         raise CheckpointError(

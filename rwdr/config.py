@@ -58,6 +58,7 @@ from rwdr.reducers.base import (
     WEIGHTING,
 )
 from rwdr.refit import EPISODE_SELECTIONS
+from rwdr.trust_region import STEP_SPLITS
 
 # The choices each group or key allows: the modules that implement them own the lists.
 # the task registry: {name: TaskKind}, filled once the task schemas are declared (below)
@@ -304,6 +305,8 @@ class PolicyConf:
     max_entropy_drop: float | None = ranged(Number(low=0, low_open=True, none="off"), MISSING)
     # old controller -> new features least squares, relative
     projection_ridge: float = ranged(NON_NEGATIVE, MISSING)
+    # one step for the mean and Sigma, or the mean's first (rwdr.trust_region.STEP_SPLITS)
+    step_split: str = ranged(OneOf(STEP_SPLITS), MISSING)
 
 
 @dataclass

@@ -31,6 +31,14 @@ scalar search and needs no second dual. The entropy bound is MORE's entropy cons
 Sigma along the path is concave in ``alpha`` and 0 at the start, so its feasible set is an
 interval from 0 as well.
 
+``step_split="mean_first"`` (``policy.step_split``; ``"joint"``, the default, is the one step
+above) gives the mean and Sigma their own steps on the same path: the mean the largest whose
+mean term is within the bound (with Sigma_old), then Sigma the largest whose covariance term is
+within what the mean left (and within the entropy bound). The two terms add up to the KL, so the
+result stays within the bound. With one step for both, an entropy bound that binds also stops
+the mean: on tetherball_hard at 0.1 nats the step was about 0.02 and the controller moved by a
+KL of 0.01 an iteration against a bound of 0.9 (docs/method.md, "Trust-region refit").
+
 When even ``alpha = 0`` breaks the bound (the new basis cannot express the old controller), no
 point of the path is feasible: the step minimising the KL is taken and ``feasible`` is False. The
 dimension rule ``dims_rule=controller`` (``rwdr.reducers``) exists so that this does not happen.
@@ -46,6 +54,7 @@ import torch
 from rwdr.linalg import with_constant_column
 from rwdr.policies import LinearGaussianHead, controller_kl, weighted_ridge_least_squares
 
+STEP_SPLITS = ("joint", "mean_first")  # policy.step_split
 BISECTION_STEPS = 60  # halvings of [0, 1]: the step to 1e-18, far below any bound's meaning
 STORAGE_RETRIES = 4  # re-aims when rounding to the head's dtype lands past the bound
 
@@ -64,11 +73,21 @@ class KLPath:
     def scales(self, alpha: float) -> torch.Tensor:
         return (1.0 - alpha) + alpha * self.eigenvalues
 
-    def kl(self, alpha: float) -> float:
+    def mean_kl(self, alpha: float) -> float:
+        """The mean term at a step ``alpha`` of the mean (Sigma_old's metric)."""
         q00, q01, q11 = self.mean_terms
+        return 0.5 * (q00 + 2.0 * alpha * q01 + alpha * alpha * q11)
+
+    def covariance_kl(self, alpha: float) -> float:
+        """The covariance term at a step ``alpha`` of Sigma."""
         s = self.scales(alpha)
-        covariance_term = 0.5 * float((s - 1.0 - s.log()).sum())
-        return 0.5 * (q00 + 2.0 * alpha * q01 + alpha * alpha * q11) + covariance_term
+        return 0.5 * float((s - 1.0 - s.log()).sum())
+
+    def kl(self, alpha: float, alpha_covariance: float | None = None) -> float:
+        """KL(new || old) with the mean at ``alpha`` and Sigma at ``alpha_covariance``
+        (default: the same step)."""
+        alpha_covariance = alpha if alpha_covariance is None else alpha_covariance
+        return self.mean_kl(alpha) + self.covariance_kl(alpha_covariance)
 
     def log_det_change(self, alpha: float) -> float:
         return float(self.scales(alpha).log().sum())
@@ -78,11 +97,12 @@ class KLPath:
 class TrustRegionStep:
     """What the projection did: the step, the KLs at both ends and at the step, feasibility."""
 
-    alpha: float
+    alpha: float  # the mean's step (and Sigma's, unless split)
     kl: float  # mean KL(new || old) of the controller that runs (as stored, controller_kl)
     kl_fit: float  # the same for the plain refit (alpha = 1)
     kl_start: float  # the old controller expressed in the new features (alpha = 0)
     feasible: bool  # False: even alpha = 0 breaks the bound (the new basis lost the old map)
+    alpha_covariance: float | None = None  # Sigma's step where it differs (step_split)
 
 
 def _whitening_factor(head: LinearGaussianHead) -> torch.Tensor:
@@ -165,9 +185,31 @@ def choose_step(path: KLPath, bound: float, max_entropy_drop: float | None) -> t
     def feasible(alpha: float) -> bool:
         if path.kl(alpha) > bound:
             return False
-        return max_entropy_drop is None or -0.5 * path.log_det_change(alpha) <= max_entropy_drop
+        return entropy_within(path, alpha, max_entropy_drop)
 
     return largest_feasible_step(feasible), True
+
+
+def entropy_within(path: KLPath, alpha: float, max_entropy_drop: float | None) -> bool:
+    return max_entropy_drop is None or -0.5 * path.log_det_change(alpha) <= max_entropy_drop
+
+
+def choose_split_steps(
+    path: KLPath, bound: float, max_entropy_drop: float | None
+) -> tuple[float, float, bool]:
+    """``(alpha_mean, alpha_covariance, feasible)`` of ``step_split="mean_first"``: the mean's
+    largest step within the bound, then Sigma's largest within what is left of it (and the
+    entropy bound). Infeasible start: the mean's KL-minimising step, Sigma kept."""
+    if path.mean_kl(0.0) > bound:
+        return minimising_step(path.mean_kl), 0.0, False
+    alpha_mean = largest_feasible_step(lambda alpha: path.mean_kl(alpha) <= bound)
+    left = bound - path.mean_kl(alpha_mean)
+    alpha_covariance = largest_feasible_step(
+        lambda alpha: (
+            path.covariance_kl(alpha) <= left and entropy_within(path, alpha, max_entropy_drop)
+        )
+    )
+    return alpha_mean, alpha_covariance, True
 
 
 @torch.no_grad()
@@ -179,13 +221,16 @@ def trust_region_refit(
     bound: float,
     max_entropy_drop: float | None = None,
     projection_ridge: float = 1e-10,
+    step_split: str = "joint",
 ) -> TrustRegionStep:
     """Move ``head`` (the plain refit, on ``features``) back within KL(new || old) <= ``bound``.
 
     ``old_head`` is the controller before the refit and ``old_features`` its features of the
     same states (possibly of another dimension). ``head`` is changed in place to the chosen point
-    of the path; see the module docstring for the path and the step.
+    of the path; see the module docstring for the path, the step and ``step_split``.
     """
+    if step_split not in STEP_SPLITS:
+        raise ValueError(f"step_split must be one of {STEP_SPLITS}; got {step_split!r}")
     old_loc = old_head(old_features)[0].to(torch.float64)
     fit_loc = head(features)[0].to(torch.float64)
     if features.shape == old_features.shape and torch.equal(features, old_features):
@@ -201,32 +246,43 @@ def trust_region_refit(
     old_covariance = old_tril @ old_tril.T
     target = bound
     for _ in range(STORAGE_RETRIES):
-        alpha, feasible = choose_step(path, target, max_entropy_drop)
-        if alpha < 1.0:
+        if step_split == "joint":
+            alpha, feasible = choose_step(path, target, max_entropy_drop)
+            alpha_covariance = alpha
+        else:
+            alpha, alpha_covariance, feasible = choose_split_steps(path, target, max_entropy_drop)
+        if alpha < 1.0 or alpha_covariance < 1.0:
             head.set_parameters(
                 start_k + alpha * (fit_k - start_k),
                 start_K + alpha * (fit_K - start_K),
-                (1.0 - alpha) * old_covariance + alpha * fit_covariance,
+                (1.0 - alpha_covariance) * old_covariance + alpha_covariance * fit_covariance,
             )
         # the KL of the stored (float32) controller, which is the one that runs
         kl = float(controller_kl(head, features, old_head, old_features))
-        if alpha == 1.0 or not feasible or kl <= bound:
+        if (alpha == 1.0 and alpha_covariance == 1.0) or not feasible or kl <= bound:
             break
         target -= 2.0 * (kl - bound)  # rounding put it just past the bound: aim below
     return TrustRegionStep(
-        alpha=alpha, kl=kl, kl_fit=path.kl(1.0), kl_start=path.kl(0.0), feasible=feasible
+        alpha=alpha,
+        kl=kl,
+        kl_fit=path.kl(1.0),
+        kl_start=path.kl(0.0),
+        feasible=feasible,
+        alpha_covariance=None if step_split == "joint" else alpha_covariance,
     )
 
 
 @dataclass(frozen=True)
 class TrustRegion:
-    """The refit's trust region: ``policy.kl_bound``, ``policy.max_entropy_drop``, and the
-    ridge of the old controller's projection onto the new features (``policy.projection_ridge``).
+    """The refit's trust region: ``policy.kl_bound``, ``policy.max_entropy_drop``, the ridge of
+    the old controller's projection onto the new features (``policy.projection_ridge``) and
+    whether the mean and Sigma share one step (``policy.step_split``).
     """
 
     bound: float
     max_entropy_drop: float | None = None
     projection_ridge: float = 1e-10
+    step_split: str = "joint"
 
     def apply(self, head, features, old_head, old_features) -> TrustRegionStep:
         return trust_region_refit(
@@ -237,6 +293,7 @@ class TrustRegion:
             self.bound,
             self.max_entropy_drop,
             self.projection_ridge,
+            self.step_split,
         )
 
 

@@ -259,6 +259,7 @@ EXAMPLES = [
     (["policy.kl_bound=nan"], "policy.kl_bound"),
     (["policy.max_entropy_drop=-1"], "policy.max_entropy_drop"),
     (["policy.projection_ridge=-1"], "policy.projection_ridge"),
+    (["policy.step_split=mean"], "policy.step_split"),
     (["reducer.controller_kl_fraction=0"], "reducer.controller_kl_fraction"),
     (["reducer=kpca", "reducer.dims_rule=controller"], "reducer.dims_rule"),
     (["task=tetherball", "task.min_window=0"], "task.min_window"),

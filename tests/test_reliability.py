@@ -831,3 +831,9 @@ def test_a_checkpoint_from_before_a_new_option_resumes_while_the_option_is_off(t
         check_same_run(path, older, set_now)
     with pytest.raises(CheckpointError, match="algo.epsilon"):  # a changed key still stops it
         check_same_run(path, stored, run_config("task=lqr", "reducer=rwpca", "algo.epsilon=0.5"))
+    # an option whose default is what rwdr did before it (policy.step_split=joint) likewise
+    older = {k: v for k, v in stored.items() if k != "policy.step_split"}
+    check_same_run(path, older, config)
+    split = run_config("task=lqr", "reducer=rwpca", "policy.step_split=mean_first")
+    with pytest.raises(CheckpointError, match=r"policy\.step_split=None \(now 'mean_first'\)"):
+        check_same_run(path, older, split)

@@ -136,3 +136,82 @@ def test_kl_path_matches_the_direct_kl_at_every_step():
         )
         direct = float(controller_kl(probe, fitted, old, features))
         assert path.kl(alpha) == pytest.approx(direct, rel=1e-5, abs=1e-9)
+
+
+@pytest.mark.parametrize("covariance", COVARIANCES)
+@pytest.mark.parametrize("seed", range(6))
+def test_mean_first_split_keeps_the_bounds_and_moves_the_mean_first(covariance, seed):
+    """``step_split="mean_first"``: the stored controller's KL (the closed-form oracle) is within
+    the bound; the mean's step is the largest whose mean term fits (or 1); Sigma's the largest
+    within what is left; and the entropy bound holds."""
+    bound, drop = 0.5, 0.02
+    old, new, features, fitted = refit_case(seed, covariance)
+    joint = new.snapshot()
+    step = trust_region_refit(new, fitted, old, features, bound, drop, step_split="mean_first")
+    achieved = float(controller_kl(new, fitted, old, features))
+    assert step.feasible and achieved <= bound + 1e-6 and step.kl == achieved
+    assert 0.5 * (old.log_det_covariance - new.log_det_covariance) <= drop + 1e-6
+    path = _path(old, joint, features, fitted)  # the path in float64, from the stored fit
+    mean_step, covariance_step = step.alpha, step.alpha_covariance
+    assert path.mean_kl(mean_step) <= bound * (1 + 1e-6)
+    assert mean_step == 1.0 or path.mean_kl(min(1.0, mean_step + 1e-4)) > bound * (1 - 1e-4)
+    # Sigma stops only at its end, at the entropy bound, or where the KL reaches the bound
+    entropy_binds = -0.5 * path.log_det_change(min(1.0, covariance_step + 1e-4)) > drop
+    assert covariance_step == 1.0 or entropy_binds or achieved >= bound * (1 - 1e-4)
+    # never shorter than the joint step for the mean
+    assert trust_region_refit(joint, fitted, old, features, bound, drop).alpha <= mean_step + 1e-9
+
+
+@pytest.mark.parametrize("covariance", COVARIANCES)
+@pytest.mark.parametrize("seed", range(4))
+def test_mean_first_frees_the_mean_from_a_binding_entropy_bound(covariance, seed):
+    """A refit whose Sigma shrinks far (tetherball_hard's late refits): with one joint step the
+    entropy bound holds the mean near the old one; split, the mean takes its whole step."""
+    generator = torch.Generator().manual_seed(100 + seed)
+    n, a = 3 + seed % 3, 2 + seed % 2
+    old = random_head(generator, n, a, covariance)
+    features = torch.randn(200, n, generator=generator)
+    actions = old(features)[0] + 0.3 + 0.05 * torch.randn(200, a, generator=generator)
+    fit = old.snapshot()
+    assert not fit.fit(features, actions, torch.ones(200))["skipped"]
+    bound, drop = 1.0, 0.05
+    joint, split = fit.snapshot(), fit.snapshot()
+    joint_step = trust_region_refit(joint, features, old, features, bound, drop)
+    split_step = trust_region_refit(
+        split, features, old, features, bound, drop, step_split="mean_first"
+    )
+    assert joint_step.alpha < 0.1  # the defect: the entropy bound stops the joint step early
+    assert split_step.alpha == 1.0  # the mean's whole step fits the KL bound
+    torch.testing.assert_close(split.k, fit.k, rtol=0, atol=0)
+    for head in (joint, split):
+        assert 0.5 * (old.log_det_covariance - head.log_det_covariance) <= drop + 1e-6
+        assert float(controller_kl(head, features, old, features)) <= bound + 1e-6
+
+
+def test_mean_first_without_bounds_that_bind_is_the_plain_refit():
+    old, new, features, fitted = refit_case(1, "full")
+    plain = {name: getattr(new, name).clone() for name in ("k", "K", "scale_tril")}
+    kl = float(controller_kl(new, fitted, old, features))
+    step = trust_region_refit(new, fitted, old, features, kl * 1.01, step_split="mean_first")
+    assert step.alpha == 1.0 and step.alpha_covariance == 1.0
+    for name, value in plain.items():
+        torch.testing.assert_close(getattr(new, name), value, rtol=0, atol=0)
+
+
+def test_unknown_step_split_is_refused():
+    old, new, features, fitted = refit_case(0, "diag")
+    with pytest.raises(ValueError, match="step_split"):
+        trust_region_refit(new, fitted, old, features, 0.5, step_split="mean")
+
+
+def _path(old, fit, features, fitted):
+    old_loc = old(features)[0].double()
+    k_p, K_p = project_controller(old_loc, fitted, 1e-10)
+    start_loc = k_p + fitted.double() @ K_p.T
+    return kl_path(
+        old_loc,
+        start_loc,
+        fit(fitted)[0].double(),
+        old.scale_tril.double(),
+        fit.covariance_matrix.double(),
+    )

@@ -28,6 +28,7 @@ reducer:
   dims_rule: controller
   controller_kl_fraction: 0.1
   controller_share: 0.95
+  refit_share: null
   dims_patience: 3
   full_until_controller: false
   weighting: rows
@@ -110,5 +111,5 @@ iterations: 300
 kl_stop: 0.1
 stop_on_convergence: false
 method: rwpca
-skip_finished: false
+skip_finished: true
 resume: true

@@ -1,6 +1,6 @@
 hydra:
   run:
-    dir: outputs/tb_hard_long/rwpca
+    dir: /work/main/docs/results/tetherball_long/runs/long
   sweep:
     dir: outputs/multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${rwdr_job_subdir:${hydra.job.override_dirname},${seed},${trials}}
@@ -108,7 +108,7 @@ hydra:
   output_subdir: .hydra.staged
   overrides:
     hydra:
-    - hydra.run.dir=outputs/tb_hard_long/rwpca
+    - hydra.run.dir=/work/main/docs/results/tetherball_long/runs/long
     - hydra.mode=RUN
     task:
     - task=tetherball_hard
@@ -119,6 +119,7 @@ hydra:
     - iterations=300
     - eval.every=25
     - resume=true
+    - skip_finished=true
     - log.progress=false
   job:
     name: train
@@ -153,7 +154,7 @@ hydra:
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/outputs/tb_hard_long/rwpca
+    output_dir: /work/main/docs/results/tetherball_long/runs/long
     choices:
       method: rwpca
       task: tetherball_hard

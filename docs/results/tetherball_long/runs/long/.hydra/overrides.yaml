@@ -6,4 +6,5 @@
 - iterations=300
 - eval.every=25
 - resume=true
+- skip_finished=true
 - log.progress=false

@@ -1,0 +1,10 @@
+- task=tetherball_hard
+- task.nthread=1
+- +method=rwpca
+- seed=0
+- trials=5
+- iterations=300
+- eval.every=10
+- policy.max_entropy_drop=0.1
+- resume=true
+- log.progress=false
