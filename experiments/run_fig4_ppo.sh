@@ -3,7 +3,9 @@
 # full protocol, one job per seed (PPO does not run trials in lockstep), one job at a time, into
 # outputs/fig4_ppo; then every finished seed's metrics, summary and Hydra record are copied to
 # docs/results/fig4_lockstep/runs/ppo/seed=<k>/ and Fig. 4's report is rebuilt. Resumable: rerun
-# the same command (finished seeds are skipped, a killed one resumes from its checkpoint).
+# the same command (finished seeds are skipped, a killed one resumes from its checkpoint). On a
+# fresh clone, where outputs/ is empty, the seeds already committed are put back into the sweep
+# folder first, so they are skipped rather than run again.
 # About 40 min a seed on one core here.
 #   bash experiments/run_fig4_ppo.sh            # seeds 0-9
 #   SEEDS=20 bash experiments/run_fig4_ppo.sh   # seeds 0-19
@@ -15,6 +17,12 @@ SWEEP=outputs/fig4_ppo
 RUNS=docs/results/fig4_lockstep/runs
 status=0
 if [ -z "${COPY_ONLY:-}" ]; then
+  for committed in "$RUNS"/ppo/seed=*; do
+    [ -f "$committed/summary.json" ] || continue
+    run="$SWEEP/ppo/$(basename "$committed")"
+    [ -e "$run" ] && continue
+    mkdir -p "$run" && cp -r "$committed"/. "$run"/
+  done
   "$PY" -m rwdr.train -m hydra/launcher=parallel hydra.launcher.n_jobs=1 task=pixelworld \
     +method=ppo "seed=range(0,$SEEDS)" iterations=50 eval.every=5 skip_finished=true \
     resume=true log.progress=false hydra.sweep.dir="$SWEEP" \

@@ -1,0 +1,12 @@
+- task=tetherball_hard
+- task.nthread=1
+- +method=rwpca
+- seed=0
+- trials=5
+- iterations=100
+- policy.max_entropy_drop=0.1
+- policy.step_split=mean_first
+- eval.every=10
+- resume=true
+- skip_finished=true
+- log.progress=false
