@@ -55,6 +55,13 @@ RULES = {  # name -> overrides; the table's columns in this order
         "reducer.controller_share=1.0",
         "reducer.refit_share=0.95",
     ],
+    # the old controller in full, the new refit in its significant directions only
+    "union_refit@1.0:p1e-6": [
+        "reducer=rwpca",
+        "reducer.dims_rule=union_refit",
+        "reducer.controller_share=1.0",
+        "reducer.refit_significance=1e-6",
+    ],
 }
 
 

@@ -6,7 +6,8 @@
 # Usage: bash experiments/run_dims_rules.sh TASK ITERATIONS TRIALS RULE [RULE...]
 # RULE: threshold | controller | monotone | share | union | union_refit | hysteresis | gradual, optionally
 # with a parameter: share@0.9 (reducer.controller_share), hysteresis@5 (reducer.dims_patience),
-# union_refit@1.0:0.95 (reducer.controller_share, then reducer.refit_share);
+# union_refit@1.0:0.95 (reducer.controller_share, then reducer.refit_share), union_refit@1.0:p1e-6
+# (reducer.controller_share, then reducer.refit_significance);
 # a controller rule with +full keeps every direction while the controller reads nothing
 # (reducer.full_until_controller=true): union+full@0.95.
 # Extra Hydra overrides in $EXTRA (e.g. EXTRA="eval.every=5"); more seeds of a task into
@@ -27,9 +28,14 @@ for SPEC in "$@"; do
     VALUE=${SPEC#*@}
     case $RULE in
       share|union) ARGS+=(reducer.controller_share="$VALUE") ;;
-      union_refit)  # union_refit@1.0:0.95 = controller_share 1.0, refit_share 0.95
-        ARGS+=(reducer.controller_share="${VALUE%:*}")
-        [[ $VALUE == *:* ]] && ARGS+=(reducer.refit_share="${VALUE#*:}") ;;
+      union_refit)  # union_refit@1.0:0.95 = controller_share 1.0, refit_share 0.95;
+        # union_refit@1.0:p1e-6 = controller_share 1.0, refit_significance 1e-6
+        ARGS+=(reducer.controller_share="${VALUE%%:*}")
+        for PART in $(echo "${VALUE#*:}" | tr ':' ' '); do
+          [[ $VALUE == *:* ]] || break
+          if [[ $PART == p* ]]; then ARGS+=(reducer.refit_significance="${PART#p}")
+          else ARGS+=(reducer.refit_share="$PART"); fi
+        done ;;
       hysteresis) ARGS+=(reducer.dims_patience="$VALUE") ;;
       *) echo "no parameter for $RULE" >&2; exit 2 ;;
     esac

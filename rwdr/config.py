@@ -55,6 +55,7 @@ from rwdr.reducers.base import (
     LANDMARKS,
     MAX_COMPONENTS,
     REFIT_SHARE,
+    REFIT_SIGNIFICANCE,
     WEIGHTING,
 )
 from rwdr.refit import EPISODE_SELECTIONS
@@ -231,6 +232,8 @@ class ReducerConf:
     controller_share: float = ranged(CONTROLLER_SHARE, MISSING)
     # union_refit: of the new refit's whitened mean variance kept; None: controller_share
     refit_share: float | None = ranged(REFIT_SHARE, MISSING)
+    # union_refit: the refit's directions significant at this level; None: all
+    refit_significance: float | None = ranged(REFIT_SIGNIFICANCE, MISSING)
     # hysteresis: refits in a row asking for fewer dims before n falls
     dims_patience: int = ranged(DIMS_PATIENCE, MISSING)
     # controller rules: keep every direction while the old controller reads no feature

@@ -18,7 +18,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.trainers import OptimizationStepper, Trainer
 
 from rwdr.policies import LinearGaussianHead, controller_kl
-from rwdr.reducers.dims_rules import CONTROLLER_DIMS_RULES
+from rwdr.reducers.dims_rules import CONTROLLER_DIMS_RULES, significant_refit
 from rwdr.trust_region import TrustRegion, whitened, whitened_means
 
 EPISODE_SELECTIONS = ("complete", "first")  # task.refit_episodes
@@ -272,10 +272,14 @@ class RefitStepper(OptimizationStepper):
     def _complete_features_refit(self, phi, actions, weights) -> torch.Tensor:
         """[N, a]: the means of the weighted-ML controller fitted on the complete features
         (standardised where the reducer standardises), before any reduction
-        (``dims_rule=union_refit``, docs/method.md "Dimension rules")."""
+        (``dims_rule=union_refit``, docs/method.md "Dimension rules"); with
+        ``reducer.refit_significance``, in its significant directions only."""
         standardize = getattr(self.reducer, "standardize", None)
         complete = standardize(phi) if standardize is not None else phi
         head = self.head
+        level = getattr(self.reducer, "refit_significance", None)
+        if level is not None:
+            return significant_refit(complete, actions, weights, head.ridge, level)[0]
         refit = LinearGaussianHead(
             complete.shape[1],
             head.n_actions,

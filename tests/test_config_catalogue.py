@@ -261,6 +261,7 @@ EXAMPLES = [
     (["policy.projection_ridge=-1"], "policy.projection_ridge"),
     (["policy.step_split=mean"], "policy.step_split"),
     (["reducer.controller_kl_fraction=0"], "reducer.controller_kl_fraction"),
+    (["reducer=rwpca", "reducer.refit_significance=1"], "reducer.refit_significance"),
     (["reducer=kpca", "reducer.dims_rule=controller"], "reducer.dims_rule"),
     (["task=tetherball", "task.min_window=0"], "task.min_window"),
     (["task=tetherball", "task.min_window=451"], "task.min_window"),

@@ -180,12 +180,24 @@ def test_gradual_lowers_n_by_at_most_one_per_refit():
 # -- the failure case: regulators with irrelevant features, fixed seeds --------------------------
 
 
+SIGNIFICANT_REFIT = (
+    "reducer.dims_rule=union_refit",
+    "reducer.controller_share=1.0",
+    "reducer.refit_significance=1e-6",
+)
+
+
 @pytest.mark.slow  # learning runs of a rule that is not the default; the unit tests above cover it
 @pytest.mark.parametrize("task", ["lqr_irrelevant", "lqr_irrelevant3"])
-def test_union_rule_regulators_with_irrelevant_features_never_collapse(task, tmp_path):
+@pytest.mark.parametrize(
+    "rule", [("reducer.dims_rule=union",), SIGNIFICANT_REFIT], ids=["union", "significant_refit"]
+)
+def test_union_rule_regulators_with_irrelevant_features_never_collapse(task, rule, tmp_path):
     """With dims_rule=threshold every drop of n gave a 7-15x worse next batch on both
-    regulators (docs/results/dims_rules/table.md). With union: no batch after iteration 10
-    worse than 3x the best so far, KL within the bound, final within 40% of the LQR optimum."""
+    regulators (docs/results/dims_rules/table.md), and ``union_refit`` at controller_share 1.0
+    ended lqr_irrelevant3 at 2.2x the optimum. With union, and with union_refit whose refit is
+    cut to its significant directions: no batch after iteration 10 worse than 3x the best so
+    far, KL within the bound, final within 40% of the LQR optimum."""
     from rwdr.train import run
     from tests.support.cli import read_metrics
     from tests.test_train import EVAL_SEED_OFFSET, LQRParams, lqr_oracle_return, quiet_config
@@ -193,7 +205,7 @@ def test_union_rule_regulators_with_irrelevant_features_never_collapse(task, tmp
     cfg = quiet_config(
         f"task={task}",
         "reducer=rwpca",
-        "reducer.dims_rule=union",
+        *rule,
         "iterations=60",
         "eval.every=60",
         "eval.episodes=200",
@@ -354,3 +366,74 @@ def test_controller_reads_nothing_only_when_its_means_are_constant():
     assert reducers.controller_reads_nothing(means)
     means[0, 1] += 1e-3
     assert not reducers.controller_reads_nothing(means)
+
+
+# -- union_refit's significance filter (reducer.refit_significance) ------------------------------
+
+
+@pytest.mark.parametrize(("tail", "dof"), [(0.05, 1), (1e-6, 1), (1e-6, 3), (0.5, 10), (0.9, 2)])
+def test_chi2_quantile_matches_scipy(tail, dof):
+    from scipy.stats import chi2
+
+    assert reducers.chi2_quantile(tail, dof) == pytest.approx(chi2.isf(tail, dof), rel=1e-9)
+
+
+def heteroscedastic_batch(g, samples=1000, scales=(1.0, 2.0, 3.0, 4.0, 5.0), gain=None):
+    """Independent features of distinct spread, two actions with noise that grows with |x_0|,
+    positive uneven weights; the actions read x @ ``gain`` [d, 2] (none of it by default)."""
+    x = torch.randn(samples, len(scales), generator=g, dtype=torch.float64)
+    x = x * torch.tensor(scales, dtype=torch.float64)
+    noise = torch.randn(samples, 2, generator=g, dtype=torch.float64) * (1.0 + x[:, :1].abs())
+    y = 1.0 + noise + (x @ gain if gain is not None else 0.0)
+    w = torch.empty(samples, dtype=torch.float64).exponential_(generator=g)
+    return x, y, w
+
+
+def test_significant_refit_rejects_irrelevant_directions_at_its_level():
+    """Actions that read no feature: over 2,000 tests at level 0.05 the sandwich-variance Wald
+    test calls about 5% of the directions significant (3 binomial standard deviations)."""
+    g = torch.Generator().manual_seed(0)
+    kept = [reducers.significant_refit(*heteroscedastic_batch(g), 0.0, 0.05)[1] for _ in range(400)]
+    rate = sum(kept) / (400 * 5)
+    assert abs(rate - 0.05) < 3 * (0.05 * 0.95 / 2000) ** 0.5, rate
+
+
+def test_significant_refit_keeps_the_read_direction_and_only_it():
+    """Actions that read x_2 alone, on features made exactly uncorrelated under the weights
+    (so the eigenvectors are the axes): at 1e-6 the refit keeps one direction, and its means
+    are the weighted least-squares fit on [1, x_2] (numpy's lstsq on the weighted rows)."""
+    g = torch.Generator().manual_seed(1)
+    x, _, w = heteroscedastic_batch(g)
+    p = w / w.sum()
+    centred = x - p @ x
+    whitening = torch.linalg.cholesky((centred * p[:, None]).T @ centred)
+    x = torch.linalg.solve_triangular(whitening, centred.T, upper=False).T
+    x = x * torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0], dtype=torch.float64)
+    noise = torch.randn(len(x), 2, generator=g, dtype=torch.float64) * (1.0 + x[:, :1].abs())
+    y = 1.0 + x[:, 2:3] @ torch.tensor([[0.5, -0.3]], dtype=torch.float64) + noise
+    means, kept = reducers.significant_refit(x, y, w, 0.0, 1e-6)
+    assert kept == 1
+    design = np.stack([np.ones(len(x)), x[:, 2].numpy()], 1)
+    root = np.sqrt(w.numpy())[:, None]
+    coefficients = np.linalg.lstsq(design * root, y.numpy() * root, rcond=None)[0]
+    np.testing.assert_allclose(means.numpy(), design @ coefficients, rtol=1e-9, atol=1e-9)
+
+
+def test_significant_refit_with_every_direction_kept_is_the_controllers_refit():
+    """At a level that keeps every direction (and no ridge) the means are
+    LinearGaussianHead.fit's, the refit union_refit uses without the filter."""
+    from rwdr.policies import LinearGaussianHead
+
+    g = torch.Generator().manual_seed(2)
+    x, y, w = heteroscedastic_batch(g, gain=torch.randn(5, 2, generator=g, dtype=torch.float64))
+    means, kept = reducers.significant_refit(x, y, w, 0.0, 1.0 - 1e-12)
+    head = LinearGaussianHead(5, 2, ridge=0.0).double()
+    head.fit(x, y, w)
+    assert kept == 5
+    torch.testing.assert_close(means, head(x)[0], rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("level", [0.0, 1.0, -0.1, float("nan")])
+def test_refit_significance_outside_the_open_unit_interval_is_refused(level):
+    with pytest.raises(ValueError, match="refit_significance"):
+        ReturnWeightedPCA(dims_rule="union_refit", refit_significance=level)

@@ -34,6 +34,7 @@ MAX_COMPONENTS = Number(low=1, integer=True, none="no cap")
 CONTROLLER_KL = POSITIVE
 CONTROLLER_SHARE = FRACTION
 REFIT_SHARE = Number(low=0, high=1, low_open=True, none="controller_share")
+REFIT_SIGNIFICANCE = Number(low=0, high=1, low_open=True, high_open=True, none="off")
 DIMS_PATIENCE = POSITIVE_INTEGER
 WEIGHTING = OneOf(WEIGHTINGS)  # rwpca
 LANDMARKS = POSITIVE_INTEGER  # kpca
@@ -294,6 +295,7 @@ class _EigenReducer(_Reducer):
         dims_patience: int = 3,
         full_until_controller: bool = False,
         refit_share: float | None = None,
+        refit_significance: float | None = None,
     ):
         super().__init__()
         # controller rules: keep every direction while the old controller reads no feature
@@ -306,6 +308,10 @@ class _EigenReducer(_Reducer):
         # share keeps the trust region's start feasible (docs/method.md, "Dimension rules")
         refit_share = check_value(REFIT_SHARE, "refit_share", refit_share)
         self.refit_share = self.controller_share if refit_share is None else float(refit_share)
+        # union_refit: only the new refit's significant directions (None: all of them)
+        self.refit_significance = check_value(
+            REFIT_SIGNIFICANCE, "refit_significance", refit_significance
+        )
         self.dims_patience = check_value(DIMS_PATIENCE, "dims_patience", dims_patience)
         self.explained_variance_threshold = float(
             check_value(EXPLAINED_VARIANCE, "explained_variance", explained_variance)

@@ -18,6 +18,8 @@ CONTROLLER_UNION_RIDGE = 1e-9
 # full_until_controller: a controller whose whitened means vary by less than this (mean squared
 # deviation over the batch, in units of its Sigma) reads no feature; the K = 0 start gives 0
 IDLE_CONTROLLER_TOLERANCE = 1e-12
+# chi2_quantile: halvings of the bracket (from [0, dof] or wider), far below float64's spacing
+CHI2_BISECTIONS = 100
 DIMS_RULES = (
     "threshold",
     "monotone",
@@ -175,6 +177,59 @@ def controller_union_directions(
     directions = directions - basis[:, kept] @ (basis[:, kept].T @ directions)
     orthonormal, _ = torch.linalg.qr(directions)
     return fix_signs(orthonormal)
+
+
+def chi2_quantile(upper_tail: float, dof: int) -> float:
+    """x with P(chi^2_dof > x) = ``upper_tail``, by bisection on the regularised upper
+    incomplete gamma function (no scipy in the package; the tests check it against scipy)."""
+    a = torch.tensor(dof / 2.0, dtype=torch.float64)
+    low, high = 0.0, float(dof)
+    while float(torch.special.gammaincc(a, torch.tensor(high / 2.0, dtype=torch.float64))) > (
+        upper_tail
+    ):
+        low, high = high, 2.0 * high
+    for _ in range(CHI2_BISECTIONS):
+        middle = (low + high) / 2.0
+        tail = float(torch.special.gammaincc(a, torch.tensor(middle / 2.0, dtype=torch.float64)))
+        low, high = (middle, high) if tail > upper_tail else (low, middle)
+    return (low + high) / 2.0
+
+
+def significant_refit(
+    features: Tensor, actions: Tensor, weights: Tensor, ridge: float, p_value: float
+) -> tuple[Tensor, int]:
+    """The weighted least-squares refit of ``actions`` [N, a] on ``features`` [N, d] restricted
+    to the directions whose coefficients differ from 0 at level ``p_value``
+    (``reducer.refit_significance``, docs/method.md "Dimension rules"): ([N, a] its means, the
+    number of directions kept).
+
+    The directions are the eigenvectors of the weighted covariance of the features, in which
+    the normal equations are diagonal; each direction's coefficients [a] are tested together
+    (Wald, chi^2 with a degrees of freedom) with the heteroscedasticity-robust sandwich variance
+    ``sum_i w_i^2 z_ij^2 r_i^2 / lambda_j^2`` (HC0; ``w`` normalised, ``r`` the refit's
+    residuals). Every sample counts as independent, which the steps of one episode are not;
+    the level is set low to allow for that. ``ridge`` is the controller's relative ridge
+    (rwdr.policies.head)."""
+    x, y = as_float64(features), as_float64(actions)
+    w = as_float64(weights)
+    w = w / w.sum()
+    x_mean, y_mean = w @ x, w @ y
+    xc, yc = x - x_mean, y - y_mean
+    covariance = (xc * w[:, None]).T @ xc
+    loading = ridge * covariance.trace() / (covariance.shape[0] + 1)
+    eigenvalues, eigenvectors = torch.linalg.eigh(covariance)
+    # directions without variance in the batch (round-off) are never significant
+    varied = eigenvalues > CONTROLLER_GRAM_JITTER * eigenvalues.max().clamp_min(0.0)
+    eigenvalues = torch.where(varied, eigenvalues.clamp_min(0.0) + loading, 1.0)
+    z = (xc @ eigenvectors) * varied
+    coefficients = (z * w[:, None]).T @ yc / eigenvalues[:, None]  # [d, a]
+    residuals = yc - z @ coefficients
+    variance = (w[:, None].square() * z.square()).T @ residuals.square()
+    variance = variance / eigenvalues[:, None].square()
+    statistic = coefficients.square().div(variance.clamp_min(torch.finfo(x.dtype).tiny)).sum(1)
+    significant = varied & (statistic > chi2_quantile(p_value, y.shape[1]))
+    means = y_mean + z @ (coefficients * significant[:, None])
+    return means.to(actions.dtype), int(significant.sum())
 
 
 def basis_around(eigenvectors: Tensor, n: int, extra: Tensor) -> Tensor:

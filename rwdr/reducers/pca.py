@@ -78,6 +78,9 @@ class ReturnWeightedPCA(_EigenReducer):
         refit_share: ``"union_refit"``: the share of the new refit's whitened mean
             variance kept, after ``controller_share`` of the old controller's (``None``: the
             two together at ``controller_share``).
+        refit_significance: ``"union_refit"``: the new refit keeps only the directions whose
+            coefficients differ from 0 at this level (rwdr.reducers.significant_refit;
+            ``None``: every direction).
         max_components: upper bound on n (``None`` = m).
         eigenvalue_tolerance: eigenvalues below this fraction of the largest count as zero
             when ``explained_variance == 1``.
@@ -107,6 +110,7 @@ class ReturnWeightedPCA(_EigenReducer):
         dims_patience: int = 3,
         full_until_controller: bool = False,
         refit_share: float | None = None,
+        refit_significance: float | None = None,
     ):
         super().__init__(
             n_features,
@@ -119,6 +123,7 @@ class ReturnWeightedPCA(_EigenReducer):
             dims_patience=dims_patience,
             full_until_controller=full_until_controller,
             refit_share=refit_share,
+            refit_significance=refit_significance,
         )
         self.weighting = check_value(WEIGHTING, "weighting", weighting)
 
