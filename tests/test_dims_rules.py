@@ -437,3 +437,18 @@ def test_significant_refit_with_every_direction_kept_is_the_controllers_refit():
 def test_refit_significance_outside_the_open_unit_interval_is_refused(level):
     with pytest.raises(ValueError, match="refit_significance"):
         ReturnWeightedPCA(dims_rule="union_refit", refit_significance=level)
+
+
+def test_standardised_reducers_pass_the_significance_level_on():
+    """Gymnasium and contextual tasks wrap the reducer in Standardized; the refit reads the
+    level from the wrapper (rwdr.refit), so a level the wrapper hid would silently turn the
+    filter off."""
+    inner = ReturnWeightedPCA(6, dims_rule="union_refit", refit_significance=1e-3)
+    wrapped = reducers.Standardized(inner, torch.zeros(6), torch.ones(6))
+    assert wrapped.refit_significance == 1e-3
+    assert (
+        reducers.Standardized(
+            ReturnWeightedPCA(6), torch.zeros(6), torch.ones(6)
+        ).refit_significance
+        is None
+    )

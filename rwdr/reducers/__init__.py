@@ -175,6 +175,10 @@ class Standardized(_Reducer):
     def holds_selection(self) -> bool:
         return getattr(self.inner, "holds_selection", False)
 
+    @property
+    def refit_significance(self) -> float | None:
+        return getattr(self.inner, "refit_significance", None)
+
     def standardize(self, features: Tensor) -> Tensor:
         self._check_input_width(features)
         features = self._as_floating(features, self.loc)
