@@ -1,0 +1,13 @@
+- task=tetherball
+- reducer=rwpca
+- reducer.dims_rule=union_refit
+- reducer.controller_share=1.0
+- reducer.refit_significance=1e-6
+- iterations=30
+- trials=2
+- threads=1
+- resume=true
+- skip_finished=true
+- log.progress=false
+- log.tensorboard=false
+- eval.every=5
