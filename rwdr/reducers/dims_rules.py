@@ -3,6 +3,8 @@ the leading components still carry the old controller (docs/method.md, "Dimensio
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import Tensor
 
@@ -179,6 +181,7 @@ def controller_union_directions(
     return fix_signs(orthonormal)
 
 
+@functools.lru_cache(maxsize=64)  # every refit asks for the same level and dof
 def chi2_quantile(upper_tail: float, dof: int) -> float:
     """x with P(chi^2_dof > x) = ``upper_tail``, by bisection on the regularised upper
     incomplete gamma function (no scipy in the package; the tests check it against scipy)."""
