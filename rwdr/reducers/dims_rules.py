@@ -185,16 +185,17 @@ def controller_union_directions(
 def chi2_quantile(upper_tail: float, dof: int) -> float:
     """x with P(chi^2_dof > x) = ``upper_tail``, by bisection on the regularised upper
     incomplete gamma function (no scipy in the package; the tests check it against scipy)."""
-    a = torch.tensor(dof / 2.0, dtype=torch.float64)
+    half_dof = torch.tensor(dof / 2.0, dtype=torch.float64)
+
+    def tail(x: float) -> float:
+        return float(torch.special.gammaincc(half_dof, torch.tensor(x / 2.0, dtype=torch.float64)))
+
     low, high = 0.0, float(dof)
-    while float(torch.special.gammaincc(a, torch.tensor(high / 2.0, dtype=torch.float64))) > (
-        upper_tail
-    ):
+    while tail(high) > upper_tail:
         low, high = high, 2.0 * high
     for _ in range(CHI2_BISECTIONS):
         middle = (low + high) / 2.0
-        tail = float(torch.special.gammaincc(a, torch.tensor(middle / 2.0, dtype=torch.float64)))
-        low, high = (middle, high) if tail > upper_tail else (low, middle)
+        low, high = (middle, high) if tail(middle) > upper_tail else (low, middle)
     return (low + high) / 2.0
 
 
