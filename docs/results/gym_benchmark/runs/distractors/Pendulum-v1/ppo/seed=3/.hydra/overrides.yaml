@@ -1,0 +1,14 @@
+- task=gym
+- task.id=Pendulum-v1
+- +method=ppo
+- task.episodes=10
+- iterations=50
+- eval.episodes=10
+- eval.every=5
+- seed=3
+- trials=1
+- task.distractors.dims=60
+- skip_finished=True
+- resume=True
+- log.progress=False
+- log.tensorboard=False
