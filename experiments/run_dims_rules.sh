@@ -31,11 +31,12 @@ for SPEC in "$@"; do
       union_refit)  # union_refit@1.0:0.95 = controller_share 1.0, refit_share 0.95;
         # union_refit@1.0:p1e-6 = controller_share 1.0, refit_significance 1e-6
         ARGS+=(reducer.controller_share="${VALUE%%:*}")
-        for PART in $(echo "${VALUE#*:}" | tr ':' ' '); do
-          [[ $VALUE == *:* ]] || break
-          if [[ $PART == p* ]]; then ARGS+=(reducer.refit_significance="${PART#p}")
-          else ARGS+=(reducer.refit_share="$PART"); fi
-        done ;;
+        if [[ $VALUE == *:* ]]; then
+          for PART in $(echo "${VALUE#*:}" | tr ':' ' '); do
+            if [[ $PART == p* ]]; then ARGS+=(reducer.refit_significance="${PART#p}")
+            else ARGS+=(reducer.refit_share="$PART"); fi
+          done
+        fi ;;
       hysteresis) ARGS+=(reducer.dims_patience="$VALUE") ;;
       *) echo "no parameter for $RULE" >&2; exit 2 ;;
     esac

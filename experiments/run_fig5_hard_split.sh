@@ -36,7 +36,7 @@ for run in "$SWEEP"/*/seeds=*/seed=*; do
   target="$RUNS/$method/$(basename "$run")"
   mkdir -p "$target/.hydra"
   cp "$run/metrics.csv" "$run/summary.json" "$target/"
-  cp "$(dirname "$run")"/.hydra/*.yaml "$target/.hydra/" 2>/dev/null || cp "$run"/.hydra/*.yaml "$target/.hydra/"
+  cp "$(dirname "$run")"/.hydra/*.yaml "$target/.hydra/"   # a lockstep block's Hydra record
 done
 "$PY" -m rwdr.report "$RUNS" --expected-seeds 10 --out docs/results/fig5_hard_split \
   --title "Tetherball (Fig. 5), tetherball_hard, entropy bound 0.1 and mean_first"

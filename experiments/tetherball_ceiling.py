@@ -161,8 +161,9 @@ def table(rows: list[dict], learner_rows: list[dict], args) -> str:
         if not linear:
             continue
         best = max(linear, key=lambda r: r["return_rate"])
-        verdict = "below" if best["ci_high"] < PAPER else "above"
-        verdict = verdict if best["ci_high"] < PAPER or best["ci_low"] > PAPER else "at"
+        verdict = (
+            "below" if best["ci_high"] < PAPER else ("above" if best["ci_low"] > PAPER else "at")
+        )
         lines.append(
             f"Best {label}: {best['return_rate']:.3f} [{best['ci_low']:.3f}, "
             f"{best['ci_high']:.3f}] ({best['features']} contexts, N = {best['demos']}, ridge "
