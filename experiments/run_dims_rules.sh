@@ -7,7 +7,8 @@
 # RULE: threshold | controller | monotone | share | union | union_refit | hysteresis | gradual, optionally
 # with a parameter: share@0.9 (reducer.controller_share), hysteresis@5 (reducer.dims_patience),
 # union_refit@1.0:0.95 (reducer.controller_share, then reducer.refit_share), union_refit@1.0:p1e-6
-# (reducer.controller_share, then reducer.refit_significance);
+# (reducer.controller_share, then reducer.refit_significance); a part h3 on union or union_refit
+# sets reducer.fall_patience (union_refit@1.0:p1e-6:h3, union@0.95:h3);
 # a controller rule with +full keeps every direction while the controller reads nothing
 # (reducer.full_until_controller=true): union+full@0.95.
 # Extra Hydra overrides in $EXTRA (e.g. EXTRA="eval.every=5"); more seeds of a task into
@@ -27,14 +28,20 @@ for SPEC in "$@"; do
   if [[ $SPEC == *@* ]]; then
     VALUE=${SPEC#*@}
     case $RULE in
-      share|union) ARGS+=(reducer.controller_share="$VALUE") ;;
-      union_refit)  # union_refit@1.0:0.95 = controller_share 1.0, refit_share 0.95;
-        # union_refit@1.0:p1e-6 = controller_share 1.0, refit_significance 1e-6
+      share) ARGS+=(reducer.controller_share="$VALUE") ;;
+      union|union_refit)  # union_refit@1.0:0.95 = controller_share 1.0, refit_share 0.95;
+        # union_refit@1.0:p1e-6 = controller_share 1.0, refit_significance 1e-6;
+        # ...:h3 = fall_patience 3
         ARGS+=(reducer.controller_share="${VALUE%%:*}")
         if [[ $VALUE == *:* ]]; then
           for PART in $(echo "${VALUE#*:}" | tr ':' ' '); do
-            if [[ $PART == p* ]]; then ARGS+=(reducer.refit_significance="${PART#p}")
-            else ARGS+=(reducer.refit_share="$PART"); fi
+            case $PART in
+              h*) ARGS+=(reducer.fall_patience="${PART#h}") ;;
+              p*) [[ $RULE == union_refit ]] || { echo "no $PART for $RULE" >&2; exit 2; }
+                ARGS+=(reducer.refit_significance="${PART#p}") ;;
+              *) [[ $RULE == union_refit ]] || { echo "no $PART for $RULE" >&2; exit 2; }
+                ARGS+=(reducer.refit_share="$PART") ;;
+            esac
           done
         fi ;;
       hysteresis) ARGS+=(reducer.dims_patience="$VALUE") ;;

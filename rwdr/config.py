@@ -236,6 +236,8 @@ class ReducerConf:
     refit_significance: float | None = ranged(REFIT_SIGNIFICANCE, MISSING)
     # hysteresis: refits in a row asking for fewer dims before n falls
     dims_patience: int = ranged(DIMS_PATIENCE, MISSING)
+    # union, union_refit: refits in a row asking for fewer dims before the threshold's n falls
+    fall_patience: int = ranged(DIMS_PATIENCE, MISSING)
     # controller rules: keep every direction while the old controller reads no feature
     full_until_controller: bool = ranged(BOOL, MISSING)
     # rwpca: rows (the paper's Cov(D Phi)) | cov

@@ -169,6 +169,32 @@ def test_hysteresis_lowers_n_only_after_patience_refits_in_a_row():
     assert [copy.fit(narrow).n_components for _ in range(2)] == [n_wide, n_narrow]
 
 
+@pytest.mark.parametrize("rule", ["union", "union_refit"])
+def test_fall_patience_holds_the_union_rules_leading_n_through_a_dip(rule):
+    """reducer.fall_patience: the threshold's n (the leading components, not the directions
+    union adds) falls only after that many refits in a row asked for fewer; the count and the
+    held n survive state_dict; at 1 nothing is held (and no buffer is added)."""
+    wide, narrow = wide_and_narrow()
+    n_wide, n_narrow = PCA().fit(wide).n_components, PCA().fit(narrow).n_components
+    assert n_narrow < n_wide
+    reads = narrow[:, 5:6] * 100.0  # the controller reads a direction the threshold drops
+    plain = PCA(dims_rule=rule).fit(wide, controller_means=reads)
+    assert plain.fit(narrow, controller_means=reads).n_components == n_narrow + 1
+    assert "dims_pending" not in dict(plain.named_buffers())
+    reducer = PCA(dims_rule=rule, fall_patience=3).fit(wide, controller_means=reads)
+    seen = [reducer.fit(narrow, controller_means=reads).n_components for _ in range(2)]
+    assert seen == [n_wide, n_wide]  # held: the leading n_wide carry the controller already
+    halfway = PCA(n_features=6, dims_rule=rule, fall_patience=3)
+    halfway.load_state_dict(reducer.state_dict())
+    for copy in (reducer, halfway):
+        # the third in a row falls; later fits at the same threshold n stay there: the count
+        # compares the leading n, not the n + 1 kept with the direction union adds
+        seen = [copy.fit(narrow, controller_means=reads).n_components for _ in range(3)]
+        assert seen == [n_narrow + 1] * 3
+    reducer.fit(wide, controller_means=reads)  # n rises at once
+    assert reducer.n_components == n_wide
+
+
 def test_gradual_lowers_n_by_at_most_one_per_refit():
     wide, narrow = wide_and_narrow()
     n_wide, n_narrow = PCA().fit(wide).n_components, PCA().fit(narrow).n_components

@@ -296,6 +296,7 @@ class _EigenReducer(_Reducer):
         full_until_controller: bool = False,
         refit_share: float | None = None,
         refit_significance: float | None = None,
+        fall_patience: int = 1,
     ):
         super().__init__()
         # controller rules: keep every direction while the old controller reads no feature
@@ -313,6 +314,8 @@ class _EigenReducer(_Reducer):
             REFIT_SIGNIFICANCE, "refit_significance", refit_significance
         )
         self.dims_patience = check_value(DIMS_PATIENCE, "dims_patience", dims_patience)
+        # union, union_refit: the same patience before the threshold's n falls (1: at once)
+        self.fall_patience = check_value(DIMS_PATIENCE, "fall_patience", fall_patience)
         self.explained_variance_threshold = float(
             check_value(EXPLAINED_VARIANCE, "explained_variance", explained_variance)
         )
@@ -327,8 +330,17 @@ class _EigenReducer(_Reducer):
         self.register_buffer("explained_variance", torch.zeros(0))
         self.register_buffer("explained_variance_ratio", torch.zeros(0))
         self.register_buffer("fitted", torch.tensor(False))
-        if self.dims_rule == "hysteresis":  # refits in a row that asked for fewer dims
+        if self._patience > 1:  # refits in a row that asked for fewer dims
             self.register_buffer("dims_pending", torch.tensor(0))
+            if self.dims_rule != "hysteresis":  # union's n without the directions it adds
+                self.register_buffer("dims_leading", torch.tensor(0))
+
+    @property
+    def _patience(self) -> int:
+        """Refits in a row the threshold must ask for fewer components before n falls."""
+        if self.dims_rule == "hysteresis":
+            return self.dims_patience
+        return self.fall_patience if self.dims_rule in ("union", "union_refit") else 1
 
     # -- shape-derived properties (no device synchronisation in forward) --
 
@@ -397,6 +409,8 @@ class _EigenReducer(_Reducer):
                 rows, eigenvectors, controller_means, self.controller_share
             )
         n = self._choose_n(eigenvalues, floor)
+        if "dims_leading" in self._buffers:
+            self._store("dims_leading", torch.tensor(n))
         components, kept = eigenvectors[:, :n], eigenvalues[:n]
         ratios = explained_variance_ratios(eigenvalues)[:n]
         if controller_means is not None and self.dims_rule in ("union", "union_refit"):
@@ -445,8 +459,9 @@ class _EigenReducer(_Reducer):
     def _choose_n(self, eigenvalues: Tensor, floor: int = 1) -> int:
         """The threshold rule; ``monotone`` never goes below the previous fit's n;
         ``controller`` and ``share`` never below ``floor``, the n that still carries the
-        controller; ``hysteresis`` lowers n only once the threshold has asked for fewer dims
-        ``dims_patience`` refits in a row; ``gradual`` lowers n by at most one per refit."""
+        controller; ``hysteresis`` (and ``union``, ``union_refit`` with ``fall_patience`` > 1)
+        lowers n only once the threshold has asked for fewer dims that many refits in a row;
+        ``gradual`` lowers n by at most one per refit."""
         n = count_components(
             eigenvalues, self.explained_variance_threshold, self.eigenvalue_tolerance
         )
@@ -455,10 +470,12 @@ class _EigenReducer(_Reducer):
             n = max(n, previous)
         elif self.dims_rule == "gradual" and previous is not None:
             n = max(n, previous - 1)
-        elif self.dims_rule == "hysteresis" and previous is not None:
+        elif self._patience > 1 and previous is not None:
+            if "dims_leading" in self._buffers:
+                previous = int(self.dims_leading)
             if n < previous:
                 pending = int(self.dims_pending) + 1
-                if pending < self.dims_patience:
+                if pending < self._patience:
                     n = previous
                 else:
                     pending = 0

@@ -81,6 +81,9 @@ class ReturnWeightedPCA(_EigenReducer):
         refit_significance: ``"union_refit"``: the new refit keeps only the directions whose
             coefficients differ from 0 at this level (rwdr.reducers.significant_refit;
             ``None``: every direction).
+        fall_patience: ``"union"`` and ``"union_refit"``: the threshold's n falls only after
+            this many refits in a row asked for fewer (1: at once; ``"hysteresis"``'s own
+            patience is ``dims_patience``).
         max_components: upper bound on n (``None`` = m).
         eigenvalue_tolerance: eigenvalues below this fraction of the largest count as zero
             when ``explained_variance == 1``.
@@ -111,6 +114,7 @@ class ReturnWeightedPCA(_EigenReducer):
         full_until_controller: bool = False,
         refit_share: float | None = None,
         refit_significance: float | None = None,
+        fall_patience: int = 1,
     ):
         super().__init__(
             n_features,
@@ -124,6 +128,7 @@ class ReturnWeightedPCA(_EigenReducer):
             full_until_controller=full_until_controller,
             refit_share=refit_share,
             refit_significance=refit_significance,
+            fall_patience=fall_patience,
         )
         self.weighting = check_value(WEIGHTING, "weighting", weighting)
 
