@@ -193,6 +193,13 @@ def test_fall_patience_holds_the_union_rules_leading_n_through_a_dip(rule):
         assert seen == [n_narrow + 1] * 3
     reducer.fit(wide, controller_means=reads)  # n rises at once
     assert reducer.n_components == n_wide
+    # after a run of refits asking for less, n falls to the most of them asked for
+    middle = wide * torch.tensor([1.0, 1.0, 1.0, 0.01, 0.01, 0.01], dtype=wide.dtype)
+    n_middle = PCA().fit(middle).n_components
+    assert n_narrow < n_middle < n_wide
+    seen = [reducer.fit(rows, controller_means=reads).n_components for rows in (narrow, middle)]
+    assert seen == [n_wide, n_wide]
+    assert reducer.fit(narrow, controller_means=reads).n_components == n_middle + 1
 
 
 def test_gradual_lowers_n_by_at_most_one_per_refit():

@@ -10,7 +10,7 @@ controller_share: 0.95       # dims_rule=share, union: of the controller's white
 refit_share: null            # dims_rule=union_refit: of the new refit's whitened mean variance kept; null: controller_share
 refit_significance: null     # dims_rule=union_refit: the new refit only in its directions significant at this level (Wald, HC0); null: all
 dims_patience: 3             # dims_rule=hysteresis: refits in a row asking for fewer dims before n falls
-fall_patience: 1             # dims_rule=union, union_refit: the same before the threshold's n falls (1: at once)
+fall_patience: 1             # dims_rule=union, union_refit: the same before the threshold's n falls, to the most asked in that run (1: at once)
 full_until_controller: false # controller, share, union: no reduction while the controller reads no feature (K = 0)
 max_components: null         # null: no cap
 weighting: rows              # rwpca: rows (the paper's Cov(D Phi)) | cov (weighted covariance)

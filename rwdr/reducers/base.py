@@ -332,8 +332,10 @@ class _EigenReducer(_Reducer):
         self.register_buffer("fitted", torch.tensor(False))
         if self._patience > 1:  # refits in a row that asked for fewer dims
             self.register_buffer("dims_pending", torch.tensor(0))
-            if self.dims_rule != "hysteresis":  # union's n without the directions it adds
+            if self.dims_rule != "hysteresis":  # union's n without the directions it adds,
                 self.register_buffer("dims_leading", torch.tensor(0))
+                # and the most the threshold asked for in the current run of refits asking less
+                self.register_buffer("dims_asked", torch.tensor(0))
 
     @property
     def _patience(self) -> int:
@@ -459,9 +461,10 @@ class _EigenReducer(_Reducer):
     def _choose_n(self, eigenvalues: Tensor, floor: int = 1) -> int:
         """The threshold rule; ``monotone`` never goes below the previous fit's n;
         ``controller`` and ``share`` never below ``floor``, the n that still carries the
-        controller; ``hysteresis`` (and ``union``, ``union_refit`` with ``fall_patience`` > 1)
-        lowers n only once the threshold has asked for fewer dims that many refits in a row;
-        ``gradual`` lowers n by at most one per refit."""
+        controller; ``hysteresis`` lowers n only once the threshold has asked for fewer dims
+        ``dims_patience`` refits in a row, to the last n asked; ``union`` and ``union_refit``
+        with ``fall_patience`` > 1 likewise, to the most asked in that run of refits (one
+        peaked batch's low n is not taken); ``gradual`` lowers n by at most one per refit."""
         n = count_components(
             eigenvalues, self.explained_variance_threshold, self.eigenvalue_tolerance
         )
@@ -475,6 +478,10 @@ class _EigenReducer(_Reducer):
                 previous = int(self.dims_leading)
             if n < previous:
                 pending = int(self.dims_pending) + 1
+                if "dims_asked" in self._buffers:  # fall to the least reduction asked for
+                    asked = n if pending == 1 else max(n, int(self.dims_asked))
+                    self._store("dims_asked", torch.tensor(asked))
+                    n = asked
                 if pending < self._patience:
                     n = previous
                 else:

@@ -82,8 +82,8 @@ class ReturnWeightedPCA(_EigenReducer):
             coefficients differ from 0 at this level (rwdr.reducers.significant_refit;
             ``None``: every direction).
         fall_patience: ``"union"`` and ``"union_refit"``: the threshold's n falls only after
-            this many refits in a row asked for fewer (1: at once; ``"hysteresis"``'s own
-            patience is ``dims_patience``).
+            this many refits in a row asked for fewer, and then to the most of them asked for
+            (1: at once; ``"hysteresis"``'s own patience is ``dims_patience``).
         max_components: upper bound on n (``None`` = m).
         eigenvalue_tolerance: eigenvalues below this fraction of the largest count as zero
             when ``explained_variance == 1``.
