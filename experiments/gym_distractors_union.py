@@ -62,6 +62,14 @@ RULES = {  # name -> overrides; the table's columns in this order
         "reducer.controller_share=1.0",
         "reducer.refit_significance=1e-6",
     ],
+    # and the threshold's n held until it has asked for fewer 3 refits in a row
+    "union_refit@1.0:p1e-6:h3": [
+        "reducer=rwpca",
+        "reducer.dims_rule=union_refit",
+        "reducer.controller_share=1.0",
+        "reducer.refit_significance=1e-6",
+        "reducer.fall_patience=3",
+    ],
 }
 
 

@@ -243,7 +243,7 @@ def _differences(before: dict[str, Any], now: dict[str, Any], keys) -> str:
 OFF_VALUES = (None, "None", False)
 # options added since whose default is not null or false, with the value that does what rwdr did
 # before they existed
-AS_BEFORE = {"policy.step_split": "joint"}
+AS_BEFORE = {"policy.step_split": "joint", "reducer.fall_patience": 1}
 
 
 def check_same_run(path: Path, stored: dict[str, Any], config: DictConfig) -> None:

@@ -375,3 +375,40 @@ def test_user_input_that_used_to_be_a_traceback_is_one_line_and_exit_2(tmp_path,
     assert lines[0].startswith("rwdr: error: ") and says in lines[0], lines
     recorded = tmp_path / "error.txt"
     assert not recorded.exists() or "internal error" not in recorded.read_text()
+
+
+# -- checkpoints from before an option resume ----------------------------------------------------
+
+KNOWN_KEYS = Path(__file__).parent / "support" / "checkpoint_config_keys.txt"
+CONFIGS_OF_EVERY_KIND = [
+    ("task=lqr", "reducer=rwpca"),
+    ("task=pixelworld",),
+    ("task=tetherball",),
+    ("task=gym",),
+    ("task=pixelworld", "+method=ppo"),
+    ("task=pixelworld", "+method=ddpg"),
+    ("task=tetherball_hard", "reducer=cmi"),
+]
+
+
+def test_a_key_added_since_the_known_checkpoints_defaults_to_what_rwdr_did_before():
+    """A key that checkpoints written before it lack blocks their resume unless its default is
+    off (null or false) or listed in AS_BEFORE at that value (rwdr.checkpoint.check_same_run);
+    reducer.fall_patience=1 once stopped a running sweep's resumes this way."""
+    from rwdr.bench.common import run_config
+    from rwdr.checkpoint import AS_BEFORE, OFF_VALUES, comparable_config
+
+    known = {
+        line.strip()
+        for line in KNOWN_KEYS.read_text().splitlines()
+        if line.strip() and not line.startswith("#")
+    }
+    defaults: dict = {}
+    for overrides in CONFIGS_OF_EVERY_KIND:
+        defaults.update(comparable_config(run_config(*overrides)))
+    added = {k: v for k, v in defaults.items() if k not in known}
+    blocking = {
+        k: v for k, v in added.items() if v not in OFF_VALUES and AS_BEFORE.get(k, object()) != v
+    }
+    assert not blocking, f"new keys that would stop every older run's resume: {blocking}"
+    assert set(AS_BEFORE) <= set(defaults), "AS_BEFORE names a key the config no longer has"

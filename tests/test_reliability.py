@@ -837,3 +837,9 @@ def test_a_checkpoint_from_before_a_new_option_resumes_while_the_option_is_off(t
     split = run_config("task=lqr", "reducer=rwpca", "policy.step_split=mean_first")
     with pytest.raises(CheckpointError, match=r"policy\.step_split=None \(now 'mean_first'\)"):
         check_same_run(path, older, split)
+    # and reducer.fall_patience=1 (n falls at once)
+    older = {k: v for k, v in stored.items() if k != "reducer.fall_patience"}
+    check_same_run(path, older, config)
+    patient = run_config("task=lqr", "reducer=rwpca", "reducer.fall_patience=3")
+    with pytest.raises(CheckpointError, match=r"reducer\.fall_patience=None \(now 3\)"):
+        check_same_run(path, older, patient)
