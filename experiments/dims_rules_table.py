@@ -18,7 +18,10 @@ Then, for pixelworld, the mean noise-free delivery over the seeds at each evalua
 mean log det Sigma at the last, with the Fig. 4 run of ``threshold`` (the default, same 20 seeds
 and protocol, ``FIG4_THRESHOLD``) as the first row.
 
-    .venv/bin/python experiments/dims_rules_table.py [ROOT] [--out FILE]
+    .venv/bin/python experiments/dims_rules_table.py [ROOT] [--out FILE] [--seeds A-B]
+
+``--seeds A-B`` takes only the trials of seeds A to B (the rules tried on a few seeds first, next
+to the others' same seeds).
 """
 
 from __future__ import annotations
@@ -119,18 +122,25 @@ def fmt(value: float, digits: int = 2) -> str:
     )
 
 
-def table(root: Path) -> str:
+def seed_of(folder: Path) -> int:
+    return int(folder.name.split("=")[1])
+
+
+def table(root: Path, seeds: range | None = None) -> str:
     runs: dict[str, dict[str, list[dict]]] = {}
     for folder in sorted(root.glob("*/*/seed=*")):
         if not (folder / "summary.json").exists():
+            continue
+        if seeds is not None and seed_of(folder) not in seeds:
             continue
         # <task>+<suffix>/: more seeds of the same task (run_dims_rules.sh SUFFIX=...)
         rule, task = folder.parent.parent.name, folder.parent.name.split("+")[0]
         runs.setdefault(task, {}).setdefault(rule, []).append(trial_stats(folder))
 
     lines = []
+    which = "" if seeds is None else f" (seeds {seeds.start}-{seeds.stop - 1})"
     for task in sorted(runs):
-        lines += [f"### {task}", ""]
+        lines += [f"### {task}{which}", ""]
         header = (
             "| rule | seeds | iters | final eval return (mean; worst) | LQR optimum | worst "
             "final/optimum | worst batch after it. 10 / best so far | final dims (mean) | dims "
@@ -186,16 +196,19 @@ def delivery_rows(folders: list[Path]) -> dict[int, list[float]]:
     return rates
 
 
-def delivery_table(root: Path) -> str:
+def delivery_table(root: Path, seeds: range | None = None) -> str:
     """Pixelworld: mean noise-free delivery by evaluation, the Fig. 4 threshold run first."""
     baseline = "threshold (Fig. 4)"
     groups = {baseline: sorted(FIG4_THRESHOLD.glob("seed=*"))}
     for folder in sorted(root.glob("*/pixelworld*/seed=*")):
         if (folder / "summary.json").exists():
             groups.setdefault(folder.parent.parent.name, []).append(folder)
+    if seeds is not None:
+        groups = {k: [f for f in v if seed_of(f) in seeds] for k, v in groups.items()}
+    which = "" if seeds is None else f" (seeds {seeds.start}-{seeds.stop - 1})"
     header = " | ".join(str(i) for i in DELIVERY_AT)
     lines = [
-        "### pixelworld: mean noise-free delivery by evaluation",
+        f"### pixelworld: mean noise-free delivery by evaluation{which}",
         "",
         f"| rule | seeds | {header} | log det Sigma at {DELIVERY_AT[-1]} |",
         "|---|---:|" + "---:|" * (len(DELIVERY_AT) + 1),
@@ -219,8 +232,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("root", nargs="?", default="docs/results/dims_rules/runs")
     parser.add_argument("--out", help="also write the table to this file")
+    parser.add_argument("--seeds", help="A-B: only the trials of seeds A to B")
     args = parser.parse_args()
-    text = table(Path(args.root)) + "\n" + delivery_table(Path(args.root))
+    seeds = None
+    if args.seeds:
+        first, last = (int(x) for x in args.seeds.split("-"))
+        seeds = range(first, last + 1)
+    root = Path(args.root)
+    text = table(root, seeds) + "\n" + delivery_table(root, seeds)
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n")

@@ -12,7 +12,9 @@
 # a controller rule with +full keeps every direction while the controller reads nothing
 # (reducer.full_until_controller=true): union+full@0.95.
 # Extra Hydra overrides in $EXTRA (e.g. EXTRA="eval.every=5"); more seeds of a task into
-# <task>+<SUFFIX>/ (the table merges them): SUFFIX=5 EXTRA="seed=5" ... TRIALS=15.
+# <task>+<SUFFIX>/ (the table merges them): SUFFIX=5 EXTRA="seed=5" ... TRIALS=15. A rule run
+# with settings outside the reducer goes into <rule>+<LABEL>/: LABEL=entropy0.1
+# EXTRA="policy.max_entropy_drop=0.1" ...
 set -eu
 TASK=$1 ITERS=$2 TRIALS=$3
 shift 3
@@ -48,7 +50,7 @@ for SPEC in "$@"; do
       *) echo "no parameter for $RULE" >&2; exit 2 ;;
     esac
   fi
-  DIR=${ROOT:-outputs/dims_rules}/$SPEC/$TASK${SUFFIX:+"+$SUFFIX"}
+  DIR=${ROOT:-outputs/dims_rules}/$SPEC${LABEL:+"+$LABEL"}/$TASK${SUFFIX:+"+$SUFFIX"}
   echo "== $SPEC $TASK -> $DIR"
   "$PY" -m rwdr.train task="$TASK" reducer=rwpca "${ARGS[@]}" iterations="$ITERS" \
     trials="$TRIALS" threads=1 resume=true skip_finished=true log.progress=false log.tensorboard=false ${EXTRA:-} \
