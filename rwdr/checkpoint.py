@@ -243,7 +243,11 @@ def _differences(before: dict[str, Any], now: dict[str, Any], keys) -> str:
 OFF_VALUES = (None, "None", False)
 # options added since whose default is not null or false, with the value that does what rwdr did
 # before they existed
-AS_BEFORE = {"policy.step_split": "joint", "reducer.fall_patience": 1}
+AS_BEFORE = {
+    "policy.step_split": "joint",
+    "reducer.fall_patience": 1,
+    "reducer.refit_significance_unit": "step",
+}
 
 
 def check_same_run(path: Path, stored: dict[str, Any], config: DictConfig) -> None:

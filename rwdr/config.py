@@ -56,6 +56,7 @@ from rwdr.reducers.base import (
     MAX_COMPONENTS,
     REFIT_SHARE,
     REFIT_SIGNIFICANCE,
+    SIGNIFICANCE_UNIT,
     WEIGHTING,
 )
 from rwdr.refit import EPISODE_SELECTIONS
@@ -234,6 +235,8 @@ class ReducerConf:
     refit_share: float | None = ranged(REFIT_SHARE, MISSING)
     # union_refit: the refit's directions significant at this level; None: all
     refit_significance: float | None = ranged(REFIT_SIGNIFICANCE, MISSING)
+    # union_refit: the significance test's independent unit, step | episode
+    refit_significance_unit: str = ranged(SIGNIFICANCE_UNIT, MISSING)
     # hysteresis: refits in a row asking for fewer dims before n falls
     dims_patience: int = ranged(DIMS_PATIENCE, MISSING)
     # union, union_refit: refits in a row asking for fewer dims before the threshold's n falls

@@ -75,6 +75,12 @@ def returns_to_go(
     return to_row_end - after
 
 
+def episode_ids(step: torch.Tensor) -> torch.Tensor:
+    """[N] the episode of each of a batch's flat samples (an episode's steps are contiguous
+    and its first has step count 0)."""
+    return (step.reshape(-1) == 0).long().cumsum(0) - 1
+
+
 def time_features(step: torch.Tensor, horizon: int) -> torch.Tensor:
     """[N, 3]: t/T, (t/T)^2, (t/T)^3: V must see the time (docs/method.md, "Hazards")."""
     tau = step.float().reshape(-1, 1) / horizon
@@ -187,7 +193,10 @@ class RefitStepper(OptimizationStepper):
         rates = {f"train_{k}": v for k, v in episodes.successes.items()}
         self._record(result, episodes.episode_returns, samples.numel(), rates)
         returns = samples.get("return_to_go").squeeze(-1)
-        return self._refit_controller(result, phi, samples.get("action"), returns, reduced)
+        episodes = episode_ids(samples.get("step_count"))
+        return self._refit_controller(
+            result, phi, samples.get("action"), returns, reduced, episodes
+        )
 
     def dual_input(self, samples: TensorDictBase, reduced=None) -> TensorDict:
         """What the REPS dual reads of a batch's refitted samples: psi of each state and of its
@@ -218,11 +227,15 @@ class RefitStepper(OptimizationStepper):
             **rates,
         }
 
-    def _refit_controller(self, result, phi, actions, returns, reduced=None) -> TensorDictBase:
+    def _refit_controller(
+        self, result, phi, actions, returns, reduced=None, episodes=None
+    ) -> TensorDictBase:
         """Algorithm 1, steps 5-6: the reducer on the weighted samples, then the controller,
         projected into the trust region KL(new || old) <= bound when one is set.
 
-        ``reduced`` = phi~(phi) under the reducer before its refit, when already computed.
+        ``reduced`` = phi~(phi) under the reducer before its refit, when already computed;
+        ``episodes`` [N] each sample's episode (None: each sample is one, as in the contextual
+        case).
         """
         weights = result["weights"]
         self.last_weights = weights
@@ -236,7 +249,7 @@ class RefitStepper(OptimizationStepper):
         if rule in CONTROLLER_DIMS_RULES:
             controller = whitened_means(old_head, old_features)
             if rule == "union_refit":  # and what the refit would read on every feature
-                refit = self._complete_features_refit(phi, actions, weights)
+                refit = self._complete_features_refit(phi, actions, weights, episodes)
                 controller = torch.cat([controller, whitened(old_head, refit)], 1)
             self.reducer.fit(phi, weights, returns=returns, controller_means=controller)
         elif self.trust_region is not None and getattr(self.reducer, "holds_selection", False):
@@ -269,17 +282,20 @@ class RefitStepper(OptimizationStepper):
         )
         return TensorDict(kl=torch.as_tensor(kl), eta=torch.as_tensor(self.last["eta"]))
 
-    def _complete_features_refit(self, phi, actions, weights) -> torch.Tensor:
+    def _complete_features_refit(self, phi, actions, weights, episodes=None) -> torch.Tensor:
         """[N, a]: the means of the weighted-ML controller fitted on the complete features
         (standardised where the reducer standardises), before any reduction
         (``dims_rule=union_refit``, docs/method.md "Dimension rules"); with
-        ``reducer.refit_significance``, in its significant directions only."""
+        ``reducer.refit_significance``, in its significant directions only, tested with each
+        step or (``refit_significance_unit=episode``) each of ``episodes`` as one sample."""
         standardize = getattr(self.reducer, "standardize", None)
         complete = standardize(phi) if standardize is not None else phi
         head = self.head
         level = getattr(self.reducer, "refit_significance", None)
         if level is not None:
-            return significant_refit(complete, actions, weights, head.ridge, level)[0]
+            by_episode = getattr(self.reducer, "refit_significance_unit", "step") == "episode"
+            clusters = episodes if by_episode else None
+            return significant_refit(complete, actions, weights, head.ridge, level, clusters)[0]
         refit = LinearGaussianHead(
             complete.shape[1],
             head.n_actions,

@@ -485,3 +485,45 @@ def test_standardised_reducers_pass_the_significance_level_on():
         ).refit_significance
         is None
     )
+
+
+def test_cluster_robust_significance_counts_a_cluster_as_one_sample():
+    """reducer.refit_significance_unit=episode: with each sample its own cluster the test is
+    the HC0 one; with every sample repeated 20 times (a cluster of identical copies, each at a
+    20th of the weight) it is the HC0 test of the original samples, where HC0 on the copies
+    counts each copy as independent and keeps more directions."""
+    g = torch.Generator().manual_seed(3)
+    gain = torch.zeros(5, 2, dtype=torch.float64)
+    gain[1] = torch.tensor([0.02, -0.01], dtype=torch.float64)  # a weak read
+    x, y, w = heteroscedastic_batch(g, samples=300, gain=gain)
+    ids = torch.arange(len(x))
+    for level in (1e-2, 1e-4):
+        plain = reducers.significant_refit(x, y, w, 0.0, level)
+        single = reducers.significant_refit(x, y, w, 0.0, level, clusters=ids)
+        torch.testing.assert_close(single[0], plain[0])
+        assert single[1] == plain[1]
+    copies = 20
+    x20, y20 = x.repeat_interleave(copies, 0), y.repeat_interleave(copies, 0)
+    w20, ids20 = w.repeat_interleave(copies, 0) / copies, ids.repeat_interleave(copies, 0)
+    level = 1e-3
+    original = reducers.significant_refit(x, y, w, 0.0, level)
+    clustered = reducers.significant_refit(x20, y20, w20, 0.0, level, clusters=ids20)
+    per_copy = reducers.significant_refit(x20, y20, w20, 0.0, level)
+    assert clustered[1] == original[1] < per_copy[1]
+    torch.testing.assert_close(clustered[0], original[0].repeat_interleave(copies, 0))
+
+
+def test_episode_ids_number_the_contiguous_episodes_of_a_flat_batch():
+    from rwdr.refit import episode_ids
+
+    step = torch.tensor([0, 1, 2, 0, 1, 0, 0, 1])
+    assert episode_ids(step).tolist() == [0, 0, 0, 1, 1, 2, 3, 3]
+    assert episode_ids(step.reshape(-1, 1)).tolist() == [0, 0, 0, 1, 1, 2, 3, 3]
+
+
+def test_significance_unit_is_checked_and_passed_on_by_standardized():
+    with pytest.raises(ValueError, match="refit_significance_unit"):
+        ReturnWeightedPCA(dims_rule="union_refit", refit_significance_unit="trajectory")
+    inner = ReturnWeightedPCA(6, dims_rule="union_refit", refit_significance_unit="episode")
+    wrapped = reducers.Standardized(inner, torch.zeros(6), torch.ones(6))
+    assert wrapped.refit_significance_unit == "episode"

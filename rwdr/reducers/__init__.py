@@ -179,6 +179,10 @@ class Standardized(_Reducer):
     def refit_significance(self) -> float | None:
         return getattr(self.inner, "refit_significance", None)
 
+    @property
+    def refit_significance_unit(self) -> str:
+        return getattr(self.inner, "refit_significance_unit", "step")
+
     def standardize(self, features: Tensor) -> Tensor:
         self._check_input_width(features)
         features = self._as_floating(features, self.loc)

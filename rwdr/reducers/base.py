@@ -35,6 +35,9 @@ CONTROLLER_KL = POSITIVE
 CONTROLLER_SHARE = FRACTION
 REFIT_SHARE = Number(low=0, high=1, low_open=True, none="controller_share")
 REFIT_SIGNIFICANCE = Number(low=0, high=1, low_open=True, high_open=True, none="off")
+# union_refit's significance test: what counts as one independent sample (docs/method.md)
+SIGNIFICANCE_UNITS = ("step", "episode")
+SIGNIFICANCE_UNIT = OneOf(SIGNIFICANCE_UNITS)
 DIMS_PATIENCE = POSITIVE_INTEGER
 WEIGHTING = OneOf(WEIGHTINGS)  # rwpca
 LANDMARKS = POSITIVE_INTEGER  # kpca
@@ -297,6 +300,7 @@ class _EigenReducer(_Reducer):
         refit_share: float | None = None,
         refit_significance: float | None = None,
         fall_patience: int = 1,
+        refit_significance_unit: str = "step",
     ):
         super().__init__()
         # controller rules: keep every direction while the old controller reads no feature
@@ -312,6 +316,10 @@ class _EigenReducer(_Reducer):
         # union_refit: only the new refit's significant directions (None: all of them)
         self.refit_significance = check_value(
             REFIT_SIGNIFICANCE, "refit_significance", refit_significance
+        )
+        # its test's independent unit: each step (HC0) or each episode (cluster-robust)
+        self.refit_significance_unit = check_value(
+            SIGNIFICANCE_UNIT, "refit_significance_unit", refit_significance_unit
         )
         self.dims_patience = check_value(DIMS_PATIENCE, "dims_patience", dims_patience)
         # union, union_refit: the same patience before the threshold's n falls (1: at once)

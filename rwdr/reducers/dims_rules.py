@@ -200,7 +200,12 @@ def chi2_quantile(upper_tail: float, dof: int) -> float:
 
 
 def significant_refit(
-    features: Tensor, actions: Tensor, weights: Tensor, ridge: float, p_value: float
+    features: Tensor,
+    actions: Tensor,
+    weights: Tensor,
+    ridge: float,
+    p_value: float,
+    clusters: Tensor | None = None,
 ) -> tuple[Tensor, int]:
     """The weighted least-squares refit of ``actions`` [N, a] on ``features`` [N, d] restricted
     to the directions whose coefficients differ from 0 at level ``p_value``
@@ -211,8 +216,10 @@ def significant_refit(
     the normal equations are diagonal; each direction's coefficients [a] are tested together
     (Wald, chi^2 with a degrees of freedom) with the heteroscedasticity-robust sandwich variance
     ``sum_i w_i^2 z_ij^2 r_i^2 / lambda_j^2`` (HC0; ``w`` normalised, ``r`` the refit's
-    residuals). Every sample counts as independent, which the steps of one episode are not;
-    the level is set low to allow for that. ``ridge`` is the controller's relative ridge
+    residuals): every sample counts as independent, which the steps of one episode are not.
+    With ``clusters`` [N] (integer ids, e.g. each step's episode) the variance is the
+    cluster-robust one, ``sum_g (sum_{i in g} w_i z_ij r_i)^2 / lambda_j^2`` (CR0): a cluster
+    counts as one independent sample. ``ridge`` is the controller's relative ridge
     (rwdr.policies.head)."""
     x, y = as_float64(features), as_float64(actions)
     w = as_float64(weights)
@@ -228,7 +235,13 @@ def significant_refit(
     z = (xc @ eigenvectors) * varied
     coefficients = (z * w[:, None]).T @ yc / eigenvalues[:, None]  # [d, a]
     residuals = yc - z @ coefficients
-    variance = (w[:, None].square() * z.square()).T @ residuals.square()
+    if clusters is None:
+        variance = (w[:, None].square() * z.square()).T @ residuals.square()
+    else:  # the scores summed within each cluster: [G, d, a]
+        ids = torch.unique(clusters.reshape(-1), return_inverse=True)[1].to(x.device)
+        scores = (w[:, None] * z)[:, :, None] * residuals[:, None, :]
+        summed = scores.new_zeros(int(ids.max()) + 1, *scores.shape[1:]).index_add_(0, ids, scores)
+        variance = summed.square().sum(0)
     variance = variance / eigenvalues[:, None].square()
     statistic = coefficients.square().div(variance.clamp_min(torch.finfo(x.dtype).tiny)).sum(1)
     significant = varied & (statistic > chi2_quantile(p_value, y.shape[1]))

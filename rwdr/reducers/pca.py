@@ -81,6 +81,9 @@ class ReturnWeightedPCA(_EigenReducer):
         refit_significance: ``"union_refit"``: the new refit keeps only the directions whose
             coefficients differ from 0 at this level (rwdr.reducers.significant_refit;
             ``None``: every direction).
+        refit_significance_unit: ``"step"`` (each sample independent, HC0) or ``"episode"``
+            (the steps of an episode as one cluster, cluster-robust): what
+            ``refit_significance``'s test counts as one independent sample.
         fall_patience: ``"union"`` and ``"union_refit"``: the threshold's n falls only after
             this many refits in a row asked for fewer, and then to the most of them asked for
             (1: at once; ``"hysteresis"``'s own patience is ``dims_patience``).
@@ -115,6 +118,7 @@ class ReturnWeightedPCA(_EigenReducer):
         refit_share: float | None = None,
         refit_significance: float | None = None,
         fall_patience: int = 1,
+        refit_significance_unit: str = "step",
     ):
         super().__init__(
             n_features,
@@ -129,6 +133,7 @@ class ReturnWeightedPCA(_EigenReducer):
             refit_share=refit_share,
             refit_significance=refit_significance,
             fall_patience=fall_patience,
+            refit_significance_unit=refit_significance_unit,
         )
         self.weighting = check_value(WEIGHTING, "weighting", weighting)
 
