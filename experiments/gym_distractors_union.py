@@ -70,6 +70,14 @@ RULES = {  # name -> overrides; the table's columns in this order
         "reducer.refit_significance=1e-6",
         "reducer.fall_patience=3",
     ],
+    # the old controller to 0.95 first, then the new refit's significant directions in full
+    "union_refit@0.95:1.0:p1e-6": [
+        "reducer=rwpca",
+        "reducer.dims_rule=union_refit",
+        "reducer.controller_share=0.95",
+        "reducer.refit_share=1.0",
+        "reducer.refit_significance=1e-6",
+    ],
     # the new refit in its directions significant at 1e-3 with an episode as one sample
     "union_refit@1.0:p1e-3:episode": [
         "reducer=rwpca",

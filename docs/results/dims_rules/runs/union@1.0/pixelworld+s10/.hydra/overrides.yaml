@@ -1,0 +1,13 @@
+- task=pixelworld
+- reducer=rwpca
+- reducer.dims_rule=union
+- reducer.controller_share=1.0
+- iterations=50
+- trials=5
+- threads=1
+- resume=true
+- skip_finished=true
+- log.progress=false
+- log.tensorboard=false
+- eval.every=5
+- seed=10

@@ -1,0 +1,15 @@
+- task=pixelworld
+- reducer=rwpca
+- reducer.dims_rule=union_refit
+- reducer.controller_share=1.0
+- reducer.refit_significance=1e-6
+- reducer.refit_significance_unit=episode
+- iterations=50
+- trials=5
+- threads=1
+- resume=true
+- skip_finished=true
+- log.progress=false
+- log.tensorboard=false
+- eval.every=5
+- seed=10

@@ -1,0 +1,17 @@
+- task=gym
+- task.id=InvertedPendulum-v5
+- reducer=rwpca
+- reducer.dims_rule=union
+- reducer.controller_share=1.0
+- task.episodes=10
+- iterations=50
+- eval.episodes=10
+- eval.every=5
+- seed=0
+- trials=5
+- task.distractors.dims=60
+- threads=1
+- skip_finished=true
+- resume=true
+- log.progress=false
+- log.tensorboard=false
