@@ -1,43 +1,23 @@
 #!/usr/bin/env bash
-# One Fig. 5 variant: five methods x 10 trials x 100 iterations on a tetherball preset, in
-# lockstep blocks of 5 trials (make reproduce-tetherball), one job at a time, into
-# outputs/<name>; then every finished trial's metrics, summary and Hydra record are copied to
-# docs/results/<name>/runs/<task>/<method>/seed=<k>/ and the report is rebuilt there.
-# Resumable: rerun the same command. On a fresh clone, where outputs/ is empty, the trials
-# already committed are put back into the sweep folder first, so they are skipped rather than
-# run again.
-#   bash experiments/run_fig5.sh NAME TASK "HYDRA OVERRIDES" "TITLE"
-#   COPY_ONLY=1 bash experiments/run_fig5.sh ...   # copy and report what has finished
-# The variants: experiments/run_fig5_hard_split.sh, experiments/run_fig5_quadratic.sh.
+# Fig. 5 on both tetherball presets (task=tetherball, task=tetherball_hard): five methods x 10
+# trials x 100 iterations, evaluation (200 noise-free turns) every 10 as in
+# run_fig5_plain_refit.sh, with the defaults (trust region, dims_rule=controller,
+# standardised contexts, first refit once the window is full). Trials 0-4 of both presets run
+# first, then 5-9, so a stopped sweep has the same trials for every method. Resumable: finished
+# runs are skipped, interrupted ones resume.
+#   bash experiments/run_fig5.sh [SWEEP_ROOT]
 set -u
-NAME=$1 TASK=$2 ARGS="$3 hydra.launcher.n_jobs=1" TITLE=$4
+ROOT=${1:-docs/results/fig5/runs}
 PY=${PY:-.venv/bin/python}
-METHODS=${METHODS:-rwpca,pca,none,pre_pca,cmi}
-SWEEP=outputs/$NAME
-RUNS=docs/results/$NAME/runs/$TASK
-block_of() { [ "$1" -lt 5 ] && echo "seeds=0-4" || echo "seeds=5-9"; }
-status=0
-if [ -z "${COPY_ONLY:-}" ]; then
-  for committed in "$RUNS"/*/seed=*; do
-    [ -f "$committed/summary.json" ] || continue
-    method=$(basename "$(dirname "$committed")") seed=${committed##*=}
-    run="$SWEEP/$method/$(block_of "$seed")/seed=$seed"
-    [ -e "$run" ] && continue
-    mkdir -p "$run" && cp -r "$committed"/. "$run"/
-  done
-  make reproduce-tetherball TB_TASK="$TASK" TB_TRIALS=10 TB_BLOCK=5 \
-    TB_METHODS="$METHODS" TB_ARGS="$ARGS" TB_SWEEP_DIR="$SWEEP"
-  status=$?
-fi
-for run in "$SWEEP"/*/seeds=*/seed=*; do
-  [ -f "$run/summary.json" ] || continue   # unfinished trials stay out
-  method=$(basename "$(dirname "$(dirname "$run")")")
-  target="$RUNS/$method/$(basename "$run")"
-  mkdir -p "$target/.hydra"
-  cp "$run/metrics.csv" "$run/summary.json" "$target/"
-  cp "$(dirname "$run")"/.hydra/*.yaml "$target/.hydra/"   # a lockstep block's Hydra record
+sweep() {  # preset first-seed last-seed
+  $PY -m rwdr.train -m hydra/launcher=parallel task=$1 task.nthread=1 "seed=range($2,$(($3 + 1)))" \
+    +method=none,pre_pca,cmi,pca,rwpca skip_finished=true resume=true log.progress=false eval.every=10 \
+    hydra.sweep.dir=$ROOT/$1 'hydra.sweep.subdir="${method}/seed=${seed}"'
+}
+for block in "0 4" "5 9"; do
+  sweep tetherball $block
+  sweep tetherball_hard $block
 done
-if compgen -G "$RUNS/*/seed=*/summary.json" > /dev/null; then
-  "$PY" -m rwdr.report "$RUNS" --expected-seeds 10 --out "docs/results/$NAME" --title "$TITLE"
-fi
-exit $status
+for preset in tetherball tetherball_hard; do
+  $PY -m rwdr.report $ROOT/$preset --expected-seeds 10 --title "Tetherball (Fig. 5), $preset"
+done
