@@ -193,10 +193,8 @@ class RefitStepper(OptimizationStepper):
         rates = {f"train_{k}": v for k, v in episodes.successes.items()}
         self._record(result, episodes.episode_returns, samples.numel(), rates)
         returns = samples.get("return_to_go").squeeze(-1)
-        episodes = episode_ids(samples.get("step_count"))
-        return self._refit_controller(
-            result, phi, samples.get("action"), returns, reduced, episodes
-        )
+        steps = samples.get("step_count")
+        return self._refit_controller(result, phi, samples.get("action"), returns, reduced, steps)
 
     def dual_input(self, samples: TensorDictBase, reduced=None) -> TensorDict:
         """What the REPS dual reads of a batch's refitted samples: psi of each state and of its
@@ -228,14 +226,14 @@ class RefitStepper(OptimizationStepper):
         }
 
     def _refit_controller(
-        self, result, phi, actions, returns, reduced=None, episodes=None
+        self, result, phi, actions, returns, reduced=None, steps=None
     ) -> TensorDictBase:
         """Algorithm 1, steps 5-6: the reducer on the weighted samples, then the controller,
         projected into the trust region KL(new || old) <= bound when one is set.
 
         ``reduced`` = phi~(phi) under the reducer before its refit, when already computed;
-        ``episodes`` [N] each sample's episode (None: each sample is one, as in the contextual
-        case).
+        ``steps`` [N] each sample's step count in its episode (None: each sample is an episode,
+        as in the contextual case).
         """
         weights = result["weights"]
         self.last_weights = weights
@@ -249,7 +247,7 @@ class RefitStepper(OptimizationStepper):
         if rule in CONTROLLER_DIMS_RULES:
             controller = whitened_means(old_head, old_features)
             if rule == "union_refit":  # and what the refit would read on every feature
-                refit = self._complete_features_refit(phi, actions, weights, episodes)
+                refit = self._complete_features_refit(phi, actions, weights, steps)
                 controller = torch.cat([controller, whitened(old_head, refit)], 1)
             self.reducer.fit(phi, weights, returns=returns, controller_means=controller)
         elif self.trust_region is not None and getattr(self.reducer, "holds_selection", False):
@@ -282,19 +280,20 @@ class RefitStepper(OptimizationStepper):
         )
         return TensorDict(kl=torch.as_tensor(kl), eta=torch.as_tensor(self.last["eta"]))
 
-    def _complete_features_refit(self, phi, actions, weights, episodes=None) -> torch.Tensor:
+    def _complete_features_refit(self, phi, actions, weights, steps=None) -> torch.Tensor:
         """[N, a]: the means of the weighted-ML controller fitted on the complete features
         (standardised where the reducer standardises), before any reduction
         (``dims_rule=union_refit``, docs/method.md "Dimension rules"); with
         ``reducer.refit_significance``, in its significant directions only, tested with each
-        step or (``refit_significance_unit=episode``) each of ``episodes`` as one sample."""
+        step or (``refit_significance_unit=episode``) each episode (from ``steps``) as one
+        sample."""
         standardize = getattr(self.reducer, "standardize", None)
         complete = standardize(phi) if standardize is not None else phi
         head = self.head
         level = getattr(self.reducer, "refit_significance", None)
         if level is not None:
             by_episode = getattr(self.reducer, "refit_significance_unit", "step") == "episode"
-            clusters = episodes if by_episode else None
+            clusters = episode_ids(steps) if by_episode and steps is not None else None
             return significant_refit(complete, actions, weights, head.ridge, level, clusters)[0]
         refit = LinearGaussianHead(
             complete.shape[1],

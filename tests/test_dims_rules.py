@@ -527,3 +527,42 @@ def test_significance_unit_is_checked_and_passed_on_by_standardized():
     inner = ReturnWeightedPCA(6, dims_rule="union_refit", refit_significance_unit="episode")
     wrapped = reducers.Standardized(inner, torch.zeros(6), torch.ones(6))
     assert wrapped.refit_significance_unit == "episode"
+
+
+@pytest.mark.parametrize("unit", ["step", "episode"])
+def test_the_refit_hands_the_significance_test_one_cluster_per_episode(unit, tmp_path, monkeypatch):
+    """Through the trainer (rwdr.fit on the LQR): with refit_significance_unit=episode every
+    refit's test gets the batch's episodes as clusters, one id per episode of the horizon's
+    steps; with step it gets none."""
+    import rwdr
+    import rwdr.refit
+
+    seen = []
+    real = rwdr.refit.significant_refit
+
+    def spy(features, actions, weights, ridge, p_value, clusters=None):
+        seen.append(clusters)
+        return real(features, actions, weights, ridge, p_value, clusters)
+
+    monkeypatch.setattr(rwdr.refit, "significant_refit", spy)
+    overrides = dict(
+        reducer="rwpca",
+        iterations=2,
+        **{
+            "reducer.dims_rule": "union_refit",
+            "reducer.refit_significance": 1e-3,
+            "reducer.refit_significance_unit": unit,
+            "log.tensorboard": False,
+        },
+    )
+    result = rwdr.fit("lqr", run_dir=tmp_path / "run", **overrides)
+    assert len(seen) == 2
+    rows = result.metrics
+    for i, clusters in enumerate(seen, start=1):
+        if unit == "step":
+            assert clusters is None
+        else:
+            episodes = int(rows[i]["episodes"]) - int(rows[i - 1]["episodes"])  # cumulative
+            counts = torch.bincount(clusters)
+            assert counts.numel() == episodes
+            assert bool((counts == counts[0]).all())  # the LQR's episodes all run the horizon
