@@ -62,14 +62,6 @@ RULES = {  # name -> overrides; the table's columns in this order
         "reducer.controller_share=1.0",
         "reducer.refit_significance=1e-6",
     ],
-    # and the threshold's n held until it has asked for fewer 3 refits in a row
-    "union_refit@1.0:p1e-6:h3": [
-        "reducer=rwpca",
-        "reducer.dims_rule=union_refit",
-        "reducer.controller_share=1.0",
-        "reducer.refit_significance=1e-6",
-        "reducer.fall_patience=3",
-    ],
     # the old controller to 0.95 first, then the new refit's significant directions in full
     "union_refit@0.95:1.0:p1e-6": [
         "reducer=rwpca",
@@ -77,14 +69,6 @@ RULES = {  # name -> overrides; the table's columns in this order
         "reducer.controller_share=0.95",
         "reducer.refit_share=1.0",
         "reducer.refit_significance=1e-6",
-    ],
-    # the new refit in its directions significant at 1e-3 with an episode as one sample
-    "union_refit@1.0:p1e-3:episode": [
-        "reducer=rwpca",
-        "reducer.dims_rule=union_refit",
-        "reducer.controller_share=1.0",
-        "reducer.refit_significance=1e-3",
-        "reducer.refit_significance_unit=episode",
     ],
 }
 
