@@ -70,6 +70,26 @@ RULES = {  # name -> overrides; the table's columns in this order
         "reducer.refit_share=1.0",
         "reducer.refit_significance=1e-6",
     ],
+    # union@0.95, with n never below the fewest leading components that carry 0.5 of what the
+    # old controller and the new refit (significant directions only) read; the refit adds
+    # no directions itself (refit_share 0)
+    "union_refit@0.95:0:p1e-6:f0.5": [
+        "reducer=rwpca",
+        "reducer.dims_rule=union_refit",
+        "reducer.controller_share=0.95",
+        "reducer.refit_share=0",
+        "reducer.refit_significance=1e-6",
+        "reducer.leading_share=0.5",
+    ],
+    # the same floor on union_refit@0.95:1.0:p1e-6 (the refit's directions added too)
+    "union_refit@0.95:1.0:p1e-6:f0.5": [
+        "reducer=rwpca",
+        "reducer.dims_rule=union_refit",
+        "reducer.controller_share=0.95",
+        "reducer.refit_share=1.0",
+        "reducer.refit_significance=1e-6",
+        "reducer.leading_share=0.5",
+    ],
 }
 
 

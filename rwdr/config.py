@@ -53,6 +53,7 @@ from rwdr.reducers.base import (
     EXPLAINED_VARIANCE,
     FEATURES_KEPT,
     LANDMARKS,
+    LEADING_SHARE,
     MAX_COMPONENTS,
     REFIT_SHARE,
     REFIT_SIGNIFICANCE,
@@ -241,6 +242,8 @@ class ReducerConf:
     dims_patience: int = ranged(DIMS_PATIENCE, MISSING)
     # union, union_refit: refits in a row asking for fewer dims before the threshold's n falls
     fall_patience: int = ranged(DIMS_PATIENCE, MISSING)
+    # union, union_refit: n never below the fewest leading components carrying this share
+    leading_share: float | None = ranged(LEADING_SHARE, MISSING)
     # controller rules: keep every direction while the old controller reads no feature
     full_until_controller: bool = ranged(BOOL, MISSING)
     # rwpca: rows (the paper's Cov(D Phi)) | cov

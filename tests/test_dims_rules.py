@@ -355,6 +355,49 @@ def test_union_refit_carries_the_old_controller_in_full_and_the_refit_to_its_own
         ReturnWeightedPCA(dims_rule="union_refit", refit_share=1.5)
 
 
+def leading_count(reducer, eigenvectors: torch.Tensor) -> int:
+    """How many of the reducer's first components are the batch's leading eigenvectors."""
+    overlap = (reducer.components.double().T @ eigenvectors).abs().diagonal()
+    return int((overlap > 1 - 1e-6).int().cumprod(0).sum())
+
+
+@pytest.mark.parametrize("rule", ["union", "union_refit"])
+def test_leading_share_keeps_leading_components_until_they_carry_that_share(rule):
+    """reducer.leading_share: n is never below the fewest leading components whose span
+    carries that share of the means (numpy's lstsq the oracle); union then adds at most a
+    directions. Without it the threshold keeps only the walk, which carries < 0.5."""
+    rows, means = regulator_batch()
+    eigenvectors = reducers.sorted_eigh(reducers.sample_covariance(rows))[1]
+    n_threshold = PCA(explained_variance=0.9).fit(rows).n_components
+    shares = [lstsq_share(rows, eigenvectors[:, :n], means) for n in range(1, 17)]
+    expected = next(n for n, share in enumerate(shares, 1) if share >= 0.5)
+    assert expected > n_threshold
+    controller = means if rule == "union" else torch.cat([means, means], 1)
+    plain = PCA(dims_rule=rule, explained_variance=0.9).fit(rows, controller_means=controller)
+    assert leading_count(plain, eigenvectors) == n_threshold
+    floored = PCA(dims_rule=rule, explained_variance=0.9, leading_share=0.5)
+    floored.fit(rows, controller_means=controller)
+    assert leading_count(floored, eigenvectors) == expected
+    assert expected <= floored.n_components <= expected + 2
+    with pytest.raises(ValueError, match="leading_share"):
+        PCA(dims_rule=rule, leading_share=0.0)
+
+
+def test_a_refit_share_of_0_adds_no_refit_direction_and_the_floor_still_reads_the_refit():
+    """union_refit with refit_share 0: the directions added carry the old controller only; a
+    refit that reads what the old controller does not enters through leading_share alone."""
+    rows, means = regulator_batch()
+    eigenvectors = reducers.sorted_eigh(reducers.sample_covariance(rows))[1]
+    idle = torch.zeros_like(means)  # the start controller (K = 0) reads nothing
+    both = torch.cat([idle, means], 1)
+    options = dict(dims_rule="union_refit", explained_variance=0.9, controller_share=0.95)
+    n_threshold = PCA(explained_variance=0.9).fit(rows).n_components
+    alone = PCA(**options, refit_share=0.0).fit(rows, controller_means=both)
+    assert alone.n_components == n_threshold  # nothing to carry, no refit direction added
+    floored = PCA(**options, refit_share=0.0, leading_share=0.5).fit(rows, controller_means=both)
+    assert floored.n_components == leading_count(floored, eigenvectors) > n_threshold
+
+
 def refit_one_step(reducer, head, seeds) -> None:
     """RefitStepper's refit (REPS, the trust region off) on one one-step batch per seed."""
     from rwdr.objectives import REPS

@@ -11,6 +11,7 @@ refit_share: null            # dims_rule=union_refit: of the new refit's whitene
 refit_significance: null     # dims_rule=union_refit: the new refit only in its directions significant at this level (Wald, HC0); null: all
 refit_significance_unit: step # dims_rule=union_refit: what the test counts as one independent sample: step (HC0) | episode (cluster-robust)
 dims_patience: 3             # dims_rule=hysteresis: refits in a row asking for fewer dims before n falls
+leading_share: null          # dims_rule=union, union_refit: n never below the fewest leading components carrying this share of the controller's (and refit's) whitened mean variance; null: off
 fall_patience: 1             # dims_rule=union, union_refit: the same before the threshold's n falls, to the most asked in that run (1: at once)
 full_until_controller: false # controller, share, union: no reduction while the controller reads no feature (K = 0)
 max_components: null         # null: no cap

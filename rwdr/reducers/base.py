@@ -33,7 +33,10 @@ DIMS_RULE = OneOf(DIMS_RULES)
 MAX_COMPONENTS = Number(low=1, integer=True, none="no cap")
 CONTROLLER_KL = POSITIVE
 CONTROLLER_SHARE = FRACTION
-REFIT_SHARE = Number(low=0, high=1, low_open=True, none="controller_share")
+# 0: the new refit adds no directions (it is read by ``leading_share`` only)
+REFIT_SHARE = Number(low=0, high=1, none="controller_share")
+# union, union_refit: the leading n carry at least this share of what the controller reads
+LEADING_SHARE = Number(low=0, high=1, low_open=True, none="off")
 REFIT_SIGNIFICANCE = Number(low=0, high=1, low_open=True, high_open=True, none="off")
 # union_refit's significance test: what counts as one independent sample (docs/method.md)
 SIGNIFICANCE_UNITS = ("step", "episode")
@@ -301,6 +304,7 @@ class _EigenReducer(_Reducer):
         refit_significance: float | None = None,
         fall_patience: int = 1,
         refit_significance_unit: str = "step",
+        leading_share: float | None = None,
     ):
         super().__init__()
         # controller rules: keep every direction while the old controller reads no feature
@@ -321,6 +325,9 @@ class _EigenReducer(_Reducer):
         self.refit_significance_unit = check_value(
             SIGNIFICANCE_UNIT, "refit_significance_unit", refit_significance_unit
         )
+        # union, union_refit: n never below the fewest leading components that carry this
+        # share of the controller means given to fit (None: no such floor)
+        self.leading_share = check_value(LEADING_SHARE, "leading_share", leading_share)
         self.dims_patience = check_value(DIMS_PATIENCE, "dims_patience", dims_patience)
         # union, union_refit: the same patience before the threshold's n falls (1: at once)
         self.fall_patience = check_value(DIMS_PATIENCE, "fall_patience", fall_patience)
@@ -418,6 +425,10 @@ class _EigenReducer(_Reducer):
             floor = controller_share_dims(
                 rows, eigenvectors, controller_means, self.controller_share
             )
+        elif controller_means is not None and self.leading_share is not None:
+            # union, union_refit: a variance ranking that puts what the controller (and the
+            # new refit) read last must not cut it; the added directions carry the rest
+            floor = controller_share_dims(rows, eigenvectors, controller_means, self.leading_share)
         n = self._choose_n(eigenvalues, floor)
         if "dims_leading" in self._buffers:
             self._store("dims_leading", torch.tensor(n))

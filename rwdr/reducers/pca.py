@@ -87,6 +87,10 @@ class ReturnWeightedPCA(_EigenReducer):
         fall_patience: ``"union"`` and ``"union_refit"``: the threshold's n falls only after
             this many refits in a row asked for fewer, and then to the most of them asked for
             (1: at once; ``"hysteresis"``'s own patience is ``dims_patience``).
+        leading_share: ``"union"`` and ``"union_refit"``: n is never below the fewest leading
+            components that carry this share of the controller means given to :meth:`fit`
+            (``union_refit``: the old controller's and the new refit's together; ``None``: no
+            floor; docs/method.md "Dimension rules").
         max_components: upper bound on n (``None`` = m).
         eigenvalue_tolerance: eigenvalues below this fraction of the largest count as zero
             when ``explained_variance == 1``.
@@ -119,6 +123,7 @@ class ReturnWeightedPCA(_EigenReducer):
         refit_significance: float | None = None,
         fall_patience: int = 1,
         refit_significance_unit: str = "step",
+        leading_share: float | None = None,
     ):
         super().__init__(
             n_features,
@@ -133,6 +138,7 @@ class ReturnWeightedPCA(_EigenReducer):
             refit_share=refit_share,
             refit_significance=refit_significance,
             fall_patience=fall_patience,
+            leading_share=leading_share,
             refit_significance_unit=refit_significance_unit,
         )
         self.weighting = check_value(WEIGHTING, "weighting", weighting)
