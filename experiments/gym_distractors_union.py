@@ -90,6 +90,27 @@ RULES = {  # name -> overrides; the table's columns in this order
         "reducer.refit_significance=1e-6",
         "reducer.leading_share=0.5",
     ],
+    # the refit's directions only at refits where the threshold's n carry < 0.5 of it
+    "union_refit@0.95:1.0:p1e-6:f0.5:gate": [
+        "reducer=rwpca",
+        "reducer.dims_rule=union_refit",
+        "reducer.controller_share=0.95",
+        "reducer.refit_share=1.0",
+        "reducer.refit_significance=1e-6",
+        "reducer.leading_share=0.5",
+        "reducer.refit_gate=true",
+    ],
+    # the refit's directions only while the old controller's whitened means vary less than
+    # 0.8 of the refit's (the K = 0 start and the refits after it), with the floor
+    "union_refit@0.95:1.0:p1e-6:f0.5:w0.8": [
+        "reducer=rwpca",
+        "reducer.dims_rule=union_refit",
+        "reducer.controller_share=0.95",
+        "reducer.refit_share=1.0",
+        "reducer.refit_significance=1e-6",
+        "reducer.leading_share=0.5",
+        "reducer.refit_while_below=0.8",
+    ],
 }
 
 

@@ -57,6 +57,7 @@ from rwdr.reducers.base import (
     MAX_COMPONENTS,
     REFIT_SHARE,
     REFIT_SIGNIFICANCE,
+    REFIT_WHILE_BELOW,
     SIGNIFICANCE_UNIT,
     WEIGHTING,
 )
@@ -244,6 +245,10 @@ class ReducerConf:
     fall_patience: int = ranged(DIMS_PATIENCE, MISSING)
     # union, union_refit: n never below the fewest leading components carrying this share
     leading_share: float | None = ranged(LEADING_SHARE, MISSING)
+    # union_refit with leading_share: the refit's directions only where the threshold cut them
+    refit_gate: bool = ranged(BOOL, MISSING)
+    # union_refit: the refit's directions only while the old controller reads less than this
+    refit_while_below: float | None = ranged(REFIT_WHILE_BELOW, MISSING)
     # controller rules: keep every direction while the old controller reads no feature
     full_until_controller: bool = ranged(BOOL, MISSING)
     # rwpca: rows (the paper's Cov(D Phi)) | cov

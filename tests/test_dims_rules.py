@@ -398,6 +398,33 @@ def test_a_refit_share_of_0_adds_no_refit_direction_and_the_floor_still_reads_th
     assert floored.n_components == leading_count(floored, eigenvectors) > n_threshold
 
 
+def test_refit_gate_adds_the_refits_directions_only_where_the_threshold_cut_what_it_reads():
+    """reducer.refit_gate: the refit's own directions enter at a refit where the threshold's
+    leading n carry less than leading_share of it (the pendulum under its walks), and stay out
+    where they carry more (a refit that mostly reads the leading components, with a small read
+    of a direction of noise)."""
+    rows, means = regulator_batch()
+    centred = rows - rows.mean(0)
+    eigenvectors = reducers.sorted_eigh(reducers.sample_covariance(rows))[1]
+    options = dict(dims_rule="union_refit", explained_variance=0.9, controller_share=0.95)
+    options.update(refit_share=1.0, leading_share=0.5, refit_gate=True)
+    n_threshold = PCA(explained_variance=0.9).fit(rows).n_components
+    idle = torch.zeros_like(means)
+    cut = PCA(**options).fit(rows, controller_means=torch.cat([idle, means], 1))
+    assert lstsq_share(rows, cut.components.double(), means) > 0.999  # carried in full
+    assert cut.n_components > leading_count(cut, eigenvectors)  # by directions it added
+    leading = centred @ eigenvectors[:, :2] @ torch.tensor([[1.0, 0.0], [0.0, 1.0]]).double()
+    noise = centred @ eigenvectors[:, -3]
+    noise = noise / noise.std() * leading.std(0).mean() * 0.2
+    refit = leading + torch.stack([noise, -noise], 1)
+    kept = PCA(**options).fit(rows, controller_means=torch.cat([leading, refit], 1))
+    assert kept.n_components == n_threshold  # the gate stays shut: nothing added for the noise
+    assert float((kept.components.double().T @ eigenvectors[:, -3]).norm()) < 1e-6
+    ungated = PCA(**{**options, "refit_gate": False})
+    ungated.fit(rows, controller_means=torch.cat([leading, refit], 1))
+    assert float((ungated.components.double().T @ eigenvectors[:, -3]).norm()) > 0.99
+
+
 def refit_one_step(reducer, head, seeds) -> None:
     """RefitStepper's refit (REPS, the trust region off) on one one-step batch per seed."""
     from rwdr.objectives import REPS

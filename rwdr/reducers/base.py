@@ -13,6 +13,7 @@ from rwdr.reducers.dims_rules import (
     CONTROLLER_DIMS_RULES,
     DIMS_RULES,
     basis_around,
+    carried_shares,
     controller_dims,
     controller_reads_nothing,
     controller_share_dims,
@@ -35,6 +36,8 @@ CONTROLLER_KL = POSITIVE
 CONTROLLER_SHARE = FRACTION
 # 0: the new refit adds no directions (it is read by ``leading_share`` only)
 REFIT_SHARE = Number(low=0, high=1, none="controller_share")
+# union_refit: the refit's directions while the old controller reads less than this fraction
+REFIT_WHILE_BELOW = Number(low=0, low_open=True, none="always")
 # union, union_refit: the leading n carry at least this share of what the controller reads
 LEADING_SHARE = Number(low=0, high=1, low_open=True, none="off")
 REFIT_SIGNIFICANCE = Number(low=0, high=1, low_open=True, high_open=True, none="off")
@@ -305,8 +308,19 @@ class _EigenReducer(_Reducer):
         fall_patience: int = 1,
         refit_significance_unit: str = "step",
         leading_share: float | None = None,
+        refit_gate: bool = False,
+        refit_while_below: float | None = None,
     ):
         super().__init__()
+        # union_refit: the refit adds its own directions only while the old controller's
+        # whitened mean variance is below this fraction of the refit's (None: always)
+        self.refit_while_below = check_value(
+            REFIT_WHILE_BELOW, "refit_while_below", refit_while_below
+        )
+        # union_refit with leading_share: the refit adds its own directions only at a refit
+        # where the threshold's leading n carry less than leading_share of what it reads
+        self.refit_gate = bool(refit_gate)
+        self._refit_gate_open = True
         # controller rules: keep every direction while the old controller reads no feature
         self.full_until_controller = bool(full_until_controller)
         self.controller_kl = float(check_value(CONTROLLER_KL, "controller_kl", controller_kl))
@@ -429,11 +443,27 @@ class _EigenReducer(_Reducer):
             # union, union_refit: a variance ranking that puts what the controller (and the
             # new refit) read last must not cut it; the added directions carry the rest
             floor = controller_share_dims(rows, eigenvectors, controller_means, self.leading_share)
+            if self.refit_gate and self.dims_rule == "union_refit":
+                a = controller_means.shape[1] // 2
+                n_threshold = count_components(
+                    eigenvalues, self.explained_variance_threshold, self.eigenvalue_tolerance
+                )
+                carried = carried_shares(rows, eigenvectors, controller_means[:, a:])
+                self._refit_gate_open = bool(carried[n_threshold - 1] < self.leading_share)
         n = self._choose_n(eigenvalues, floor)
         if "dims_leading" in self._buffers:
             self._store("dims_leading", torch.tensor(n))
         components, kept = eigenvectors[:, :n], eigenvalues[:n]
         ratios = explained_variance_ratios(eigenvalues)[:n]
+        if (
+            self.refit_while_below is not None
+            and controller_means is not None
+            and self.dims_rule == "union_refit"
+        ):
+            a = controller_means.shape[1] // 2
+            variances = (controller_means - controller_means.mean(0)).double().pow(2).sum(0)
+            old, refit = float(variances[:a].sum()), float(variances[a:].sum())
+            self._refit_gate_open = old < self.refit_while_below * refit
         if controller_means is not None and self.dims_rule in ("union", "union_refit"):
             extra = self._union_directions(rows, eigenvectors, n, controller_means)
             if extra.shape[1]:
@@ -472,6 +502,8 @@ class _EigenReducer(_Reducer):
         ).to(eigenvectors)
         basis = basis_around(eigenvectors, n, first)
         room = None if room is None else room - first.shape[1]
+        if not self._refit_gate_open:
+            return first
         second = controller_union_directions(
             rows, basis, n + first.shape[1], refit, self.refit_share, room
         ).to(eigenvectors)

@@ -124,6 +124,8 @@ class ReturnWeightedPCA(_EigenReducer):
         fall_patience: int = 1,
         refit_significance_unit: str = "step",
         leading_share: float | None = None,
+        refit_gate: bool = False,
+        refit_while_below: float | None = None,
     ):
         super().__init__(
             n_features,
@@ -139,6 +141,8 @@ class ReturnWeightedPCA(_EigenReducer):
             refit_significance=refit_significance,
             fall_patience=fall_patience,
             leading_share=leading_share,
+            refit_gate=refit_gate,
+            refit_while_below=refit_while_below,
             refit_significance_unit=refit_significance_unit,
         )
         self.weighting = check_value(WEIGHTING, "weighting", weighting)
