@@ -425,6 +425,28 @@ def test_refit_gate_adds_the_refits_directions_only_where_the_threshold_cut_what
     assert float((ungated.components.double().T @ eigenvectors[:, -3]).norm()) > 0.99
 
 
+def test_refit_while_below_lets_the_refit_in_only_while_the_old_controller_reads_less():
+    """reducer.refit_while_below: the refit adds its directions while the old controller's
+    whitened means vary less than that fraction of the refit's (the K = 0 start reads
+    nothing), and none once the old controller reads as much as the refit does."""
+    rows, means = regulator_batch()
+    options = dict(dims_rule="union_refit", explained_variance=0.9, controller_share=0.95)
+    options.update(refit_share=1.0, refit_while_below=0.8)
+    n_threshold = PCA(explained_variance=0.9).fit(rows).n_components
+    idle = torch.zeros_like(means)
+    start = PCA(**options).fit(rows, controller_means=torch.cat([idle, means], 1))
+    assert start.n_components == n_threshold + 2
+    assert lstsq_share(rows, start.components.double(), means) > 0.999
+    eigenvectors = reducers.sorted_eigh(reducers.sample_covariance(rows))[1]
+    centred = rows - rows.mean(0)
+    old = centred @ eigenvectors[:, :2]  # read by the leading components: nothing to add
+    refit = old + 0.3 * means / means.std(0)  # varies less than 1 / 0.8 times the old one
+    later = PCA(**options).fit(rows, controller_means=torch.cat([old, refit], 1))
+    assert later.n_components == n_threshold
+    with pytest.raises(ValueError, match="refit_while_below"):
+        PCA(**{**options, "refit_while_below": 0.0})
+
+
 def refit_one_step(reducer, head, seeds) -> None:
     """RefitStepper's refit (REPS, the trust region off) on one one-step batch per seed."""
     from rwdr.objectives import REPS
