@@ -183,6 +183,13 @@ def check_relations(cfg: DictConfig) -> None:
             "rows are landmarks)",
             reducer.dims_rule,
         )
+    if reducer.get("refit_gate", False):
+        _require(
+            reducer.get("leading_share") is not None,
+            "reducer.refit_gate",
+            "false unless reducer.leading_share is set (the share its gate compares)",
+            reducer.refit_gate,
+        )
     try:
         DualSolverOptions(**algo.solver)
     except ValueError as error:  # eta_min < eta_max; "<field> must be ...": its checks live there

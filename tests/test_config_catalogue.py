@@ -360,6 +360,7 @@ USER_INPUT = [
     (["task=lqr", "task.feature_noise=1e308"], "task.feature_noise must be a number in [0, "),
     (["task=lqr", "task.dt=1e308"], "task.dt must be a number in (0, "),
     (["task=lqr", "+task.kwargs.x=1"], "task.kwargs is passed to gymnasium.make"),
+    (["task=lqr", "reducer.refit_gate=true"], "reducer.refit_gate must be false unless"),
 ]
 
 

@@ -423,6 +423,8 @@ def test_refit_gate_adds_the_refits_directions_only_where_the_threshold_cut_what
     ungated = PCA(**{**options, "refit_gate": False})
     ungated.fit(rows, controller_means=torch.cat([leading, refit], 1))
     assert float((ungated.components.double().T @ eigenvectors[:, -3]).norm()) > 0.99
+    with pytest.raises(ValueError, match="refit_gate=true needs leading_share"):
+        PCA(dims_rule="union_refit", refit_gate=True)
 
 
 def test_refit_while_below_lets_the_refit_in_only_while_the_old_controller_reads_less():

@@ -320,6 +320,8 @@ class _EigenReducer(_Reducer):
         # union_refit with leading_share: the refit adds its own directions only at a refit
         # where the threshold's leading n carry less than leading_share of what it reads
         self.refit_gate = bool(refit_gate)
+        if self.refit_gate and leading_share is None:
+            raise ValueError("refit_gate=true needs leading_share (the share its gate compares)")
         self._refit_gate_open = True
         # controller rules: keep every direction while the old controller reads no feature
         self.full_until_controller = bool(full_until_controller)
