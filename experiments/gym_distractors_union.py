@@ -111,6 +111,17 @@ RULES = {  # name -> overrides; the table's columns in this order
         "reducer.leading_share=0.5",
         "reducer.refit_while_below=0.8",
     ],
+    # both gates: the refit's directions early on, and where the threshold's n cut it
+    "union_refit@0.95:1.0:p1e-6:f0.5:gate:w0.8": [
+        "reducer=rwpca",
+        "reducer.dims_rule=union_refit",
+        "reducer.controller_share=0.95",
+        "reducer.refit_share=1.0",
+        "reducer.refit_significance=1e-6",
+        "reducer.leading_share=0.5",
+        "reducer.refit_gate=true",
+        "reducer.refit_while_below=0.8",
+    ],
 }
 
 

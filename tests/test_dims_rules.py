@@ -449,6 +449,28 @@ def test_refit_while_below_lets_the_refit_in_only_while_the_old_controller_reads
         PCA(**{**options, "refit_while_below": 0.0})
 
 
+def test_both_refit_gates_let_the_refit_in_where_either_opens():
+    """refit_gate with refit_while_below: at the K = 0 start the refit's directions enter even
+    where the leading n carry most of it (refit_gate alone keeps them out); once the old
+    controller reads as much, they enter only where the threshold cut what the refit reads."""
+    rows, _ = regulator_batch()
+    centred = rows - rows.mean(0)
+    eigenvectors = reducers.sorted_eigh(reducers.sample_covariance(rows))[1]
+    leading = centred @ eigenvectors[:, :2]
+    noise = centred @ eigenvectors[:, -3]
+    refit = leading + torch.stack([noise, -noise], 1) / noise.std() * leading.std(0).mean() * 0.2
+    options = dict(dims_rule="union_refit", explained_variance=0.9, controller_share=0.95)
+    options.update(refit_share=1.0, leading_share=0.5, refit_gate=True)
+    n_threshold = PCA(explained_variance=0.9).fit(rows).n_components
+    start = torch.cat([torch.zeros_like(leading), refit], 1)
+    assert PCA(**options).fit(rows, controller_means=start).n_components == n_threshold
+    both = PCA(**options, refit_while_below=0.8).fit(rows, controller_means=start)
+    assert float((both.components.double().T @ eigenvectors[:, -3]).norm()) > 0.99
+    later = PCA(**options, refit_while_below=0.8)
+    later.fit(rows, controller_means=torch.cat([leading, refit], 1))
+    assert later.n_components == n_threshold
+
+
 def refit_one_step(reducer, head, seeds) -> None:
     """RefitStepper's refit (REPS, the trust region off) on one one-step batch per seed."""
     from rwdr.objectives import REPS

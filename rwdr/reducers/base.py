@@ -465,7 +465,9 @@ class _EigenReducer(_Reducer):
             a = controller_means.shape[1] // 2
             variances = (controller_means - controller_means.mean(0)).double().pow(2).sum(0)
             old, refit = float(variances[:a].sum()), float(variances[a:].sum())
-            self._refit_gate_open = old < self.refit_while_below * refit
+            early = old < self.refit_while_below * refit
+            # with refit_gate as well: the refit enters where either gate opens
+            self._refit_gate_open = early or (self.refit_gate and self._refit_gate_open)
         if controller_means is not None and self.dims_rule in ("union", "union_refit"):
             extra = self._union_directions(rows, eigenvectors, n, controller_means)
             if extra.shape[1]:
