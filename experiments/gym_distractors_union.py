@@ -37,6 +37,16 @@ BENCHMARK = ROOT / "docs" / "results" / "gym_benchmark" / "distractors"
 BENCHMARK_RUNS = ROOT / "docs" / "results" / "gym_benchmark" / "runs" / "distractors"
 AFTER = 10  # the fall is measured on the batches after this iteration
 UNION = ["reducer=rwpca", "reducer.dims_rule=union", "reducer.controller_share=0.95"]
+# session 10's rules: the old controller to 0.95, the refit in its significant directions, n
+# never below the fewest leading components carrying 0.5 of both, and the refit's gates
+SPLIT = [
+    "reducer=rwpca",
+    "reducer.dims_rule=union_refit",
+    "reducer.controller_share=0.95",
+    "reducer.refit_significance=1e-6",
+]
+FLOOR = ["reducer.leading_share=0.5"]
+GATE, EARLY = "reducer.refit_gate=true", "reducer.refit_while_below=0.8"
 RULES = {  # name -> overrides; the table's columns in this order
     "union": UNION,
     "union+full": [*UNION, "reducer.full_until_controller=true"],
@@ -73,54 +83,21 @@ RULES = {  # name -> overrides; the table's columns in this order
     # union@0.95, with n never below the fewest leading components that carry 0.5 of what the
     # old controller and the new refit (significant directions only) read; the refit adds
     # no directions itself (refit_share 0)
-    "union_refit@0.95:0:p1e-6:f0.5": [
-        "reducer=rwpca",
-        "reducer.dims_rule=union_refit",
-        "reducer.controller_share=0.95",
-        "reducer.refit_share=0",
-        "reducer.refit_significance=1e-6",
-        "reducer.leading_share=0.5",
-    ],
+    "union_refit@0.95:0:p1e-6:f0.5": [*SPLIT, "reducer.refit_share=0", *FLOOR],
     # the same floor on union_refit@0.95:1.0:p1e-6 (the refit's directions added too)
-    "union_refit@0.95:1.0:p1e-6:f0.5": [
-        "reducer=rwpca",
-        "reducer.dims_rule=union_refit",
-        "reducer.controller_share=0.95",
-        "reducer.refit_share=1.0",
-        "reducer.refit_significance=1e-6",
-        "reducer.leading_share=0.5",
-    ],
+    "union_refit@0.95:1.0:p1e-6:f0.5": [*SPLIT, "reducer.refit_share=1.0", *FLOOR],
     # the refit's directions only at refits where the threshold's n carry < 0.5 of it
-    "union_refit@0.95:1.0:p1e-6:f0.5:gate": [
-        "reducer=rwpca",
-        "reducer.dims_rule=union_refit",
-        "reducer.controller_share=0.95",
-        "reducer.refit_share=1.0",
-        "reducer.refit_significance=1e-6",
-        "reducer.leading_share=0.5",
-        "reducer.refit_gate=true",
-    ],
+    "union_refit@0.95:1.0:p1e-6:f0.5:gate": [*SPLIT, "reducer.refit_share=1.0", *FLOOR, GATE],
     # the refit's directions only while the old controller's whitened means vary less than
     # 0.8 of the refit's (the K = 0 start and the refits after it), with the floor
-    "union_refit@0.95:1.0:p1e-6:f0.5:w0.8": [
-        "reducer=rwpca",
-        "reducer.dims_rule=union_refit",
-        "reducer.controller_share=0.95",
-        "reducer.refit_share=1.0",
-        "reducer.refit_significance=1e-6",
-        "reducer.leading_share=0.5",
-        "reducer.refit_while_below=0.8",
-    ],
+    "union_refit@0.95:1.0:p1e-6:f0.5:w0.8": [*SPLIT, "reducer.refit_share=1.0", *FLOOR, EARLY],
     # both gates: the refit's directions early on, and where the threshold's n cut it
     "union_refit@0.95:1.0:p1e-6:f0.5:gate:w0.8": [
-        "reducer=rwpca",
-        "reducer.dims_rule=union_refit",
-        "reducer.controller_share=0.95",
+        *SPLIT,
         "reducer.refit_share=1.0",
-        "reducer.refit_significance=1e-6",
-        "reducer.leading_share=0.5",
-        "reducer.refit_gate=true",
-        "reducer.refit_while_below=0.8",
+        *FLOOR,
+        GATE,
+        EARLY,
     ],
 }
 
