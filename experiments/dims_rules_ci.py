@@ -10,27 +10,29 @@ from __future__ import annotations
 
 import argparse
 import csv
+import sys
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-RUNS = ROOT / "docs" / "results" / "dims_rules" / "runs"
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from dims_rules_table import pixelworld_trials, seed_of  # noqa: E402
+
+RUNS = Path("docs/results/dims_rules/runs")  # from the repository's root, as the tables
 REFERENCE = "union@0.95"
-# the threshold rule on pixelworld is the Fig. 4 run (same seeds and protocol, not rerun)
-THRESHOLD = ROOT / "docs" / "results" / "fig4_lockstep" / "runs" / "rwpca" / "seeds=0-19"
 RESAMPLES = 10_000
 ITERATION = "50"
 
 
-def final_deliveries(*folders: Path) -> dict[int, float]:
-    """{seed: the noise-free delivery rate at ITERATION} of the trials in ``folders``."""
+def final_deliveries(trials: list[Path]) -> dict[int, float]:
+    """{seed: the noise-free delivery rate at ITERATION} of the ``trials`` that reached it."""
     finals = {}
-    for path in sorted(p for folder in folders for p in folder.glob("seed=*/metrics.csv")):
-        with open(path) as file:
+    for trial in trials:
+        with open(trial / "metrics.csv") as file:
             rows = [row for row in csv.DictReader(file) if row["eval_delivery_rate"]]
         if rows and rows[-1]["iteration"] == ITERATION:
-            finals[int(path.parent.name.split("=")[1])] = float(rows[-1]["eval_delivery_rate"])
+            finals[seed_of(trial)] = float(rows[-1]["eval_delivery_rate"])
     return finals
 
 
@@ -41,7 +43,9 @@ def interval(values: np.ndarray, draws: np.ndarray, sign: str = "") -> str:
 
 
 def table() -> str:
-    reference = final_deliveries(RUNS / REFERENCE / "pixelworld")
+    # the threshold rule is the Fig. 4 run (same seeds and protocol, not rerun)
+    rules = pixelworld_trials(RUNS, "threshold")
+    reference = final_deliveries(rules[REFERENCE])
     generator = np.random.default_rng(0)
     lines = [
         f"Final noise-free delivery at iteration {ITERATION} on pixelworld, mean [95% bootstrap "
@@ -52,11 +56,8 @@ def table() -> str:
         f"| rule | seeds | final delivery | minus `{REFERENCE}` |",
         "|---|---:|---|---|",
     ]
-    rules = {"threshold": [THRESHOLD]}
-    for folder in sorted(RUNS.glob("*/pixelworld*")):  # pixelworld+<suffix>: more seeds
-        rules.setdefault(folder.parent.name, []).append(folder)
-    for rule, folders in rules.items():
-        finals = final_deliveries(*folders)
+    for rule, trials in rules.items():
+        finals = final_deliveries(trials)
         seeds = sorted(set(finals) & set(reference))
         if len(seeds) < len(reference):
             continue

@@ -196,13 +196,20 @@ def delivery_rows(folders: list[Path]) -> dict[int, list[float]]:
     return rates
 
 
-def delivery_table(root: Path, seeds: range | None = None) -> str:
-    """Pixelworld: mean noise-free delivery by evaluation, the Fig. 4 threshold run first."""
-    baseline = "threshold (Fig. 4)"
+def pixelworld_trials(root: Path, baseline: str) -> dict[str, list[Path]]:
+    """rule -> its finished pixelworld trial folders (``<rule>/pixelworld*/seed=*``, more seeds
+    in ``pixelworld+<suffix>``), the Fig. 4 threshold run first under the name ``baseline``."""
     groups = {baseline: sorted(FIG4_THRESHOLD.glob("seed=*"))}
     for folder in sorted(root.glob("*/pixelworld*/seed=*")):
         if (folder / "summary.json").exists():
             groups.setdefault(folder.parent.parent.name, []).append(folder)
+    return groups
+
+
+def delivery_table(root: Path, seeds: range | None = None) -> str:
+    """Pixelworld: mean noise-free delivery by evaluation, the Fig. 4 threshold run first."""
+    baseline = "threshold (Fig. 4)"
+    groups = pixelworld_trials(root, baseline)
     if seeds is not None:
         groups = {k: [f for f in v if seed_of(f) in seeds] for k, v in groups.items()}
     which = "" if seeds is None else f" (seeds {seeds.start}-{seeds.stop - 1})"

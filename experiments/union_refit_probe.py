@@ -15,11 +15,9 @@ from __future__ import annotations
 import json
 import sys
 
-import torch
-
 import rwdr
 from rwdr.reducers import base
-from rwdr.reducers.dims_rules import carried_shares
+from rwdr.reducers.dims_rules import carried_shares, mean_spread, split_controller_means
 
 RULE = [
     "reducer.dims_rule=union_refit",
@@ -31,17 +29,12 @@ SHARES = (0.5, 0.7, 0.9)
 _union_directions = base._EigenReducer._union_directions
 
 
-def spread(means: torch.Tensor) -> float:
-    centred = means.to(torch.float64) - means.to(torch.float64).mean(0)
-    return float(centred.pow(2).sum(1).mean())
-
-
-def recorded(self, rows, eigenvectors, n, controller_means):
-    extra = _union_directions(self, rows, eigenvectors, n, controller_means)
-    a = controller_means.shape[1] // 2
-    old, refit = controller_means[:, :a], controller_means[:, a:]
-    record = {"n": n, "extra": extra.shape[1], "v_old": spread(old), "v_refit": spread(refit)}
-    record["v_difference"] = spread(refit - old)
+def recorded(self, rows, eigenvectors, n, controller_means, **options):
+    extra = _union_directions(self, rows, eigenvectors, n, controller_means, **options)
+    old, refit = split_controller_means(controller_means)
+    record = {"n": n, "extra": extra.shape[1]}
+    record.update(v_old=mean_spread(old), v_refit=mean_spread(refit))
+    record["v_difference"] = mean_spread(refit - old)
     for name, means in (("old", old), ("refit", refit)):
         shares = carried_shares(rows, eigenvectors.to(rows), means.to(rows))
         record[f"carried_{name}"] = float(shares[n - 1])

@@ -20,6 +20,8 @@ from rwdr.reducers.dims_rules import (
     controller_union_directions,
     count_components,
     explained_variance_ratios,
+    mean_spread,
+    split_controller_means,
 )
 
 WEIGHTINGS = ("rows", "cov")
@@ -322,7 +324,6 @@ class _EigenReducer(_Reducer):
         self.refit_gate = bool(refit_gate)
         if self.refit_gate and leading_share is None:
             raise ValueError("refit_gate=true needs leading_share (the share its gate compares)")
-        self._refit_gate_open = True
         # controller rules: keep every direction while the old controller reads no feature
         self.full_until_controller = bool(full_until_controller)
         self.controller_kl = float(check_value(CONTROLLER_KL, "controller_kl", controller_kl))
@@ -445,31 +446,16 @@ class _EigenReducer(_Reducer):
             # union, union_refit: a variance ranking that puts what the controller (and the
             # new refit) read last must not cut it; the added directions carry the rest
             floor = controller_share_dims(rows, eigenvectors, controller_means, self.leading_share)
-            if self.refit_gate and self.dims_rule == "union_refit":
-                a = controller_means.shape[1] // 2
-                n_threshold = count_components(
-                    eigenvalues, self.explained_variance_threshold, self.eigenvalue_tolerance
-                )
-                carried = carried_shares(rows, eigenvectors, controller_means[:, a:])
-                self._refit_gate_open = bool(carried[n_threshold - 1] < self.leading_share)
         n = self._choose_n(eigenvalues, floor)
         if "dims_leading" in self._buffers:
             self._store("dims_leading", torch.tensor(n))
         components, kept = eigenvectors[:, :n], eigenvalues[:n]
         ratios = explained_variance_ratios(eigenvalues)[:n]
-        if (
-            self.refit_while_below is not None
-            and controller_means is not None
-            and self.dims_rule == "union_refit"
-        ):
-            a = controller_means.shape[1] // 2
-            variances = (controller_means - controller_means.mean(0)).double().pow(2).sum(0)
-            old, refit = float(variances[:a].sum()), float(variances[a:].sum())
-            early = old < self.refit_while_below * refit
-            # with refit_gate as well: the refit enters where either gate opens
-            self._refit_gate_open = early or (self.refit_gate and self._refit_gate_open)
         if controller_means is not None and self.dims_rule in ("union", "union_refit"):
-            extra = self._union_directions(rows, eigenvectors, n, controller_means)
+            enters = self._refit_enters(rows, eigenvalues, eigenvectors, controller_means)
+            extra = self._union_directions(
+                rows, eigenvectors, n, controller_means, refit_enters=enters
+            )
             if extra.shape[1]:
                 variance = ((covariance.to(extra) @ extra) * extra).sum(0).clamp(min=0.0)
                 total = eigenvalues.sum()
@@ -486,28 +472,57 @@ class _EigenReducer(_Reducer):
         self._store("fitted", torch.tensor(True))
         return self
 
+    def _refit_enters(
+        self, rows: Tensor, eigenvalues: Tensor, eigenvectors: Tensor, controller_means: Tensor
+    ) -> bool:
+        """``union_refit``: whether the new refit (the means' second half) adds directions of
+        its own at this fit. ``refit_while_below``: while the old controller's whitened means
+        vary less than that fraction of the refit's; ``refit_gate``: where the threshold's n
+        leading components carry less than ``leading_share`` of the refit; with both, where
+        either holds; with neither, always."""
+        if self.dims_rule != "union_refit" or not (
+            self.refit_gate or self.refit_while_below is not None
+        ):
+            return True
+        old, refit = split_controller_means(controller_means)
+        below = self.refit_while_below
+        if below is not None and mean_spread(old) < below * mean_spread(refit):
+            return True
+        if not self.refit_gate:
+            return False
+        n_threshold = count_components(
+            eigenvalues, self.explained_variance_threshold, self.eigenvalue_tolerance
+        )
+        carried = carried_shares(rows, eigenvectors, refit)
+        return bool(carried[n_threshold - 1] < self.leading_share)
+
     def _union_directions(
-        self, rows: Tensor, eigenvectors: Tensor, n: int, controller_means: Tensor
+        self,
+        rows: Tensor,
+        eigenvectors: Tensor,
+        n: int,
+        controller_means: Tensor,
+        refit_enters: bool = True,
     ) -> Tensor:
         """[d, e]: the directions ``union`` adds to the n leading ``eigenvectors``. With
         ``union_refit`` and a ``refit_share`` apart from ``controller_share``, the means are
         [old | refit] (a columns each): first what carries ``controller_share`` of the old
-        controller, then, outside those, what carries ``refit_share`` of the new refit."""
+        controller, then, outside those and where ``refit_enters``, what carries
+        ``refit_share`` of the new refit."""
         room = None if self.max_components is None else self.max_components - n
         shared = self.dims_rule != "union_refit" or self.refit_share == self.controller_share
         if shared:
             return controller_union_directions(
                 rows, eigenvectors, n, controller_means, self.controller_share, room
             ).to(eigenvectors)
-        a = controller_means.shape[1] // 2
-        old, refit = controller_means[:, :a], controller_means[:, a:]
+        old, refit = split_controller_means(controller_means)
         first = controller_union_directions(
             rows, eigenvectors, n, old, self.controller_share, room
         ).to(eigenvectors)
+        if not refit_enters:
+            return first
         basis = basis_around(eigenvectors, n, first)
         room = None if room is None else room - first.shape[1]
-        if not self._refit_gate_open:
-            return first
         second = controller_union_directions(
             rows, basis, n + first.shape[1], refit, self.refit_share, room
         ).to(eigenvectors)

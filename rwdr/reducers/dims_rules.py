@@ -262,10 +262,20 @@ def basis_around(eigenvectors: Tensor, n: int, extra: Tensor) -> Tensor:
     return torch.cat([eigenvectors[:, :n].to(left), extra.to(left), left], 1).to(eigenvectors)
 
 
+def mean_spread(controller_means: Tensor) -> float:
+    """The whitened means' [N, a] variance over the batch, summed over the a actions."""
+    targets = controller_means.to(torch.float64)
+    return float((targets - targets.mean(0)).pow(2).sum(-1).mean())
+
+
+def split_controller_means(controller_means: Tensor) -> tuple[Tensor, Tensor]:
+    """``union_refit``'s means [N, 2a] as (the old controller's [N, a], the new refit's)."""
+    a = controller_means.shape[1] // 2
+    return controller_means[:, :a], controller_means[:, a:]
+
+
 def controller_reads_nothing(controller_means: Tensor) -> bool:
     """Whether the controller's whitened means [N, a] are constant over the batch (within
     ``IDLE_CONTROLLER_TOLERANCE``): it reads no feature, so a controller rule has nothing to
     protect (``full_until_controller``, docs/method.md "Dimension rules")."""
-    targets = controller_means.to(torch.float64)
-    spread = (targets - targets.mean(0)).pow(2).sum(-1).mean()
-    return bool(spread <= IDLE_CONTROLLER_TOLERANCE)
+    return mean_spread(controller_means) <= IDLE_CONTROLLER_TOLERANCE

@@ -91,6 +91,12 @@ class ReturnWeightedPCA(_EigenReducer):
             components that carry this share of the controller means given to :meth:`fit`
             (``union_refit``: the old controller's and the new refit's together; ``None``: no
             floor; docs/method.md "Dimension rules").
+        refit_gate: ``"union_refit"`` with ``leading_share``: the new refit adds directions of
+            its own only at a fit where the threshold's n leading components carry less than
+            ``leading_share`` of it.
+        refit_while_below: ``"union_refit"``: the new refit adds directions of its own only
+            while the old controller's whitened means vary less than this fraction of the
+            refit's (``None``: always); with ``refit_gate``, where either gate opens.
         max_components: upper bound on n (``None`` = m).
         eigenvalue_tolerance: eigenvalues below this fraction of the largest count as zero
             when ``explained_variance == 1``.
