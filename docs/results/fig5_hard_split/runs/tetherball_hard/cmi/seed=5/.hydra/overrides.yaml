@@ -1,0 +1,11 @@
+- task=tetherball_hard
+- task.nthread=1
+- seed=5
+- trials=5
+- +method=cmi
+- policy.max_entropy_drop=0.1
+- policy.step_split=mean_first
+- eval.every=10
+- skip_finished=True
+- resume=True
+- log.progress=False
