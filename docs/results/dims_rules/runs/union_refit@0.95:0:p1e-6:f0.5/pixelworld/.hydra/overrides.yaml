@@ -1,0 +1,15 @@
+- task=pixelworld
+- reducer=rwpca
+- reducer.dims_rule=union_refit
+- reducer.controller_share=0.95
+- reducer.refit_share=0
+- reducer.refit_significance=1e-6
+- reducer.leading_share=0.5
+- iterations=50
+- trials=20
+- threads=1
+- resume=true
+- skip_finished=true
+- log.progress=false
+- log.tensorboard=false
+- eval.every=5
