@@ -47,6 +47,7 @@ SPLIT = [
 ]
 FLOOR = ["reducer.leading_share=0.5"]
 GATE, EARLY = "reducer.refit_gate=true", "reducer.refit_while_below=0.8"
+AT_MOST = "reducer.refit_reads_at_most=10"  # session 11: a wild refit opens neither gate
 RULES = {  # name -> overrides; the table's columns in this order
     "union": UNION,
     "union+full": [*UNION, "reducer.full_until_controller=true"],
@@ -98,6 +99,14 @@ RULES = {  # name -> overrides; the table's columns in this order
         *FLOOR,
         GATE,
         EARLY,
+    ],
+    "union_refit@0.95:1.0:p1e-6:f0.5:gate:w0.8:m10": [
+        *SPLIT,
+        "reducer.refit_share=1.0",
+        *FLOOR,
+        GATE,
+        EARLY,
+        AT_MOST,
     ],
 }
 

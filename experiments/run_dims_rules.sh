@@ -12,7 +12,8 @@
 # reducer.refit_significance_unit=episode (union_refit@1.0:p1e-3:episode), a part f0.5
 # reducer.leading_share (union_refit@0.95:0:p1e-6:f0.5; a refit share 0 adds no refit directions),
 # a part gate reducer.refit_gate=true (union_refit@0.95:1.0:p1e-6:f0.5:gate), a part w0.8
-# reducer.refit_while_below (union_refit@0.95:1.0:p1e-6:f0.5:w0.8);
+# reducer.refit_while_below (union_refit@0.95:1.0:p1e-6:f0.5:w0.8), a part m10
+# reducer.refit_reads_at_most (union_refit@0.95:1.0:p1e-6:f0.5:gate:w0.8:m10);
 # a controller rule with +full keeps every direction while the controller reads nothing
 # (reducer.full_until_controller=true): union+full@0.95.
 # Extra Hydra overrides in $EXTRA (e.g. EXTRA="eval.every=5"); more seeds of a task into
@@ -46,6 +47,7 @@ for SPEC in "$@"; do
               f*) ARGS+=(reducer.leading_share="${PART#f}") ;;
               gate) ARGS+=(reducer.refit_gate=true) ;;
               w*) ARGS+=(reducer.refit_while_below="${PART#w}") ;;
+              m*) ARGS+=(reducer.refit_reads_at_most="${PART#m}") ;;
               episode) ARGS+=(reducer.refit_significance_unit=episode) ;;
               p*) [[ $RULE == union_refit ]] || { echo "no $PART for $RULE" >&2; exit 2; }
                 ARGS+=(reducer.refit_significance="${PART#p}") ;;

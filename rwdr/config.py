@@ -55,6 +55,7 @@ from rwdr.reducers.base import (
     LANDMARKS,
     LEADING_SHARE,
     MAX_COMPONENTS,
+    REFIT_READS_AT_MOST,
     REFIT_SHARE,
     REFIT_SIGNIFICANCE,
     REFIT_WHILE_BELOW,
@@ -249,6 +250,7 @@ class ReducerConf:
     refit_gate: bool = ranged(BOOL, MISSING)
     # union_refit: the refit's directions only while the old controller reads less than this
     refit_while_below: float | None = ranged(REFIT_WHILE_BELOW, MISSING)
+    refit_reads_at_most: float | None = ranged(REFIT_READS_AT_MOST, MISSING)
     # controller rules: keep every direction while the old controller reads no feature
     full_until_controller: bool = ranged(BOOL, MISSING)
     # rwpca: rows (the paper's Cov(D Phi)) | cov

@@ -471,6 +471,40 @@ def test_both_refit_gates_let_the_refit_in_where_either_opens():
     assert later.n_components == n_threshold
 
 
+def test_refit_reads_at_most_keeps_a_wild_refit_and_the_starts_refit_out_of_both_gates():
+    """reducer.refit_reads_at_most: a refit whose whitened means vary more than that multiple
+    of the old controller's (at the K = 0 start: any refit that reads anything) opens neither
+    gate, where both would open; a refit that reads about as much as the old one still opens
+    refit_gate where the threshold cut what it reads."""
+    rows, _ = regulator_batch()
+    centred = rows - rows.mean(0)
+    eigenvectors = reducers.sorted_eigh(reducers.sample_covariance(rows))[1]
+    leading = centred @ eigenvectors[:, :2]
+    noise = centred @ eigenvectors[:, -3]
+    noise = noise / noise.std() * leading.std(0).mean()
+    cut = leading + torch.stack([noise, -noise], 1)  # mostly outside the leading components
+    options = dict(dims_rule="union_refit", explained_variance=0.9, controller_share=0.95)
+    options.update(refit_share=1.0, leading_share=0.5, refit_gate=True, refit_while_below=0.8)
+    n_threshold = PCA(explained_variance=0.9).fit(rows).n_components
+
+    def noise_kept(reducer) -> float:
+        return float((reducer.components.double().T @ eigenvectors[:, -3]).norm())
+
+    start = torch.cat([torch.zeros_like(leading), cut], 1)
+    assert noise_kept(PCA(**options).fit(rows, controller_means=start)) > 0.99
+    bounded = PCA(**options, refit_reads_at_most=10.0).fit(rows, controller_means=start)
+    assert noise_kept(bounded) < 1e-6
+    wild = torch.cat([leading, 10.0 * cut], 1)  # 100 times the old controller's spread
+    assert noise_kept(PCA(**options).fit(rows, controller_means=wild)) > 0.99
+    bounded = PCA(**options, refit_reads_at_most=10.0).fit(rows, controller_means=wild)
+    assert bounded.n_components >= n_threshold and noise_kept(bounded) < 1e-6
+    near = torch.cat([leading, cut], 1)  # 2 times: within the bound, the gate opens
+    within = PCA(**options, refit_reads_at_most=10.0).fit(rows, controller_means=near)
+    assert noise_kept(within) > 0.99
+    with pytest.raises(ValueError, match="refit_reads_at_most"):
+        PCA(**{**options, "refit_reads_at_most": 0.5})
+
+
 def refit_one_step(reducer, head, seeds) -> None:
     """RefitStepper's refit (REPS, the trust region off) on one one-step batch per seed."""
     from rwdr.objectives import REPS

@@ -40,6 +40,7 @@ CONTROLLER_SHARE = FRACTION
 REFIT_SHARE = Number(low=0, high=1, none="controller_share")
 # union_refit: the refit's directions while the old controller reads less than this fraction
 REFIT_WHILE_BELOW = Number(low=0, low_open=True, none="always")
+REFIT_READS_AT_MOST = Number(low=1, none="no bound")
 # union, union_refit: the leading n carry at least this share of what the controller reads
 LEADING_SHARE = Number(low=0, high=1, low_open=True, none="off")
 REFIT_SIGNIFICANCE = Number(low=0, high=1, low_open=True, high_open=True, none="off")
@@ -312,8 +313,15 @@ class _EigenReducer(_Reducer):
         leading_share: float | None = None,
         refit_gate: bool = False,
         refit_while_below: float | None = None,
+        refit_reads_at_most: float | None = None,
     ):
         super().__init__()
+        # union_refit's gates: a refit whose whitened means vary more than this multiple of the
+        # old controller's (the start's, which reads nothing, included) is noise, not a
+        # direction the controller needs, and opens neither gate (docs/method.md, session 11)
+        self.refit_reads_at_most = check_value(
+            REFIT_READS_AT_MOST, "refit_reads_at_most", refit_reads_at_most
+        )
         # union_refit: the refit adds its own directions only while the old controller's
         # whitened mean variance is below this fraction of the refit's (None: always)
         self.refit_while_below = check_value(
@@ -479,12 +487,16 @@ class _EigenReducer(_Reducer):
         its own at this fit. ``refit_while_below``: while the old controller's whitened means
         vary less than that fraction of the refit's; ``refit_gate``: where the threshold's n
         leading components carry less than ``leading_share`` of the refit; with both, where
-        either holds; with neither, always."""
+        either holds; with neither, always. ``refit_reads_at_most``: never where the refit's
+        whitened means vary more than that multiple of the old controller's."""
         if self.dims_rule != "union_refit" or not (
             self.refit_gate or self.refit_while_below is not None
         ):
             return True
         old, refit = split_controller_means(controller_means)
+        at_most = self.refit_reads_at_most
+        if at_most is not None and mean_spread(refit) > at_most * mean_spread(old):
+            return False
         below = self.refit_while_below
         if below is not None and mean_spread(old) < below * mean_spread(refit):
             return True

@@ -97,6 +97,9 @@ class ReturnWeightedPCA(_EigenReducer):
         refit_while_below: ``"union_refit"``: the new refit adds directions of its own only
             while the old controller's whitened means vary less than this fraction of the
             refit's (``None``: always); with ``refit_gate``, where either gate opens.
+        refit_reads_at_most: ``"union_refit"`` with a gate: neither gate opens where the new
+            refit's whitened means vary more than this multiple of the old controller's
+            (``None``: no bound).
         max_components: upper bound on n (``None`` = m).
         eigenvalue_tolerance: eigenvalues below this fraction of the largest count as zero
             when ``explained_variance == 1``.
@@ -132,6 +135,7 @@ class ReturnWeightedPCA(_EigenReducer):
         leading_share: float | None = None,
         refit_gate: bool = False,
         refit_while_below: float | None = None,
+        refit_reads_at_most: float | None = None,
     ):
         super().__init__(
             n_features,
@@ -149,6 +153,7 @@ class ReturnWeightedPCA(_EigenReducer):
             leading_share=leading_share,
             refit_gate=refit_gate,
             refit_while_below=refit_while_below,
+            refit_reads_at_most=refit_reads_at_most,
             refit_significance_unit=refit_significance_unit,
         )
         self.weighting = check_value(WEIGHTING, "weighting", weighting)
