@@ -471,11 +471,10 @@ def test_both_refit_gates_let_the_refit_in_where_either_opens():
     assert later.n_components == n_threshold
 
 
-def test_refit_reads_at_most_keeps_a_wild_refit_and_the_starts_refit_out_of_both_gates():
+def test_refit_reads_at_most_keeps_a_wild_refit_out_of_both_gates_but_not_the_starts():
     """reducer.refit_reads_at_most: a refit whose whitened means vary more than that multiple
-    of the old controller's (at the K = 0 start: any refit that reads anything) opens neither
-    gate, where both would open; a refit that reads about as much as the old one still opens
-    refit_gate where the threshold cut what it reads."""
+    of an old controller that reads something opens neither gate, where both would open; at the
+    K = 0 start, and where the refit reads about as much as the old one, the gates open."""
     rows, _ = regulator_batch()
     centred = rows - rows.mean(0)
     eigenvectors = reducers.sorted_eigh(reducers.sample_covariance(rows))[1]
@@ -491,9 +490,8 @@ def test_refit_reads_at_most_keeps_a_wild_refit_and_the_starts_refit_out_of_both
         return float((reducer.components.double().T @ eigenvectors[:, -3]).norm())
 
     start = torch.cat([torch.zeros_like(leading), cut], 1)
-    assert noise_kept(PCA(**options).fit(rows, controller_means=start)) > 0.99
     bounded = PCA(**options, refit_reads_at_most=10.0).fit(rows, controller_means=start)
-    assert noise_kept(bounded) < 1e-6
+    assert noise_kept(bounded) > 0.99
     wild = torch.cat([leading, 10.0 * cut], 1)  # 100 times the old controller's spread
     assert noise_kept(PCA(**options).fit(rows, controller_means=wild)) > 0.99
     bounded = PCA(**options, refit_reads_at_most=10.0).fit(rows, controller_means=wild)

@@ -316,9 +316,10 @@ class _EigenReducer(_Reducer):
         refit_reads_at_most: float | None = None,
     ):
         super().__init__()
-        # union_refit's gates: a refit whose whitened means vary more than this multiple of the
-        # old controller's (the start's, which reads nothing, included) is noise, not a
-        # direction the controller needs, and opens neither gate (docs/method.md, session 11)
+        # union_refit's gates: a refit whose whitened means vary more than this multiple of an
+        # old controller that reads something is noise, not a direction the controller needs,
+        # and opens neither gate; the start's (K = 0) refit is exempt, the pendulum needs it
+        # (docs/method.md, "Dimension rules", session 11)
         self.refit_reads_at_most = check_value(
             REFIT_READS_AT_MOST, "refit_reads_at_most", refit_reads_at_most
         )
@@ -488,14 +489,15 @@ class _EigenReducer(_Reducer):
         vary less than that fraction of the refit's; ``refit_gate``: where the threshold's n
         leading components carry less than ``leading_share`` of the refit; with both, where
         either holds; with neither, always. ``refit_reads_at_most``: never where the refit's
-        whitened means vary more than that multiple of the old controller's."""
+        whitened means vary more than that multiple of an old controller's that reads
+        something."""
         if self.dims_rule != "union_refit" or not (
             self.refit_gate or self.refit_while_below is not None
         ):
             return True
         old, refit = split_controller_means(controller_means)
-        at_most = self.refit_reads_at_most
-        if at_most is not None and mean_spread(refit) > at_most * mean_spread(old):
+        at_most, old_spread = self.refit_reads_at_most, mean_spread(old)
+        if at_most is not None and 0 < old_spread and at_most * old_spread < mean_spread(refit):
             return False
         below = self.refit_while_below
         if below is not None and mean_spread(old) < below * mean_spread(refit):

@@ -98,8 +98,8 @@ class ReturnWeightedPCA(_EigenReducer):
             while the old controller's whitened means vary less than this fraction of the
             refit's (``None``: always); with ``refit_gate``, where either gate opens.
         refit_reads_at_most: ``"union_refit"`` with a gate: neither gate opens where the new
-            refit's whitened means vary more than this multiple of the old controller's
-            (``None``: no bound).
+            refit's whitened means vary more than this multiple of the old controller's, once
+            that reads something (``None``: no bound).
         max_components: upper bound on n (``None`` = m).
         eigenvalue_tolerance: eigenvalues below this fraction of the largest count as zero
             when ``explained_variance == 1``.
