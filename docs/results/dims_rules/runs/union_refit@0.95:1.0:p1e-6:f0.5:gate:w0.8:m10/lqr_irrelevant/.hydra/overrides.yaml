@@ -1,0 +1,17 @@
+- task=lqr_irrelevant
+- reducer=rwpca
+- reducer.dims_rule=union_refit
+- reducer.controller_share=0.95
+- reducer.refit_share=1.0
+- reducer.refit_significance=1e-6
+- reducer.leading_share=0.5
+- reducer.refit_gate=true
+- reducer.refit_while_below=0.8
+- reducer.refit_reads_at_most=10
+- iterations=60
+- trials=5
+- threads=1
+- resume=true
+- skip_finished=true
+- log.progress=false
+- log.tensorboard=false
