@@ -1,0 +1,116 @@
+task:
+  name: gym
+  episodes: 10
+  horizon: null
+  distractors:
+    dims: 60
+    kind: random_walk
+    scale: 1.0
+    rotate: false
+    rotation_seed: 0
+    min_period: 20.0
+    max_period: 200.0
+  refit_episodes: complete
+  id: Hopper-v5
+  kwargs: {}
+  standardize: true
+  standardize_samples: 0
+reducer:
+  name: rwpca
+  explained_variance: 0.99
+  dims_rule: union_refit
+  controller_kl_fraction: 0.1
+  controller_share: 0.95
+  refit_share: 1.0
+  refit_significance: 1.0e-06
+  refit_significance_unit: step
+  dims_patience: 3
+  fall_patience: 1
+  leading_share: 0.5
+  refit_gate: true
+  refit_while_below: 0.8
+  refit_reads_at_most: 10.0
+  full_until_controller: false
+  weighting: rows
+  max_components: null
+  landmarks: 1000
+  bandwidth: null
+  pretrain_samples: 0
+  k: null
+  bins: 8
+algo:
+  name: reps
+  epsilon: 1.0
+  advantage: return_to_go
+  ridge: 0.001
+  standardize: true
+  time_features: true
+  beta: 10.0
+  solver:
+    max_iter: 100
+    max_restarts: 5
+    tolerance_grad: 1.0e-09
+    tolerance_change: 1.0e-14
+    history_size: 100
+    eta_min: 1.0e-10
+    eta_max: 10000000000.0
+    precondition: true
+    recondition: true
+    convergence_tol: 1.0e-06
+    max_kl_violation: 0.1
+baseline:
+  name: none
+  actor_lr: ???
+  critic_lr: ???
+  critic_weight_decay: ???
+  gamma: ???
+  tau: ???
+  batch_size: ???
+  buffer_size: ???
+  hidden: ???
+  ou_theta: ???
+  ou_sigma: ???
+  updates_per_step: ???
+  warmup_steps: ???
+  compact_observations: ???
+  fused_adam: ???
+  flush_denormal: ???
+  lr: ???
+  adam_eps: ???
+  gae_lambda: ???
+  clip_epsilon: ???
+  epochs: ???
+  minibatch_size: ???
+  critic_coef: ???
+  entropy_coef: ???
+policy:
+  covariance: diag
+  init_std: 1.0
+  ridge: 1.0e-08
+  min_std: 1.0e-06
+  trust_region: true
+  kl_bound: ${algo.epsilon}
+  max_entropy_drop: null
+  projection_ridge: 1.0e-10
+  step_split: joint
+eval:
+  episodes: 10
+  every: 5
+  at_start: true
+log:
+  tensorboard: false
+  components_every: 5
+  components_shown: 8
+  video_every: 2
+  video_frames: 16
+  progress: false
+seed: 0
+trials: 5
+device: cpu
+threads: 1
+iterations: 50
+kl_stop: 0.1
+stop_on_convergence: false
+method: custom
+skip_finished: true
+resume: true
