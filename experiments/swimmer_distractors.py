@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from rwdr.report.metrics import iqm, probability_of_improvement
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
@@ -93,18 +95,6 @@ def trials(kind: str, method: str) -> list[dict]:
     return found
 
 
-def iqm(scores: np.ndarray) -> float:
-    scores = np.sort(scores)
-    cut = int(np.floor(0.25 * scores.size))
-    return float(scores[cut : scores.size - cut].mean())
-
-
-def improvement(a: np.ndarray, b: np.ndarray) -> float:
-    """P(a seed of a ends higher than a seed of b), ties half."""
-    diff = a[:, None] - b[None, :]
-    return float(((diff > 0) + 0.5 * (diff == 0)).mean())
-
-
 def report() -> str:
     lines = [
         "Swimmer-v5 with 60 distractor features, the Gymnasium benchmark's budget (50 iterations "
@@ -126,7 +116,7 @@ def report() -> str:
                 continue
             scores = np.array([t["final_eval_return"] for t in found])
             compared = method != "none" and reference.size
-            versus = f"{improvement(scores, reference):.2f}" if compared else "-"
+            versus = f"{probability_of_improvement(scores, reference):.2f}" if compared else "-"
             kept = [t["kept"]["real_mean"] for t in found if t["kept"] and t["kept"]["reducer"]]
             kept_cell = (
                 f"{np.mean(kept):.2f}; " + " ".join(f"{k:.2f}" for k in kept) if kept else "-"

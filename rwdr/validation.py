@@ -190,6 +190,14 @@ def check_relations(cfg: DictConfig) -> None:
             "false unless reducer.leading_share is set (the share its gate compares)",
             reducer.refit_gate,
         )
+    if reducer.get("refit_reads_at_most") is not None:
+        _require(
+            reducer.get("refit_gate", False) or reducer.get("refit_while_below") is not None,
+            "reducer.refit_reads_at_most",
+            "null unless reducer.refit_gate or reducer.refit_while_below is set (the gates it "
+            "shuts)",
+            reducer.refit_reads_at_most,
+        )
     try:
         DualSolverOptions(**algo.solver)
     except ValueError as error:  # eta_min < eta_max; "<field> must be ...": its checks live there

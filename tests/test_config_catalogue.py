@@ -361,6 +361,10 @@ USER_INPUT = [
     (["task=lqr", "task.dt=1e308"], "task.dt must be a number in (0, "),
     (["task=lqr", "+task.kwargs.x=1"], "task.kwargs is passed to gymnasium.make"),
     (["task=lqr", "reducer.refit_gate=true"], "reducer.refit_gate must be false unless"),
+    (
+        ["task=lqr", "reducer.refit_reads_at_most=10"],
+        "reducer.refit_reads_at_most must be null unless",
+    ),
 ]
 
 

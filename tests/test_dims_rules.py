@@ -501,6 +501,8 @@ def test_refit_reads_at_most_keeps_a_wild_refit_out_of_both_gates_but_not_the_st
     assert noise_kept(within) > 0.99
     with pytest.raises(ValueError, match="refit_reads_at_most"):
         PCA(**{**options, "refit_reads_at_most": 0.5})
+    with pytest.raises(ValueError, match="refit_reads_at_most needs refit_gate"):
+        PCA(dims_rule="union_refit", refit_reads_at_most=10.0)
 
 
 def refit_one_step(reducer, head, seeds) -> None:

@@ -333,6 +333,12 @@ class _EigenReducer(_Reducer):
         self.refit_gate = bool(refit_gate)
         if self.refit_gate and leading_share is None:
             raise ValueError("refit_gate=true needs leading_share (the share its gate compares)")
+        if self.refit_reads_at_most is not None and not (
+            self.refit_gate or self.refit_while_below is not None
+        ):
+            raise ValueError(
+                "refit_reads_at_most needs refit_gate or refit_while_below (the gates it shuts)"
+            )
         # controller rules: keep every direction while the old controller reads no feature
         self.full_until_controller = bool(full_until_controller)
         self.controller_kl = float(check_value(CONTROLLER_KL, "controller_kl", controller_kl))
@@ -496,11 +502,11 @@ class _EigenReducer(_Reducer):
         ):
             return True
         old, refit = split_controller_means(controller_means)
-        at_most, old_spread = self.refit_reads_at_most, mean_spread(old)
-        if at_most is not None and 0 < old_spread and at_most * old_spread < mean_spread(refit):
+        old_spread, refit_spread = mean_spread(old), mean_spread(refit)
+        at_most, below = self.refit_reads_at_most, self.refit_while_below
+        if at_most is not None and 0 < old_spread and at_most * old_spread < refit_spread:
             return False
-        below = self.refit_while_below
-        if below is not None and mean_spread(old) < below * mean_spread(refit):
+        if below is not None and old_spread < below * refit_spread:
             return True
         if not self.refit_gate:
             return False
