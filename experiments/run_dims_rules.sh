@@ -15,7 +15,9 @@
 # reducer.refit_while_below (union_refit@0.95:1.0:p1e-6:f0.5:w0.8), a part m10
 # reducer.refit_reads_at_most (union_refit@0.95:1.0:p1e-6:f0.5:gate:w0.8:m10);
 # a controller rule with +full keeps every direction while the controller reads nothing
-# (reducer.full_until_controller=true): union+full@0.95.
+# (reducer.full_until_controller=true): union+full@0.95; any rule with +r1e-6 also keeps the
+# directions the actions move (reducer.response_significance=1e-6; +l10: reducer.response_lags=10):
+# threshold+r1e-6, union_refit+r1e-6@0.95:1.0:p1e-6:f0.5:gate:w0.8:m10.
 # Extra Hydra overrides in $EXTRA (e.g. EXTRA="eval.every=5"); more seeds of a task into
 # <task>+<SUFFIX>/ (the table merges them): SUFFIX=5 EXTRA="seed=5" ... TRIALS=15. A rule run
 # with settings outside the reducer goes into <rule>+<LABEL>/: LABEL=entropy0.1
@@ -27,10 +29,16 @@ PY=${PY:-.venv/bin/python}
 for SPEC in "$@"; do
   RULE=${SPEC%@*}
   ARGS=()
-  if [[ $RULE == *+full ]]; then
-    RULE=${RULE%+full}
-    ARGS+=(reducer.full_until_controller=true)
-  fi
+  while [[ $RULE == *+* ]]; do  # the rule's +parts, any order
+    PART=${RULE##*+}
+    RULE=${RULE%+*}
+    case $PART in
+      full) ARGS+=(reducer.full_until_controller=true) ;;
+      r*) ARGS+=(reducer.response_significance="${PART#r}") ;;
+      l*) ARGS+=(reducer.response_lags="${PART#l}") ;;
+      *) echo "no +$PART" >&2; exit 2 ;;
+    esac
+  done
   ARGS+=(reducer.dims_rule="$RULE")
   if [[ $SPEC == *@* ]]; then
     VALUE=${SPEC#*@}

@@ -7,7 +7,8 @@
 The Gymnasium benchmark's protocol (experiments/gym_benchmark.yaml: 10 episodes an iteration,
 50 iterations, 10 noise-free evaluation episodes every 5, 60 distractor features) on seeds 0-9
 in two lockstep blocks, for `none`, rwPCA's default (`threshold`) and `union@0.95`, with the
-default random-walk distractors, and `none` and `threshold` with white-noise ones (seeds 0-4).
+default random-walk distractors, and `none` and `threshold` with white-noise ones (seeds 0-4);
+session 12's two rules with walks on seeds 0-4.
 Runs go to outputs/swimmer_distractors/<kind>/<method>/seeds=<a>-<b>/; each finished trial's
 metrics, summary and kept axes (experiments/kept_axes.py, read from its final checkpoint, which
 is not committed) are copied to docs/results/gym_distractors_union/swimmer/runs/.
@@ -40,10 +41,27 @@ METHODS = {
     "none": ["+method=none"],
     "threshold": ["+method=rwpca"],
     "union": ["+method=rwpca", "reducer.dims_rule=union", "reducer.controller_share=0.95"],
+    # session 12: the threshold plus what the actions move (reducer.response_significance),
+    # and union_refit carrying little of the old controller and the episode-clustered refit
+    "threshold+r1e-6": ["+method=rwpca", "reducer.response_significance=1e-6"],
+    "union_refit@0.1:1.0:p1e-6:episode": [
+        "+method=rwpca",
+        "reducer.dims_rule=union_refit",
+        "reducer.controller_share=0.1",
+        "reducer.refit_share=1.0",
+        "reducer.refit_significance=1e-6",
+        "reducer.refit_significance_unit=episode",
+    ],
 }
+# seeds 0-4 only
+SESSION_12 = ("threshold+r1e-6", "union_refit@0.1:1.0:p1e-6:episode")
 # (kind, method, first seed) of each block of 5 trials
 BLOCKS = [
-    *((kind, method, first) for kind in ["random_walk"] for method in METHODS for first in (5, 0)),
+    *(
+        ("random_walk", method, first)
+        for method in METHODS
+        for first in ((0,) if method in SESSION_12 else (5, 0))
+    ),
     *(("white_noise", method, 0) for method in ("threshold", "none")),
 ]
 BACKWARD = -5.0  # a final noise-free return below this: the learned gait swims backwards

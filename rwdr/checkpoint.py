@@ -247,6 +247,7 @@ AS_BEFORE = {
     "policy.step_split": "joint",
     "reducer.fall_patience": 1,
     "reducer.refit_significance_unit": "step",
+    "reducer.response_lags": 5,
 }
 
 

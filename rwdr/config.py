@@ -59,6 +59,8 @@ from rwdr.reducers.base import (
     REFIT_SHARE,
     REFIT_SIGNIFICANCE,
     REFIT_WHILE_BELOW,
+    RESPONSE_LAGS,
+    RESPONSE_SIGNIFICANCE,
     SIGNIFICANCE_UNIT,
     WEIGHTING,
 )
@@ -251,6 +253,9 @@ class ReducerConf:
     # union_refit: the refit's directions only while the old controller reads less than this
     refit_while_below: float | None = ranged(REFIT_WHILE_BELOW, MISSING)
     refit_reads_at_most: float | None = ranged(REFIT_READS_AT_MOST, MISSING)
+    # pca, rwpca: also the directions the actions move, at this significance; None: off
+    response_significance: float | None = ranged(RESPONSE_SIGNIFICANCE, MISSING)
+    response_lags: int = ranged(RESPONSE_LAGS, MISSING)  # the steps ahead it sums
     # controller rules: keep every direction while the old controller reads no feature
     full_until_controller: bool = ranged(BOOL, MISSING)
     # rwpca: rows (the paper's Cov(D Phi)) | cov

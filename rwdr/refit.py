@@ -244,19 +244,22 @@ class RefitStepper(OptimizationStepper):
         old_features = self.reducer(phi) if reduced is None else reduced
         old_reducer_state = {k: v.clone() for k, v in self.reducer.state_dict().items()}
         rule = getattr(self.reducer, "dims_rule", None)
+        responses = self._exploration_responses(old_head, old_features, actions, steps)
         if rule in CONTROLLER_DIMS_RULES:
             controller = whitened_means(old_head, old_features)
             if rule == "union_refit":  # and what the refit would read on every feature
                 refit = self._complete_features_refit(phi, actions, weights, steps)
                 controller = torch.cat([controller, whitened(old_head, refit)], 1)
-            self.reducer.fit(phi, weights, returns=returns, controller_means=controller)
+            self.reducer.fit(
+                phi, weights, returns=returns, controller_means=controller, **responses
+            )
         elif self.trust_region is not None and getattr(self.reducer, "holds_selection", False):
             # cmi: the features the old controller reads stay selected while it needs them, so
             # that the trust region's path starts within its bound (rwdr.reducers.cmi)
             controller = whitened_means(old_head, old_features)
             self.reducer.fit(phi, weights, returns=returns, controller_means=controller)
         else:
-            self.reducer.fit(phi, weights, returns=returns)
+            self.reducer.fit(phi, weights, returns=returns, **responses)
         features = self.reducer(phi)
         fit = self.head.fit(features, actions, weights)
         if fit.get("skipped", False):
@@ -279,6 +282,15 @@ class RefitStepper(OptimizationStepper):
             skipped=0,
         )
         return TensorDict(kl=torch.as_tensor(kl), eta=torch.as_tensor(self.last["eta"]))
+
+    def _exploration_responses(self, old_head, old_features, actions, steps) -> dict:
+        """``reducer.response_significance``'s inputs: each step's exploration noise whitened
+        by the collecting controller's Sigma, ``L^-1 (a_t - mu(x_t))``, and its episode (none
+        without the option, or without steps, as in the contextual case)."""
+        if getattr(self.reducer, "response_significance", None) is None or steps is None:
+            return {}
+        noise = whitened(old_head, actions) - whitened_means(old_head, old_features)
+        return {"exploration_noise": noise, "episodes": episode_ids(steps)}
 
     def _complete_features_refit(self, phi, actions, weights, steps=None) -> torch.Tensor:
         """[N, a]: the means of the weighted-ML controller fitted on the complete features

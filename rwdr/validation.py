@@ -190,6 +190,13 @@ def check_relations(cfg: DictConfig) -> None:
             "false unless reducer.leading_share is set (the share its gate compares)",
             reducer.refit_gate,
         )
+    if reducer.get("response_significance") is not None:
+        _require(
+            reducer.name in ("pca", "rwpca"),
+            "reducer.response_significance",
+            "null unless reducer=pca or reducer=rwpca (the reducers whose eigenbasis it tests)",
+            reducer.response_significance,
+        )
     if reducer.get("refit_reads_at_most") is not None:
         _require(
             reducer.get("refit_gate", False) or reducer.get("refit_while_below") is not None,

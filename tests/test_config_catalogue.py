@@ -365,6 +365,11 @@ USER_INPUT = [
         ["task=lqr", "reducer.refit_reads_at_most=10"],
         "reducer.refit_reads_at_most must be null unless",
     ),
+    (
+        ["task=lqr", "reducer=cmi", "reducer.response_significance=1e-6"],
+        "reducer.response_significance must be null unless reducer=pca or reducer=rwpca",
+    ),
+    (["task=lqr", "reducer.response_lags=0"], "reducer.response_lags must be"),
 ]
 
 

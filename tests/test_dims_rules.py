@@ -716,3 +716,100 @@ def test_the_refit_hands_the_significance_test_one_cluster_per_episode(unit, tmp
             counts = torch.bincount(clusters)
             assert counts.numel() == episodes
             assert bool((counts == counts[0]).all())  # the LQR's episodes all run the horizon
+
+
+def driven_batch(seed: int = 0, episodes: int = 10, steps: int = 200, actions: int = 2):
+    """Rows [N, 8] of two states the exploration noise drives (x' = 0.9 x + 0.1 eps) with six
+    unit-step random walks, each restarted at 0 per episode: the walks carry nearly all the
+    variance. Returns (rows, noise [N, a], episode ids [N])."""
+    g = torch.Generator().manual_seed(seed)
+    eps = torch.randn(episodes, steps, actions, generator=g, dtype=torch.float64)
+    state = torch.zeros(episodes, steps, 2, dtype=torch.float64)
+    for t in range(1, steps):
+        state[:, t] = 0.9 * state[:, t - 1] + 0.1 * eps[:, t - 1, :2]
+    walks = torch.randn(episodes, steps, 6, generator=g, dtype=torch.float64).cumsum(1)
+    rows = torch.cat([state, walks], -1).reshape(-1, 8)
+    ids = torch.arange(episodes).repeat_interleave(steps)
+    return rows, eps.reshape(-1, actions), ids
+
+
+def test_response_statistic_is_chi2_for_a_random_walk_and_large_for_a_driven_state():
+    """reducer.response_significance's statistic: on a feature the actions do not move (here
+    a random walk, strongly dependent across steps) it follows chi^2 with a = 2 degrees of
+    freedom (scipy's, by a Kolmogorov-Smirnov test over 400 batches); on a driven state it is
+    far beyond the 1e-6 quantile."""
+    from scipy import stats
+
+    identity = torch.eye(8, dtype=torch.float64)
+    values = []
+    for seed in range(400):
+        rows, _, ids = driven_batch(seed, episodes=4, steps=100)
+        noise = torch.randn(rows.shape[0], 2, generator=torch.Generator().manual_seed(10**6 + seed))
+        values.append(reducers.response_statistics(rows, identity, noise.double(), ids, 5)[2:])
+    walks = torch.cat(values).numpy()
+    assert stats.kstest(walks, stats.chi2(2).cdf).pvalue > 1e-3
+    rows, noise, ids = driven_batch()
+    driven = reducers.response_statistics(rows, identity, noise, ids, 5)[:2]
+    assert bool((driven > stats.chi2(2).isf(1e-6)).all())
+
+
+def test_response_significance_keeps_the_driven_state_the_variance_ranking_drops():
+    """With random walks taking the variance, the threshold keeps the walks only; with
+    reducer.response_significance the driven state's two axes are kept too (whole), and no
+    walk axis is added, for either reducer and any rule that runs without controller means."""
+    rows, noise, ids = driven_batch()
+    weights = torch.rand(rows.shape[0], generator=torch.Generator().manual_seed(3)) + 0.5
+
+    def state_kept(reducer) -> torch.Tensor:  # squared norm of each axis in the subspace
+        return reducer.components.double().pow(2).sum(1)
+
+    plain = ReturnWeightedPCA(explained_variance=0.95).fit(rows, weights)
+    assert float(state_kept(plain)[:2].max()) < 0.01
+    for reducer in (
+        ReturnWeightedPCA(explained_variance=0.95, response_significance=1e-6),
+        PCA(explained_variance=0.95, dims_rule="monotone", response_significance=1e-6),
+    ):
+        reducer.fit(rows, weights, exploration_noise=noise, episodes=ids)
+        kept = state_kept(reducer)
+        assert bool((kept[:2] > 0.99).all())
+        assert reducer.n_components == plain.n_components + 2
+    capped = PCA(explained_variance=0.95, response_significance=1e-6, max_components=5)
+    assert capped.fit(rows, exploration_noise=noise, episodes=ids).n_components == 5
+    without = PCA(explained_variance=0.95, response_significance=1e-6).fit(rows)
+    assert without.n_components == plain.n_components  # no noise given: the threshold alone
+    with pytest.raises(ValueError, match="exploration_noise must be"):
+        PCA(response_significance=1e-6).fit(rows, exploration_noise=noise[:-1], episodes=ids)
+    with pytest.raises(ValueError, match="response_lags"):
+        PCA(response_significance=1e-6, response_lags=0)
+
+
+def test_the_refit_hands_the_response_test_the_sampled_exploration_noise(tmp_path, monkeypatch):
+    """Through the trainer (rwdr.fit on the LQR, 2 iterations): every refit's response test
+    gets one noise row per refitted step, whitened by the collecting controller's Sigma, so
+    that they are standard normal (mean 0, covariance I within sampling error), and one
+    episode id per episode of the horizon's steps."""
+    import rwdr
+    import rwdr.reducers.base
+
+    seen = []
+    real = rwdr.reducers.base.responsive_directions
+
+    def spy(rows, directions, noise, episodes, *args):
+        seen.append((noise, episodes))
+        return real(rows, directions, noise, episodes, *args)
+
+    monkeypatch.setattr(rwdr.reducers.base, "responsive_directions", spy)
+    overrides = {"reducer.response_significance": 1e-6, "log.tensorboard": False}
+    overrides["policy.init_std"] = 0.3  # so that noise not whitened by Sigma would fail
+    result = rwdr.fit("lqr", reducer="rwpca", iterations=2, run_dir=tmp_path / "run", **overrides)
+    assert len(seen) == 2
+    for i, (noise, episodes) in enumerate(seen, start=1):
+        count = noise.shape[0]
+        assert abs(float(noise.mean())) < 4 / count**0.5
+        covariance = torch.cov(noise.T.double())
+        eye = torch.eye(noise.shape[1], dtype=torch.float64)
+        assert float((covariance - eye).abs().max()) < 6 / count**0.5
+        counts = torch.bincount(episodes)
+        rows = result.metrics
+        assert counts.numel() == int(rows[i]["episodes"]) - int(rows[i - 1]["episodes"])
+        assert bool((counts == counts[0]).all())

@@ -15,6 +15,8 @@ leading_share: null          # dims_rule=union, union_refit: n never below the f
 refit_gate: false            # dims_rule=union_refit with leading_share: the refit adds its directions only where the threshold's leading n carry less than leading_share of it
 refit_while_below: null      # dims_rule=union_refit: the refit adds its directions only while the old controller's whitened mean variance is below this fraction of the refit's; null: always
 refit_reads_at_most: null    # dims_rule=union_refit: neither refit gate opens where the refit's whitened mean variance exceeds this multiple of the old controller's, once that reads something; null: no bound
+response_significance: null  # pca, rwpca: also keep the directions outside the kept ones along which the features respond to the exploration noise at this level (chi^2 test, exact for any distractor process; lost on the regulators, docs/method.md "Dimension rules"); null: off
+response_lags: 5             # response_significance: the steps ahead whose response its test sums
 fall_patience: 1             # dims_rule=union, union_refit: the same before the threshold's n falls, to the most asked in that run (1: at once)
 full_until_controller: false # controller, share, union: no reduction while the controller reads no feature (K = 0)
 max_components: null         # null: no cap

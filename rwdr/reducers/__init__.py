@@ -58,6 +58,8 @@ from rwdr.reducers.dims_rules import (
     controller_union_directions,
     count_components,
     explained_variance_ratios,
+    response_statistics,
+    responsive_directions,
     significant_refit,
 )
 from rwdr.reducers.information import (
@@ -109,6 +111,8 @@ __all__ = [
     "interpolated_median",
     "make_reducer",
     "marginal_information",
+    "response_statistics",
+    "responsive_directions",
     "significant_refit",
     "median_bandwidth",
     "mutual_information_from_counts",
@@ -182,6 +186,10 @@ class Standardized(_Reducer):
     @property
     def refit_significance_unit(self) -> str:
         return getattr(self.inner, "refit_significance_unit", "step")
+
+    @property
+    def response_significance(self) -> float | None:
+        return getattr(self.inner, "response_significance", None)
 
     def standardize(self, features: Tensor) -> Tensor:
         self._check_input_width(features)

@@ -21,6 +21,7 @@ from rwdr.reducers.dims_rules import (
     count_components,
     explained_variance_ratios,
     mean_spread,
+    responsive_directions,
     split_controller_means,
 )
 
@@ -44,6 +45,9 @@ REFIT_READS_AT_MOST = Number(low=1, none="no bound")
 # union, union_refit: the leading n carry at least this share of what the controller reads
 LEADING_SHARE = Number(low=0, high=1, low_open=True, none="off")
 REFIT_SIGNIFICANCE = Number(low=0, high=1, low_open=True, high_open=True, none="off")
+# the responsive directions' test level, and the steps ahead whose response it sums
+RESPONSE_SIGNIFICANCE = Number(low=0, high=1, low_open=True, high_open=True, none="off")
+RESPONSE_LAGS = POSITIVE_INTEGER
 # union_refit's significance test: what counts as one independent sample (docs/method.md)
 SIGNIFICANCE_UNITS = ("step", "episode")
 SIGNIFICANCE_UNIT = OneOf(SIGNIFICANCE_UNITS)
@@ -314,8 +318,16 @@ class _EigenReducer(_Reducer):
         refit_gate: bool = False,
         refit_while_below: float | None = None,
         refit_reads_at_most: float | None = None,
+        response_significance: float | None = None,
+        response_lags: int = 5,
     ):
         super().__init__()
+        # any rule: directions beyond the kept ones stay where the features along them respond
+        # to the exploration noise at this level (docs/method.md, "Dimension rules", session 12)
+        self.response_significance = check_value(
+            RESPONSE_SIGNIFICANCE, "response_significance", response_significance
+        )
+        self.response_lags = int(check_value(RESPONSE_LAGS, "response_lags", response_lags))
         # union_refit's gates: a refit whose whitened means vary more than this multiple of an
         # old controller that reads something is noise, not a direction the controller needs,
         # and opens neither gate; the start's (K = 0) refit is exempt, the pendulum needs it
@@ -410,11 +422,15 @@ class _EigenReducer(_Reducer):
         weights: Tensor | None = None,
         returns: Tensor | None = None,
         controller_means: Tensor | None = None,
+        exploration_noise: Tensor | None = None,
+        episodes: Tensor | None = None,
     ):
         """Refit on a batch. ``controller_means`` [N, a]: the current controller's means on
         these states, whitened by its Sigma (``rwdr.trust_region.whitened_means``); read by
         the rules in ``CONTROLLER_DIMS_RULES`` only (without them those are the threshold
-        rule)."""
+        rule). ``exploration_noise`` [N, a] (each step's whitened exploration noise) and
+        ``episodes`` [N] (each step's episode, contiguous): read with
+        ``response_significance`` only (:func:`responsive_directions`)."""
         features = _check_features(
             features, self.n_features, check_finite=False, float64=self._fit_needs_float64
         )
@@ -430,7 +446,21 @@ class _EigenReducer(_Reducer):
                 f"controller_means must be [N, a] with N={rows.shape[0]}; "
                 f"got {tuple(controller_means.shape)}"
             )
-        return self._fit_moments(covariance, mean, lift_state, rows, controller_means)
+        responses = None
+        if self.response_significance is not None and exploration_noise is not None:
+            if (
+                episodes is None
+                or exploration_noise.ndim != 2
+                or (
+                    exploration_noise.shape[0] != rows.shape[0]
+                    or episodes.reshape(-1).shape[0] != rows.shape[0]
+                )
+            ):
+                raise ValueError(
+                    f"exploration_noise must be [N, a] and episodes [N] with N={rows.shape[0]}"
+                )
+            responses = (exploration_noise, episodes)
+        return self._fit_moments(covariance, mean, lift_state, rows, controller_means, responses)
 
     def _fit_moments(
         self,
@@ -439,6 +469,7 @@ class _EigenReducer(_Reducer):
         lift_state: dict | None = None,
         rows: Tensor | None = None,
         controller_means: Tensor | None = None,
+        responses: tuple[Tensor, Tensor] | None = None,
     ):
         """Eigen-decompose ``covariance`` and store the leading components and ``mean``."""
         _require_finite(covariance, mean)
@@ -466,18 +497,33 @@ class _EigenReducer(_Reducer):
             self._store("dims_leading", torch.tensor(n))
         components, kept = eigenvectors[:, :n], eigenvalues[:n]
         ratios = explained_variance_ratios(eigenvalues)[:n]
+        extra = eigenvectors[:, :0]
         if controller_means is not None and self.dims_rule in ("union", "union_refit"):
             enters = self._refit_enters(rows, eigenvalues, eigenvectors, controller_means)
             extra = self._union_directions(
                 rows, eigenvectors, n, controller_means, refit_enters=enters
             )
-            if extra.shape[1]:
-                variance = ((covariance.to(extra) @ extra) * extra).sum(0).clamp(min=0.0)
-                total = eigenvalues.sum()
-                components = torch.cat([components, extra], 1)
-                kept = torch.cat([kept, variance])
-                extra_ratios = variance / total if total > 0 else torch.zeros_like(variance)
-                ratios = torch.cat([ratios, extra_ratios])
+        if responses is not None:  # and what the actions move, outside all of those
+            basis = basis_around(eigenvectors, n, extra)
+            room = None
+            if self.max_components is not None:
+                room = self.max_components - n - extra.shape[1]
+            responsive = responsive_directions(
+                rows,
+                basis[:, n + extra.shape[1] :],
+                *responses,
+                self.response_lags,
+                self.response_significance,
+                room,
+            ).to(eigenvectors)
+            extra = torch.cat([extra, responsive], 1)
+        if extra.shape[1]:
+            variance = ((covariance.to(extra) @ extra) * extra).sum(0).clamp(min=0.0)
+            total = eigenvalues.sum()
+            components = torch.cat([components, extra], 1)
+            kept = torch.cat([kept, variance])
+            extra_ratios = variance / total if total > 0 else torch.zeros_like(variance)
+            ratios = torch.cat([ratios, extra_ratios])
         for name, value in lift_state.items():
             self._store(name, value)
         self._store("mean", mean)

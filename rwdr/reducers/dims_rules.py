@@ -249,6 +249,60 @@ def significant_refit(
     return means.to(actions.dtype), int(significant.sum())
 
 
+def response_statistics(
+    rows: Tensor, directions: Tensor, noise: Tensor, episodes: Tensor, lags: int
+) -> Tensor:
+    """[r]: how strongly the batch's features along each of ``directions`` [d, r] respond to
+    the exploration noise (``reducer.response_significance``, docs/method.md "Dimension
+    rules"). ``noise`` [N, a] is each step's whitened exploration noise
+    ``L^-1 (a_t - mu(x_t))`` under the controller that collected the batch, ``episodes`` [N]
+    each step's episode (contiguous, steps in time order).
+
+    Per direction, y_t is the sum of its centred coordinate over the next ``lags`` steps of the
+    same episode; the statistic is ``sum_a (sum_t eps_ta y~_t)^2 / sum_t y~_t^2`` (y~ = y
+    centred). A feature the actions do not move (a distractor of any process, a random walk
+    included) is independent of every eps_t, so given its path the statistic is exactly chi^2
+    with a degrees of freedom: the test needs no independence between steps."""
+    centred = as_float64(rows) - column_means(rows)
+    z = centred @ directions.to(torch.float64)  # [N, r]
+    count = z.shape[0]
+    index = torch.arange(count, device=z.device)
+    ids = episodes.reshape(-1).to(z.device)
+    last = torch.bincount(ids).cumsum(0) - 1  # each episode's last step
+    upper = torch.minimum(index + lags, last[ids])
+    later = upper > index  # a step with at least one later step in its episode
+    summed = torch.cat([z.new_zeros(1, z.shape[1]), z.cumsum(0)])
+    ahead = (summed[upper + 1] - summed[index + 1])[later]
+    ahead = ahead - ahead.mean(0)
+    eps = noise.to(torch.float64)[later]
+    spread = ahead.pow(2).sum(0)
+    cross = eps.T @ ahead  # [a, r]
+    varied = spread > CONTROLLER_GRAM_JITTER * spread.max().clamp_min(1e-300)
+    statistics = cross.pow(2).sum(0) / torch.where(varied, spread, 1.0)
+    return torch.where(varied, statistics, 0.0)
+
+
+def responsive_directions(
+    rows: Tensor,
+    directions: Tensor,
+    noise: Tensor,
+    episodes: Tensor,
+    lags: int,
+    p_value: float,
+    max_count: int | None = None,
+) -> Tensor:
+    """[d, e]: the columns of ``directions`` [d, r] whose response to the exploration noise
+    differs from 0 at level ``p_value`` (:func:`response_statistics`, chi^2 with a degrees of
+    freedom), strongest first, at most ``max_count`` of them."""
+    statistics = response_statistics(rows, directions, noise, episodes, lags)
+    significant = statistics > chi2_quantile(p_value, noise.shape[1])
+    order = torch.argsort(statistics, descending=True, stable=True)
+    chosen = order[significant[order]]
+    if max_count is not None:
+        chosen = chosen[: max(max_count, 0)]
+    return directions[:, chosen]
+
+
 def basis_around(eigenvectors: Tensor, n: int, extra: Tensor) -> Tensor:
     """[d, d] orthonormal: the n leading ``eigenvectors``, then ``extra`` [d, e] (orthonormal,
     orthogonal to them, as :func:`controller_union_directions` returns), then an orthonormal

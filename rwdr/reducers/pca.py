@@ -100,6 +100,11 @@ class ReturnWeightedPCA(_EigenReducer):
         refit_reads_at_most: ``"union_refit"`` with a gate: neither gate opens where the new
             refit's whitened means vary more than this multiple of the old controller's, once
             that reads something (``None``: no bound).
+        response_significance: any rule: the directions outside the kept ones along which the
+            features respond to the exploration noise at this level are kept too
+            (rwdr.reducers.responsive_directions; ``None``: off). Needs ``fit``'s
+            ``exploration_noise`` and ``episodes`` (step-based tasks pass them).
+        response_lags: the steps ahead whose response that test sums.
         max_components: upper bound on n (``None`` = m).
         eigenvalue_tolerance: eigenvalues below this fraction of the largest count as zero
             when ``explained_variance == 1``.
@@ -136,6 +141,8 @@ class ReturnWeightedPCA(_EigenReducer):
         refit_gate: bool = False,
         refit_while_below: float | None = None,
         refit_reads_at_most: float | None = None,
+        response_significance: float | None = None,
+        response_lags: int = 5,
     ):
         super().__init__(
             n_features,
@@ -154,6 +161,8 @@ class ReturnWeightedPCA(_EigenReducer):
             refit_gate=refit_gate,
             refit_while_below=refit_while_below,
             refit_reads_at_most=refit_reads_at_most,
+            response_significance=response_significance,
+            response_lags=response_lags,
             refit_significance_unit=refit_significance_unit,
         )
         self.weighting = check_value(WEIGHTING, "weighting", weighting)
@@ -205,7 +214,8 @@ class PrePCA(PCA):
         weights: Tensor | None = None,
         returns: Tensor | None = None,
         controller_means: Tensor | None = None,
+        **responses,
     ):
         if bool(self.fitted):
             return self
-        return super().fit(features, weights, returns, controller_means)
+        return super().fit(features, weights, returns, controller_means, **responses)
