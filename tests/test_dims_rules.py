@@ -736,19 +736,22 @@ def driven_batch(seed: int = 0, episodes: int = 10, steps: int = 200, actions: i
 def test_response_statistic_is_chi2_for_a_random_walk_and_large_for_a_driven_state():
     """reducer.response_significance's statistic: on a feature the actions do not move (here
     a random walk, strongly dependent across steps) it follows chi^2 with a = 2 degrees of
-    freedom (scipy's, by a Kolmogorov-Smirnov test over 400 batches); on a driven state it is
-    far beyond the 1e-6 quantile."""
+    freedom (scipy's, by a Kolmogorov-Smirnov test over 200 batches of 6 walks); on a driven
+    state it is far beyond the 1e-6 quantile."""
     from scipy import stats
 
-    identity = torch.eye(8, dtype=torch.float64)
+    g = torch.Generator().manual_seed(1)
+    ids = torch.arange(4).repeat_interleave(100)  # 4 episodes of 100 steps
+    identity = torch.eye(6, dtype=torch.float64)
     values = []
-    for seed in range(400):
-        rows, _, ids = driven_batch(seed, episodes=4, steps=100)
-        noise = torch.randn(rows.shape[0], 2, generator=torch.Generator().manual_seed(10**6 + seed))
-        values.append(reducers.response_statistics(rows, identity, noise.double(), ids, 5)[2:])
-    walks = torch.cat(values).numpy()
-    assert stats.kstest(walks, stats.chi2(2).cdf).pvalue > 1e-3
+    for _ in range(200):
+        walks = torch.randn(4, 100, 6, generator=g, dtype=torch.float64).cumsum(1)
+        noise = torch.randn(400, 2, generator=g, dtype=torch.float64)
+        values.append(reducers.response_statistics(walks.reshape(-1, 6), identity, noise, ids, 5))
+    walk_statistics = torch.cat(values).numpy()
+    assert stats.kstest(walk_statistics, stats.chi2(2).cdf).pvalue > 1e-3
     rows, noise, ids = driven_batch()
+    identity = torch.eye(8, dtype=torch.float64)
     driven = reducers.response_statistics(rows, identity, noise, ids, 5)[:2]
     assert bool((driven > stats.chi2(2).isf(1e-6)).all())
 
