@@ -1,0 +1,8 @@
+- task=pixelworld
+- +method=ppo
+- seed=9
+- iterations=50
+- eval.every=5
+- skip_finished=True
+- resume=True
+- log.progress=False
