@@ -1,0 +1,125 @@
+task:
+  name: tetherball
+  episodes: 50
+  horizon: 1
+  distractors:
+    dims: 0
+    kind: random_walk
+    scale: 1.0
+    rotate: false
+    rotation_seed: 0
+    min_period: 20.0
+    max_period: 200.0
+  refit_episodes: complete
+  keep_episodes: 450
+  demonstrations: 4
+  exploration: 0.5
+  nthread: 1
+  standardize: true
+  standardize_samples: 2000
+  min_window: ${task.keep_episodes}
+  context_features: quadratic
+  context_distractors: 0
+  context_image: 0
+  params: {}
+reducer:
+  name: none
+  explained_variance: 0.99
+  dims_rule: controller
+  controller_kl_fraction: 0.1
+  controller_share: 0.95
+  refit_share: null
+  refit_significance: null
+  refit_significance_unit: step
+  dims_patience: 3
+  fall_patience: 1
+  leading_share: null
+  refit_gate: false
+  refit_while_below: null
+  refit_reads_at_most: null
+  response_significance: null
+  response_lags: 5
+  full_until_controller: false
+  weighting: rows
+  max_components: null
+  landmarks: 1000
+  bandwidth: null
+  pretrain_samples: 10000
+  k: null
+  bins: 8
+algo:
+  name: reps
+  epsilon: 0.9
+  advantage: return_to_go
+  ridge: 0.001
+  standardize: true
+  time_features: false
+  beta: 10.0
+  solver:
+    max_iter: 100
+    max_restarts: 5
+    tolerance_grad: 1.0e-09
+    tolerance_change: 1.0e-14
+    history_size: 100
+    eta_min: 1.0e-10
+    eta_max: 10000000000.0
+    precondition: true
+    recondition: true
+    convergence_tol: 1.0e-06
+    max_kl_violation: 0.1
+baseline:
+  name: none
+  actor_lr: ???
+  critic_lr: ???
+  critic_weight_decay: ???
+  gamma: ???
+  tau: ???
+  batch_size: ???
+  buffer_size: ???
+  hidden: ???
+  ou_theta: ???
+  ou_sigma: ???
+  updates_per_step: ???
+  warmup_steps: ???
+  compact_observations: ???
+  fused_adam: ???
+  flush_denormal: ???
+  lr: ???
+  adam_eps: ???
+  gae_lambda: ???
+  clip_epsilon: ???
+  epochs: ???
+  minibatch_size: ???
+  critic_coef: ???
+  entropy_coef: ???
+policy:
+  covariance: full
+  init_std: 1.0
+  ridge: 0.001
+  min_std: 1.0e-06
+  trust_region: true
+  kl_bound: ${algo.epsilon}
+  max_entropy_drop: null
+  projection_ridge: 1.0e-10
+  step_split: joint
+eval:
+  episodes: 200
+  every: 10
+  at_start: true
+log:
+  tensorboard: true
+  components_every: 5
+  components_shown: 8
+  video_every: 0
+  video_frames: 16
+  progress: false
+seed: 0
+trials: 5
+device: cpu
+threads: 1
+iterations: 100
+kl_stop: 0.1
+stop_on_convergence: false
+method: none
+skip_finished: true
+resume: true

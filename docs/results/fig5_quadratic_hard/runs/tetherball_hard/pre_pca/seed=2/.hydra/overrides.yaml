@@ -1,0 +1,10 @@
+- task=tetherball_hard
+- task.nthread=1
+- seed=0
+- trials=5
+- +method=pre_pca
+- task.context_features=quadratic
+- eval.every=10
+- skip_finished=True
+- resume=True
+- log.progress=False
