@@ -3,7 +3,7 @@
 # 20 context variables; issue 26, item 2) on tetherball_hard, or on the preset given
 # (TASK=tetherball), into docs/results/fig5_quadratic_<hard|plain>
 # (experiments/run_fig5_variant.sh: resumable, committed trials restored on a fresh clone).
-# About 30-40 min of one core a block of 5 trials.
+# About 17-20 min of one core a block of 5 trials (measured 2026-12-21 on tetherball_hard).
 #   bash experiments/run_fig5_quadratic.sh
 #   TASK=tetherball bash experiments/run_fig5_quadratic.sh
 #   COPY_ONLY=1 bash experiments/run_fig5_quadratic.sh   # copy and report what has finished
