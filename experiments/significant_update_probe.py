@@ -23,7 +23,7 @@ import torch
 import rwdr.refit
 from rwdr.linalg import with_constant_column
 from rwdr.policies.head import LinearGaussianHead, weighted_ridge_least_squares
-from rwdr.reducers.dims_rules import CONTROLLER_GRAM_JITTER, chi2_quantile
+from rwdr.reducers.dims_rules import significant_directions
 from rwdr.refit import episode_ids
 
 LEVEL = float(os.environ.get("SIGFIT_P", "1e-3"))
@@ -45,23 +45,9 @@ def refit_controller(self, result, phi, actions, returns, reduced=None, steps=No
 def significant_update(x, noise, w, ridge, episodes):
     """(dk [a], dK [a, d], directions kept): the weighted LS of ``noise`` on ``x`` in the
     significant directions only (cluster-robust Wald test, one cluster per episode)."""
-    mean_x, mean_noise = w @ x, w @ noise
-    xc, nc = x - mean_x, noise - mean_noise
-    covariance = (xc * w[:, None]).T @ xc
-    eigenvalues, eigenvectors = torch.linalg.eigh(covariance)
-    varied = eigenvalues > CONTROLLER_GRAM_JITTER * eigenvalues.max()
-    loading = ridge * covariance.trace() / (covariance.shape[0] + 1)
-    eigenvalues = torch.where(varied, eigenvalues.clamp_min(0.0) + loading, 1.0)
-    z = (xc @ eigenvectors) * varied
-    coefficients = (z * w[:, None]).T @ nc / eigenvalues[:, None]
-    residuals = nc - z @ coefficients
-    scores = (w[:, None] * z)[:, :, None] * residuals[:, None, :]
-    summed = scores.new_zeros(int(episodes.max()) + 1, *scores.shape[1:])
-    variance = summed.index_add_(0, episodes, scores).square().sum(0) / eigenvalues[:, None] ** 2
-    statistic = coefficients.square().div(variance.clamp_min(1e-300)).sum(1)
-    significant = varied & (statistic > chi2_quantile(LEVEL, noise.shape[1]))
-    dK = (eigenvectors @ (coefficients * significant[:, None])).T
-    return mean_noise - dK @ mean_x, dK, int(significant.sum())
+    fit = significant_directions(x, noise, w, ridge, LEVEL, episodes)
+    dK = (fit.eigenvectors @ (fit.coefficients * fit.significant[:, None])).T
+    return fit.y_mean - dK @ fit.x_mean, dK, int(fit.significant.sum())
 
 
 def fit(self, features, actions, weights):

@@ -60,6 +60,7 @@ from rwdr.reducers.dims_rules import (
     explained_variance_ratios,
     response_statistics,
     responsive_directions,
+    significant_directions,
     significant_refit,
 )
 from rwdr.reducers.information import (
@@ -113,6 +114,7 @@ __all__ = [
     "marginal_information",
     "response_statistics",
     "responsive_directions",
+    "significant_directions",
     "significant_refit",
     "median_bandwidth",
     "mutual_information_from_counts",

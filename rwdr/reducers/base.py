@@ -448,16 +448,11 @@ class _EigenReducer(_Reducer):
             )
         responses = None
         if self.response_significance is not None and exploration_noise is not None:
-            if (
-                episodes is None
-                or exploration_noise.ndim != 2
-                or (
-                    exploration_noise.shape[0] != rows.shape[0]
-                    or episodes.reshape(-1).shape[0] != rows.shape[0]
-                )
-            ):
+            count = rows.shape[0]
+            shaped = exploration_noise.ndim == 2 and exploration_noise.shape[0] == count
+            if not shaped or episodes is None or episodes.numel() != count:
                 raise ValueError(
-                    f"exploration_noise must be [N, a] and episodes [N] with N={rows.shape[0]}"
+                    f"exploration_noise must be [N, a] and episodes [N] with N={count}"
                 )
             responses = (exploration_noise, episodes)
         return self._fit_moments(covariance, mean, lift_state, rows, controller_means, responses)

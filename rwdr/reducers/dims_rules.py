@@ -4,6 +4,7 @@ the leading components still carry the old controller (docs/method.md, "Dimensio
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -199,29 +200,32 @@ def chi2_quantile(upper_tail: float, dof: int) -> float:
     return (low + high) / 2.0
 
 
-def significant_refit(
+class SignificantDirections(NamedTuple):
+    """The weighted least squares of targets on features in the eigenbasis of the features'
+    weighted covariance, and which directions' coefficients are significant
+    (:func:`significant_directions`)."""
+
+    x_mean: Tensor  # [d] the weighted mean of the features
+    y_mean: Tensor  # [a] the weighted mean of the targets
+    eigenvectors: Tensor  # [d, d]
+    z: Tensor  # [N, d] the centred features in the eigenbasis (0 where without variance)
+    coefficients: Tensor  # [d, a]
+    significant: Tensor  # [d] bool
+
+
+def significant_directions(
     features: Tensor,
-    actions: Tensor,
+    targets: Tensor,
     weights: Tensor,
     ridge: float,
     p_value: float,
     clusters: Tensor | None = None,
-) -> tuple[Tensor, int]:
-    """The weighted least-squares refit of ``actions`` [N, a] on ``features`` [N, d] restricted
-    to the directions whose coefficients differ from 0 at level ``p_value``
-    (``reducer.refit_significance``, docs/method.md "Dimension rules"): ([N, a] its means, the
-    number of directions kept).
-
-    The directions are the eigenvectors of the weighted covariance of the features, in which
-    the normal equations are diagonal; each direction's coefficients [a] are tested together
-    (Wald, chi^2 with a degrees of freedom) with the heteroscedasticity-robust sandwich variance
-    ``sum_i w_i^2 z_ij^2 r_i^2 / lambda_j^2`` (HC0; ``w`` normalised, ``r`` the refit's
-    residuals): every sample counts as independent, which the steps of one episode are not.
-    With ``clusters`` [N] (integer ids, e.g. each step's episode) the variance is the
-    cluster-robust one, ``sum_g (sum_{i in g} w_i z_ij r_i)^2 / lambda_j^2`` (CR0): a cluster
-    counts as one independent sample. ``ridge`` is the controller's relative ridge
-    (rwdr.policies.head)."""
-    x, y = as_float64(features), as_float64(actions)
+) -> SignificantDirections:
+    """The test :func:`significant_refit` makes, with its pieces (float64): the weighted
+    least squares of ``targets`` [N, a] on ``features`` [N, d] direction by direction in the
+    eigenbasis of the features' weighted covariance, and each direction's Wald test at level
+    ``p_value`` (HC0, or cluster-robust with ``clusters``)."""
+    x, y = as_float64(features), as_float64(targets)
     w = as_float64(weights)
     w = w / w.sum()
     x_mean, y_mean = w @ x, w @ y
@@ -245,8 +249,34 @@ def significant_refit(
     variance = variance / eigenvalues[:, None].square()
     statistic = coefficients.square().div(variance.clamp_min(torch.finfo(x.dtype).tiny)).sum(1)
     significant = varied & (statistic > chi2_quantile(p_value, y.shape[1]))
-    means = y_mean + z @ (coefficients * significant[:, None])
-    return means.to(actions.dtype), int(significant.sum())
+    return SignificantDirections(x_mean, y_mean, eigenvectors, z, coefficients, significant)
+
+
+def significant_refit(
+    features: Tensor,
+    actions: Tensor,
+    weights: Tensor,
+    ridge: float,
+    p_value: float,
+    clusters: Tensor | None = None,
+) -> tuple[Tensor, int]:
+    """The weighted least-squares refit of ``actions`` [N, a] on ``features`` [N, d] restricted
+    to the directions whose coefficients differ from 0 at level ``p_value``
+    (``reducer.refit_significance``, docs/method.md "Dimension rules"): ([N, a] its means, the
+    number of directions kept).
+
+    The directions are the eigenvectors of the weighted covariance of the features, in which
+    the normal equations are diagonal; each direction's coefficients [a] are tested together
+    (Wald, chi^2 with a degrees of freedom) with the heteroscedasticity-robust sandwich variance
+    ``sum_i w_i^2 z_ij^2 r_i^2 / lambda_j^2`` (HC0; ``w`` normalised, ``r`` the refit's
+    residuals): every sample counts as independent, which the steps of one episode are not.
+    With ``clusters`` [N] (integer ids, e.g. each step's episode) the variance is the
+    cluster-robust one, ``sum_g (sum_{i in g} w_i z_ij r_i)^2 / lambda_j^2`` (CR0): a cluster
+    counts as one independent sample. ``ridge`` is the controller's relative ridge
+    (rwdr.policies.head)."""
+    fit = significant_directions(features, actions, weights, ridge, p_value, clusters)
+    means = fit.y_mean + fit.z @ (fit.coefficients * fit.significant[:, None])
+    return means.to(actions.dtype), int(fit.significant.sum())
 
 
 def response_statistics(
